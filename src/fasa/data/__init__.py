@@ -1,0 +1,1 @@
+"""Demonstrations: generation with ManiSkill3's motion planner, conversion, training windows."""

@@ -1,0 +1,1 @@
+"""Simulator glue. Importing a submodule loads that simulator."""

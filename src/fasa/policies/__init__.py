@@ -1,0 +1,1 @@
+"""Policies FASA can drive. Each implements :class:`fasa.runtime.FASAPolicy`."""

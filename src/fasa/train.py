@@ -1,0 +1,226 @@
+"""Train the reference Diffusion Policy on motion-planned demonstrations, on a CPU.
+
+Resumable: ``OUT/state.safetensors`` holds the model, its EMA, the optimizer moments,
+the RNG state and the step (in one file, replaced atomically every ``checkpoint_every``
+iterations), so a killed run started again with the same command continues where it
+stopped. The EMA weights are exported to ``OUT/policy`` at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fasa.data.demos import demo_dir, load_demos
+from fasa.data.windows import make_windows
+from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
+from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+
+STATE_FILE = "state.safetensors"
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """Train a state-based Diffusion Policy for one ManiSkill3 task."""
+
+    task: str = "PickCube-v1"
+    """ManiSkill3 env id whose demonstrations to train on."""
+    demos: Path = Path("data/demos")
+    """Root folder of `fasa data` (demonstrations are read from DEMOS/TASK)."""
+    out: Path | None = None
+    """Run folder; default runs/train/TASK."""
+    num_demos: int | None = None
+    """Train on the first N demonstrations only (default: all)."""
+    iterations: int = 8000
+    """Optimizer steps."""
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup: int = 500
+    """Linear learning-rate warm-up steps before the cosine decay."""
+    ema_power: float = 0.75
+    """EMA decay after n steps: min(ema_max, 1 - (1 + n) ** -ema_power)."""
+    ema_max: float = 0.9999
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    """U-Net channel widths (64, 128, 256 is ManiSkill3's baseline; ~4.4M parameters)."""
+    checkpoint_every: int = 250
+    seed: int = 0
+    threads: int | None = None
+    """torch CPU threads (default: torch's choice)."""
+    policy_extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainArgs.{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_demos is not None and self.num_demos < 1:
+            raise ValueError(f"TrainArgs.num_demos must be >= 1, got {self.num_demos=}")
+        if not 0 < self.ema_max < 1:
+            raise ValueError(f"TrainArgs.ema_max must be in (0, 1), got {self.ema_max=}")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out) if self.out is not None else Path("runs/train") / self.task
+
+
+def request_motion_stats(observations: list[np.ndarray], policy: DiffusionPolicy) -> dict:
+    """Median and std of FASA's MotionIndex over the demonstrations' action requests.
+
+    A request happens every act_horizon steps; proprio is normalized as the policy does.
+    These set ``motion_center``/``motion_scale`` of the `fasa-plus` mode.
+    """
+    from fasa.feedback import motion_index
+
+    c = policy.config
+    mean, std = policy.obs_mean.numpy(), policy.obs_std.numpy()
+    j = c.num_joints
+    values = []
+    for obs in observations:
+        normalized = (obs - mean) / std
+        previous = None
+        for t in range(0, len(obs) - 1, c.act_horizon):
+            qpos, qvel = normalized[t, :j], normalized[t, j : 2 * j]
+            values.append(motion_index(qpos, qvel, previous))
+            previous = qpos
+    return {"motion_median": float(np.median(values)), "motion_std": float(np.std(values)), "requests": len(values)}
+
+
+class EMA:
+    def __init__(self, model: torch.nn.Module, power: float, max_decay: float) -> None:
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        self.power, self.max_decay = power, max_decay
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        decay = min(self.max_decay, 1 - (1 + step) ** -self.power)
+        for key, value in model.state_dict().items():
+            if value.is_floating_point():
+                self.shadow[key].mul_(decay).add_(value.detach(), alpha=1 - decay)
+            else:
+                self.shadow[key].copy_(value)
+
+
+def _save_state(path: Path, model, ema: EMA, optimizer, step: int, meta: dict) -> None:
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors.update({f"ema.{k}": v for k, v in ema.shadow.items()})
+    opt = optimizer.state_dict()
+    for index, state in opt["state"].items():
+        for key, value in state.items():
+            tensors[f"opt.{index}.{key}"] = torch.as_tensor(value)
+    tensors["rng"] = torch.get_rng_state()
+    metadata = {"step": str(step), "param_groups": json.dumps(opt["param_groups"]), "meta": json.dumps(meta)}
+    save_tensors_atomic(path, tensors, metadata)
+
+
+def _load_state(path: Path, model, ema: EMA, optimizer) -> tuple[int, dict]:
+    from safetensors import safe_open
+
+    tensors = load_tensors(path)
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata() or {}
+    if "step" not in metadata:
+        raise CheckpointError(f"{path}: not a fasa training state (no step)")
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    ema.shadow = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("opt."):
+            _, index, name = key.split(".", 2)
+            state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": json.loads(metadata["param_groups"])})
+    torch.set_rng_state(tensors["rng"])
+    return int(metadata["step"]), json.loads(metadata.get("meta", "{}"))
+
+
+def train(args: TrainArgs) -> Path:
+    """Train (or resume) and export the EMA policy; returns the exported policy folder."""
+    from diffusers.optimization import get_cosine_schedule_with_warmup
+    from tqdm import tqdm
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run = args.run_dir
+    run.mkdir(parents=True, exist_ok=True)
+    observations, actions, demo_meta = load_demos(demo_dir(args.demos, args.task))
+    if args.num_demos is not None:
+        if args.num_demos > len(observations):
+            raise ValueError(f"asked for {args.num_demos} demonstrations, {demo_dir(args.demos, args.task)} has {len(observations)}")
+        observations, actions = observations[: args.num_demos], actions[: args.num_demos]
+
+    config = DiffusionPolicyConfig(
+        obs_dim=observations[0].shape[1], act_dim=actions[0].shape[1], down_dims=args.down_dims, extra=args.policy_extra
+    )
+    stacked = np.concatenate(observations)
+    torch.manual_seed(args.seed)
+    model = DiffusionPolicy(config, obs_mean=stacked.mean(0), obs_std=stacked.std(0))
+    obs_windows, action_windows = make_windows(
+        observations, actions, config.obs_horizon, config.pred_horizon, config.act_horizon, config.delta_action_dims
+    )
+    obs_windows, action_windows = torch.from_numpy(obs_windows), torch.from_numpy(action_windows)
+    scheduler = model.noise_scheduler("ddpm")
+    optimizer = torch.optim.AdamW(model.unet.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    ema = EMA(model, args.ema_power, args.ema_max)
+
+    state_path = run / STATE_FILE
+    step, elapsed_before = 0, 0.0
+    if state_path.exists():
+        step, meta = _load_state(state_path, model, ema, optimizer)
+        elapsed_before = float(meta.get("train_seconds", 0.0))
+        print(f"resuming {run} at step {step}/{args.iterations}")
+    lr_schedule = get_cosine_schedule_with_warmup(optimizer, args.warmup, args.iterations, last_epoch=step - 1)
+    write_json_atomic(run / "args.json", {k: str(v) if isinstance(v, Path) else v for k, v in asdict(args).items()})
+
+    log = (run / "train_log.jsonl").open("a")
+    started = time.time()
+    model.train()
+    with tqdm(total=args.iterations, initial=step, desc=f"train {args.task}", unit="it") as bar:
+        while step < args.iterations:
+            index = torch.randint(0, len(obs_windows), (args.batch_size,))
+            loss = model.compute_loss(obs_windows[index], action_windows[index], scheduler)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            lr_schedule.step()
+            ema.update(model, step)
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if step % 50 == 0:
+                log.write(json.dumps({"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}) + "\n")
+                log.flush()
+            if step % args.checkpoint_every == 0 or step == args.iterations:
+                seconds = elapsed_before + time.time() - started
+                _save_state(state_path, model, ema, optimizer, step, {"train_seconds": seconds})
+    log.close()
+
+    train_seconds = elapsed_before + time.time() - started
+    policy = DiffusionPolicy(config)
+    policy.load_state_dict(ema.shadow)
+    policy.eval()
+    export = run / "policy"
+    extra = {
+        "fasa_stats": request_motion_stats(observations, policy),
+        "training": {
+            "task": args.task,
+            "demonstrations": len(observations),
+            "windows": len(obs_windows),
+            "iterations": args.iterations,
+            "batch_size": args.batch_size,
+            "train_seconds": round(train_seconds, 1),
+            "torch_threads": torch.get_num_threads(),
+            "demo_meta": demo_meta,
+        },
+    }
+    policy.save(export, extra=extra)
+    print(f"exported EMA policy to {export} ({train_seconds / 60:.1f} min of training)")
+    return export
+
+
+def main(args: TrainArgs) -> None:
+    train(args)

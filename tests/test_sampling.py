@@ -1,0 +1,148 @@
+"""Variable-step samplers against plain diffusers loops."""
+
+import threading
+
+import pytest
+import torch
+
+from fasa.sampling import DiffusersSampler, FlowMatchingSampler, make_scheduler
+
+SHAPE = (2, 8, 3)
+COMMON = {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2"}
+
+
+def scheduler_config(name, prediction_type):
+    config = dict(COMMON, prediction_type=prediction_type)
+    if name != "dpm":
+        config["clip_sample"] = True
+    return config
+
+
+class TinyDenoiser(torch.nn.Module):
+    """A fixed random network of (x, t): stands in for a trained model with nontrivial outputs."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 3))
+        self.calls = 0
+
+    def forward(self, x, t, condition=None):
+        self.calls += 1
+        t = torch.as_tensor(t, dtype=x.dtype)
+        t = (t.view(-1, 1, 1) if t.ndim == 1 else t).expand(*x.shape[:-1], 1) / 100
+        return self.net(torch.cat([x, t], dim=-1))
+
+
+def plain_loop(name, prediction_type, model, num_steps, seed):
+    scheduler = make_scheduler(name, **scheduler_config(name, prediction_type))
+    generator = torch.Generator().manual_seed(seed)
+    scheduler.set_timesteps(num_steps)
+    x = torch.randn(SHAPE, generator=generator) * scheduler.init_noise_sigma
+    for t in scheduler.timesteps:
+        x = scheduler.step(model(scheduler.scale_model_input(x, t), t), t, x, generator=generator).prev_sample
+    return x
+
+
+@pytest.mark.parametrize("name", ["ddpm", "ddim", "dpm"])
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+@pytest.mark.parametrize("num_steps", [1, 7, 100])
+def test_matches_plain_diffusers_loop_with_exactly_n_calls(name, prediction_type, num_steps):
+    model = TinyDenoiser()
+    sampler = DiffusersSampler(make_scheduler(name, **scheduler_config(name, prediction_type)))
+    with torch.no_grad():
+        expected = plain_loop(name, prediction_type, model, num_steps, seed=3)
+    model.calls = 0
+    got = sampler.sample(model, SHAPE, num_steps, generator=torch.Generator().manual_seed(3))
+    assert model.calls == num_steps
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(got, torch.zeros_like(got))
+
+
+@pytest.mark.parametrize("name", ["ddpm", "ddim", "dpm"])
+def test_changing_steps_between_calls_gives_each_call_its_own_result(name):
+    model = TinyDenoiser()
+    sampler = DiffusersSampler(make_scheduler(name, **scheduler_config(name, "epsilon")))
+    alone = {n: DiffusersSampler(make_scheduler(name, **scheduler_config(name, "epsilon"))).sample(
+        model, SHAPE, n, generator=torch.Generator().manual_seed(n)) for n in (5, 20, 3)}
+    for n in (20, 5, 3, 20, 5):
+        got = sampler.sample(model, SHAPE, n, generator=torch.Generator().manual_seed(n))
+        torch.testing.assert_close(got, alone[n])
+
+
+def test_different_step_counts_give_different_samples():
+    model = TinyDenoiser()
+    sampler = DiffusersSampler(make_scheduler("ddim", **scheduler_config("ddim", "epsilon")))
+    a = sampler.sample(model, SHAPE, 5, generator=torch.Generator().manual_seed(0))
+    b = sampler.sample(model, SHAPE, 50, generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(a, b)
+
+
+def test_threads_get_private_schedulers():
+    model = TinyDenoiser()
+    sampler = DiffusersSampler(make_scheduler("dpm", **scheduler_config("dpm", "epsilon")))
+    expected = {n: sampler.sample(model, SHAPE, n, generator=torch.Generator().manual_seed(n)) for n in (4, 9)}
+    results, errors = {}, []
+
+    def worker(n):
+        try:
+            for _ in range(5):
+                results[n] = sampler.sample(model, SHAPE, n, generator=torch.Generator().manual_seed(n))
+        except Exception as error:  # surfaced below
+            errors.append(error)
+
+    threads = [threading.Thread(target=worker, args=(n,)) for n in (4, 9)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for n in (4, 9):
+        torch.testing.assert_close(results[n], expected[n])
+
+
+def test_rejects_bad_step_counts_and_schedulers():
+    sampler = DiffusersSampler(make_scheduler("ddpm", **COMMON))
+    with pytest.raises(ValueError, match="num_steps"):
+        sampler.sample(TinyDenoiser(), SHAPE, 0)
+    with pytest.raises(ValueError, match="exceeds"):
+        sampler.sample(TinyDenoiser(), SHAPE, 101)
+    with pytest.raises(ValueError, match="unknown scheduler"):
+        make_scheduler("euler")
+    with pytest.raises(TypeError):
+        DiffusersSampler(object())
+
+
+def test_flow_matching_euler_integrates_exactly_for_a_constant_field():
+    # For x_t = t * noise + (1 - t) * target the exact velocity is (x_t - target) / t;
+    # Euler from t = 1 to 0 with any number of steps lands on the target.
+    target = torch.full(SHAPE, 0.25)
+    calls = []
+
+    def velocity(x, t, condition):
+        calls.append(t[0].item())
+        return (x - target) / t.view(-1, 1, 1)
+
+    sampler = FlowMatchingSampler()
+    for n in (1, 4, 10):
+        calls.clear()
+        out = sampler.sample(velocity, SHAPE, n, generator=torch.Generator().manual_seed(0))
+        assert len(calls) == n and calls[0] == 1.0
+        torch.testing.assert_close(out, target)
+
+
+def test_flow_matching_matches_a_hand_loop():
+    model = TinyDenoiser()
+    got = FlowMatchingSampler().sample(model, SHAPE, 6, generator=torch.Generator().manual_seed(1))
+    x = torch.randn(SHAPE, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for i in range(6):
+            t = 1 - i / 6
+            x = x - model(x, torch.full((2,), t)) / 6
+    torch.testing.assert_close(got, x, rtol=1e-5, atol=1e-6)
+
+
+def test_repeated_timesteps_are_refused_not_turned_into_nan():
+    scheduler = make_scheduler("dpm", timestep_spacing="linspace", **COMMON)
+    with pytest.raises(ValueError, match="repeats timesteps"):
+        DiffusersSampler(scheduler).sample(TinyDenoiser(), SHAPE, 100)
