@@ -102,12 +102,14 @@ def timing(args: TimingArgs) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from fasa.bench.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
     from fasa.train import main as train
 
     commands = {
         "bench": (bench, BenchArgs),
         "data": (data, DataArgs),
+        "eval": (evaluate, EvalArgs),
         "train": (train, TrainArgs),
         "timing": (timing, TimingArgs),
     }

@@ -46,13 +46,11 @@ class DiffusionPolicy(nn.Module):
     # -- sampling ---------------------------------------------------------------------
     def noise_scheduler(self, name: str = "ddpm"):
         c = self.config
-        return make_scheduler(
-            name,
-            num_train_timesteps=c.num_train_timesteps,
-            beta_schedule=c.beta_schedule,
-            prediction_type=c.prediction_type,
-            clip_sample=c.clip_sample,
-        )
+        config = {"num_train_timesteps": c.num_train_timesteps, "beta_schedule": c.beta_schedule,
+                  "prediction_type": c.prediction_type}
+        if name != "dpm":  # DPM-Solver has no x0 clipping; generate() clamps its output instead
+            config["clip_sample"] = c.clip_sample
+        return make_scheduler(name, **config)
 
     def use_sampler(self, name: str, base_steps: int) -> None:
         """Sample with scheduler ``name`` (ddpm, ddim, dpm) at ``base_steps`` by default."""
@@ -92,6 +90,8 @@ class DiffusionPolicy(nn.Module):
             condition=condition,
             generator=generator,
         )
+        if c.clip_sample:
+            trajectory = trajectory.clamp(-1.0, 1.0)
         start = c.obs_horizon - 1
         return trajectory[0, start : start + c.act_horizon].numpy()
 

@@ -1,0 +1,113 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fasa import FASAConfig, FASAPolicy, FASARuntime
+from fasa.policies.checkpoint import CheckpointError
+from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+
+OBS_DIM, ACT_DIM = 30, 4
+
+
+def small_policy(seed=0):
+    torch.manual_seed(seed)
+    config = DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, down_dims=(16, 32, 64), num_inference_steps=10)
+    mean, std = np.linspace(-1, 1, OBS_DIM), np.linspace(0.5, 2, OBS_DIM)
+    return DiffusionPolicy(config, obs_mean=mean, obs_std=std).eval()
+
+
+def observation(seed=0):
+    return np.random.default_rng(seed).normal(size=(2, OBS_DIM)).astype(np.float32)
+
+
+def test_implements_the_runtime_protocol():
+    assert isinstance(small_policy(), FASAPolicy)
+
+
+def test_encode_splits_proprio_and_world_from_one_forward():
+    policy = small_policy()
+    obs = observation()
+    encoding = policy.encode(obs)
+    normalized = (obs - policy.obs_mean.numpy()) / policy.obs_std.numpy()
+    assert encoding.condition.shape == (1, 2 * OBS_DIM)
+    np.testing.assert_allclose(encoding.qpos, normalized[-1, :9], rtol=1e-6)
+    np.testing.assert_allclose(encoding.qvel, normalized[-1, 9:18], rtol=1e-6)
+    np.testing.assert_allclose(encoding.vision, normalized[-1, 18:], rtol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        policy.encode(np.zeros((3, OBS_DIM)))
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim", "dpm"])
+def test_generates_chunks_at_any_step_count(sampler):
+    policy = small_policy()
+    policy.use_sampler(sampler, 10)
+    encoding = policy.encode(observation())
+    chunks = {n: policy.generate(encoding, n, torch.Generator().manual_seed(0)) for n in (1, 3, 10)}
+    for chunk in chunks.values():
+        assert chunk.shape == (8, ACT_DIM) and np.all(np.abs(chunk) <= 1.0 + 1e-5)
+    if sampler != "dpm":  # an untrained net drives unclipped DPM-Solver to the clamp at any step count
+        assert not np.allclose(chunks[1], chunks[10])
+    again = policy.generate(encoding, 3, torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(again, chunks[3])
+
+
+def test_runtime_drives_the_policy():
+    policy = small_policy()
+    runtime = FASARuntime(policy, FASAConfig(base_steps=10))
+    result = runtime.act(observation(), force=np.zeros(6), generator=torch.Generator().manual_seed(0))
+    assert result.actions.shape == (8, ACT_DIM) and 1 <= result.decision.steps <= 10
+
+
+def test_save_load_round_trip(tmp_path):
+    policy = small_policy()
+    policy.save(tmp_path / "ck", extra={"fasa_stats": {"motion_median": 1.0}})
+    loaded = DiffusionPolicy.load(tmp_path / "ck")
+    assert loaded.config == policy.config and loaded.extra["fasa_stats"]["motion_median"] == 1.0
+    encoding = policy.encode(observation())
+    a = policy.generate(encoding, 5, torch.Generator().manual_seed(1))
+    b = loaded.generate(loaded.encode(observation()), 5, torch.Generator().manual_seed(1))
+    np.testing.assert_allclose(a, b, atol=2e-2)  # fp16 storage
+    assert (tmp_path / "ck" / "model.safetensors").stat().st_size < 2 * sum(p.numel() for p in policy.parameters()) + 50_000
+
+
+def test_corrupted_checkpoints_give_clear_errors(tmp_path):
+    small_policy().save(tmp_path / "ck")
+    weights = tmp_path / "ck" / "model.safetensors"
+    data = weights.read_bytes()
+
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="model.safetensors"):
+        DiffusionPolicy.load(tmp_path / "ck")
+
+    weights.write_bytes(b"\x80\x04 this is a pickle, not safetensors")
+    with pytest.raises(CheckpointError, match="model.safetensors"):
+        DiffusionPolicy.load(tmp_path / "ck")
+
+    weights.write_bytes(data)
+    config = tmp_path / "ck" / "config.json"
+    config.write_text("{ not json")
+    with pytest.raises(CheckpointError, match="config.json"):
+        DiffusionPolicy.load(tmp_path / "ck")
+
+    config.write_text(json.dumps({"policy": "something_else"}))
+    with pytest.raises(CheckpointError, match="not a fasa diffusion_policy"):
+        DiffusionPolicy.load(tmp_path / "ck")
+
+    other = DiffusionPolicyConfig(obs_dim=OBS_DIM + 1, act_dim=ACT_DIM, down_dims=(16, 32, 64))
+    config.write_text(json.dumps({"policy": "diffusion_policy", "config": other.to_dict()}))
+    with pytest.raises(CheckpointError, match="do not match"):
+        DiffusionPolicy.load(tmp_path / "ck")
+
+    with pytest.raises(CheckpointError, match="not a checkpoint directory"):
+        DiffusionPolicy.load(tmp_path / "missing")
+
+
+def test_config_validation_messages():
+    with pytest.raises(ValueError, match="act_horizon"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, act_horizon=16)
+    with pytest.raises(ValueError, match="obs_dim"):
+        DiffusionPolicyConfig(obs_dim=10, act_dim=ACT_DIM)
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, num_inference_steps=101)
