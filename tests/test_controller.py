@@ -32,7 +32,12 @@ def test_hand_worked_trace_full_mode():
     d1 = ctrl.step(fb(vision=E1, force=E1))
     assert d1.alpha == pytest.approx(0.5)
     assert (d1.delta_vision, d1.delta_force) == (pytest.approx(-1.0), pytest.approx(-1.0))
-    assert (d1.s_min, d1.s_max, d1.s_opt, d1.steps) == (pytest.approx(3.75), pytest.approx(7.5), pytest.approx(5.625), 6)
+    assert (d1.s_min, d1.s_max, d1.s_opt, d1.steps) == (
+        pytest.approx(3.75),
+        pytest.approx(7.5),
+        pytest.approx(5.625),
+        6,
+    )
     # t = 2: vision reversed (delta 1), force orthogonal (delta 0): alpha = 0.5 + 1.5 = 2;
     # s_min = 0.5 * 3.75 + 3.75 = 5.625, s_max = clip(0.5 * 7.5 + 7.5) = 10;
     # |qvel| = 5, |dq| = 0 -> s_opt = 5.625 + 4.375 * sigmoid(5).
@@ -163,7 +168,10 @@ def test_rejects_non_config():
 vectors = st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3).map(np.array)
 feedbacks = st.builds(
     lambda q, v, vis, f: Feedback(qpos=q, qvel=v, vision=vis, force=f),
-    vectors, vectors, st.one_of(st.none(), vectors), st.one_of(st.none(), vectors),
+    vectors,
+    vectors,
+    st.one_of(st.none(), vectors),
+    st.one_of(st.none(), vectors),
 )
 configs = st.builds(
     FASAConfig,

@@ -69,7 +69,9 @@ def test_save_load_round_trip(tmp_path):
     a = policy.generate(encoding, 5, torch.Generator().manual_seed(1))
     b = loaded.generate(loaded.encode(observation()), 5, torch.Generator().manual_seed(1))
     np.testing.assert_allclose(a, b, atol=2e-2)  # fp16 storage
-    assert (tmp_path / "ck" / "model.safetensors").stat().st_size < 2 * sum(p.numel() for p in policy.parameters()) + 50_000
+    assert (tmp_path / "ck" / "model.safetensors").stat().st_size < 2 * sum(
+        p.numel() for p in policy.parameters()
+    ) + 50_000
 
 
 def test_corrupted_checkpoints_give_clear_errors(tmp_path):

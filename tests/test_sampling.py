@@ -63,8 +63,12 @@ def test_matches_plain_diffusers_loop_with_exactly_n_calls(name, prediction_type
 def test_changing_steps_between_calls_gives_each_call_its_own_result(name):
     model = TinyDenoiser()
     sampler = DiffusersSampler(make_scheduler(name, **scheduler_config(name, "epsilon")))
-    alone = {n: DiffusersSampler(make_scheduler(name, **scheduler_config(name, "epsilon"))).sample(
-        model, SHAPE, n, generator=torch.Generator().manual_seed(n)) for n in (5, 20, 3)}
+    alone = {
+        n: DiffusersSampler(make_scheduler(name, **scheduler_config(name, "epsilon"))).sample(
+            model, SHAPE, n, generator=torch.Generator().manual_seed(n)
+        )
+        for n in (5, 20, 3)
+    }
     for n in (20, 5, 3, 20, 5):
         got = sampler.sample(model, SHAPE, n, generator=torch.Generator().manual_seed(n))
         torch.testing.assert_close(got, alone[n])

@@ -8,7 +8,7 @@ in :mod:`fasa.envs`; each loads its heavy dependencies only when imported.
 from fasa.config import FASAConfig
 from fasa.controller import Decision, FASAController, replay
 from fasa.feedback import Feedback, ProprioNormalizer
-from fasa.runtime import ActionResult, Encoding, FASARuntime, FASAPolicy
+from fasa.runtime import ActionResult, Encoding, FASAPolicy, FASARuntime
 
 __version__ = "0.1.0"
 

@@ -113,8 +113,9 @@ def main(argv: list[str] | None = None) -> None:
         "train": (train, TrainArgs),
         "timing": (timing, TimingArgs),
     }
-    args = tyro.extras.subcommand_cli_from_dict({name: cls for name, (_, cls) in commands.items()}, args=argv,
-                                                 prog="fasa", description=__doc__)
+    args = tyro.extras.subcommand_cli_from_dict(
+        {name: cls for name, (_, cls) in commands.items()}, args=argv, prog="fasa", description=__doc__
+    )
     for run, cls in commands.values():
         if isinstance(args, cls):
             run(args)

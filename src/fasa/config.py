@@ -77,9 +77,7 @@ class FASAConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"FASAConfig.{name} must be an int >= 1, got {name}={value!r}")
         if self.min_steps > self.max_steps:
-            raise ValueError(
-                f"FASAConfig.min_steps must be <= max_steps, got {self.min_steps=} > {self.max_steps=}"
-            )
+            raise ValueError(f"FASAConfig.min_steps must be <= max_steps, got {self.min_steps=} > {self.max_steps=}")
         for name in ("s_min0", "s_max0", "beta", "w_vision", "w_force", "ema", "motion_center", "motion_scale"):
             _finite(name, float(getattr(self, name)))
         if self.s_min0 <= 0:

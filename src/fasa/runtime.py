@@ -62,9 +62,7 @@ class FASARuntime:
 
     def __init__(self, policy: FASAPolicy, config: FASAConfig | None = None) -> None:
         if not isinstance(policy, FASAPolicy):
-            raise TypeError(
-                f"{type(policy).__name__} does not implement FASAPolicy (base_steps, encode, generate)"
-            )
+            raise TypeError(f"{type(policy).__name__} does not implement FASAPolicy (base_steps, encode, generate)")
         self.policy = policy
         self.config = config if config is not None else FASAConfig(base_steps=policy.base_steps)
         self.controller = FASAController(self.config)

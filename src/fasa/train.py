@@ -9,7 +9,6 @@ stopped. The EMA weights are exported to ``OUT/policy`` at the end.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -150,7 +149,9 @@ def train(args: TrainArgs) -> Path:
     observations, actions, demo_meta = load_demos(demo_dir(args.demos, args.task))
     if args.num_demos is not None:
         if args.num_demos > len(observations):
-            raise ValueError(f"asked for {args.num_demos} demonstrations, {demo_dir(args.demos, args.task)} has {len(observations)}")
+            raise ValueError(
+                f"asked for {args.num_demos} demonstrations, {demo_dir(args.demos, args.task)} has {len(observations)}"
+            )
         observations, actions = observations[: args.num_demos], actions[: args.num_demos]
 
     config = DiffusionPolicyConfig(
@@ -192,7 +193,9 @@ def train(args: TrainArgs) -> Path:
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 50 == 0:
-                log.write(json.dumps({"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}) + "\n")
+                log.write(
+                    json.dumps({"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}) + "\n"
+                )
                 log.flush()
             if step % args.checkpoint_every == 0 or step == args.iterations:
                 seconds = elapsed_before + time.time() - started

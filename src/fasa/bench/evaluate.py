@@ -282,8 +282,13 @@ def evaluate(args: EvalArgs) -> dict:
     done = {(line["mode"], line["episode"]) for line in lines}
     stats = meta.get("fasa_stats")
 
-    worker_args = {"policy": str(args.policy_dir), "sampler": args.sampler, "k": args.k, "task": args.task,
-                   "threads": args.threads}
+    worker_args = {
+        "policy": str(args.policy_dir),
+        "sampler": args.sampler,
+        "k": args.k,
+        "task": args.task,
+        "threads": args.threads,
+    }
     direct = [m for m in args.modes if parse_mode(m) != "static-match"]
     matched = [m for m in args.modes if parse_mode(m) == "static-match"]
     total = args.episodes * len(args.modes)
@@ -297,16 +302,31 @@ def evaluate(args: EvalArgs) -> dict:
                     continue
                 steps = static_steps.get(mode)
                 config = mode_config(mode, args.k, stats, steps)
-                jobs.append({"mode": mode, "episode": i, "seed": args.seed + i, "config": config.to_dict(),
-                             "static_steps": steps})
+                jobs.append(
+                    {
+                        "mode": mode,
+                        "episode": i,
+                        "seed": args.seed + i,
+                        "config": config.to_dict(),
+                        "static_steps": steps,
+                    }
+                )
         return jobs
 
     def run_jobs(jobs: list[dict], pool) -> None:
         results = pool.imap(_run_job, jobs) if pool is not None else map(_run_job, jobs)
         with episodes_path.open("a") as file:
             for line in results:
-                for key in ("latency_ms", "controller_us", "s_min", "s_max", "motion_index", "delta_vision",
-                            "delta_force", "force_norm"):
+                for key in (
+                    "latency_ms",
+                    "controller_us",
+                    "s_min",
+                    "s_max",
+                    "motion_index",
+                    "delta_vision",
+                    "delta_force",
+                    "force_norm",
+                ):
                     line[key] = _round_floats(line[key])
                 file.write(json.dumps(line) + "\n")
                 file.flush()
@@ -349,13 +369,17 @@ def evaluate(args: EvalArgs) -> dict:
 
 
 def print_summary(summary: dict) -> None:
-    print(f"\n{summary['task']}  sampler={summary['sampler']}  K={summary['base_steps']}  "
-          f"episodes={summary['episodes']}  seed={summary['seed']}")
+    print(
+        f"\n{summary['task']}  sampler={summary['sampler']}  K={summary['base_steps']}  "
+        f"episodes={summary['episodes']}  seed={summary['seed']}"
+    )
     print(f"{'mode':<26}{'success':>9}{'95% CI':>16}{'steps':>8}{'latency ms':>12}{'speedup':>9}{'step ratio':>11}")
     for mode, m in summary["modes"].items():
         ci = f"[{100 * m['success_ci95'][0]:.0f}, {100 * m['success_ci95'][1]:.0f}]"
         speedup = f"{m['speedup']:.2f}x" if m["speedup"] else "-"
         ratio = f"{m['step_ratio']:.2f}x" if m["step_ratio"] else "-"
         label = mode + (f" (N={m['static_steps']})" if "static_steps" in m else "")
-        print(f"{label:<26}{100 * m['success_rate']:>8.1f}%{ci:>16}{m['mean_steps']:>8.1f}"
-              f"{m['latency_ms']['mean']:>12.1f}{speedup:>9}{ratio:>11}")
+        print(
+            f"{label:<26}{100 * m['success_rate']:>8.1f}%{ci:>16}{m['mean_steps']:>8.1f}"
+            f"{m['latency_ms']['mean']:>12.1f}{speedup:>9}{ratio:>11}"
+        )

@@ -35,7 +35,9 @@ class EpisodeRecord:
     fallbacks: int = 0
 
 
-def run_episode(runtime: FASARuntime, env, seed: int, use_force: bool = True, stop_on_success: bool = True) -> EpisodeRecord:
+def run_episode(
+    runtime: FASARuntime, env, seed: int, use_force: bool = True, stop_on_success: bool = True
+) -> EpisodeRecord:
     """One episode on env seed ``seed``; stops at the first success (success_once is then known)."""
     import torch
 

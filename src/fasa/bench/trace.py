@@ -30,7 +30,11 @@ def synthetic_trace(seed: int = 0, joints: int = 9, feature_dim: int = 16) -> tu
             qpos = qpos + 0.5 * qvel
             drift = {"reach": 0.2, "grasp": 1.0, "lift": 0.6, "hold": 0.02}[phase]
             feature = feature + drift * rng.normal(size=feature_dim)
-            force = np.zeros(6) if phase == "reach" else np.abs(rng.normal(5.0, 1.0, size=6)) * np.array([1, 1, 1, -1, -1, -1])
+            force = (
+                np.zeros(6)
+                if phase == "reach"
+                else np.abs(rng.normal(5.0, 1.0, size=6)) * np.array([1, 1, 1, -1, -1, -1])
+            )
             trace.append(Feedback(qpos=qpos.copy(), qvel=qvel, vision=feature.copy(), force=force))
             labels.append(phase)
     return trace, labels
@@ -46,6 +50,4 @@ class ScheduleRow:
 def schedules(base_steps: int, modes: tuple[str, ...], seed: int = 0, **overrides) -> list[ScheduleRow]:
     trace, labels = synthetic_trace(seed)
     per_mode = {mode: replay(FASAConfig(base_steps=base_steps, mode=mode, **overrides), trace) for mode in modes}
-    return [
-        ScheduleRow(i, labels[i], {mode: per_mode[mode][i] for mode in modes}) for i in range(len(trace))
-    ]
+    return [ScheduleRow(i, labels[i], {mode: per_mode[mode][i] for mode in modes}) for i in range(len(trace))]

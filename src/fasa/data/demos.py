@@ -124,8 +124,10 @@ def generate_demos(
         if meta.get("request") == request:
             print(f"reusing {meta['converted']} demonstrations in {target}")
             return target
-        raise FileExistsError(f"{target} holds demonstrations made with {meta.get('request')}; "
-                              f"remove it or choose another --root for {request}")
+        raise FileExistsError(
+            f"{target} holds demonstrations made with {meta.get('request')}; "
+            f"remove it or choose another --root for {request}"
+        )
     work = target.with_name(target.name + ".partial")
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -141,8 +143,10 @@ def generate_demos(
     (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     shutil.rmtree(target, ignore_errors=True)
     work.rename(target)
-    print(f"{env_id}: {counts['converted']} demonstrations ({counts['planning_failures']} planning failures, "
-          f"{counts['conversion_failures']} conversion failures) in {meta['wall_time_s']} s -> {target}")
+    print(
+        f"{env_id}: {counts['converted']} demonstrations ({counts['planning_failures']} planning failures, "
+        f"{counts['conversion_failures']} conversion failures) in {meta['wall_time_s']} s -> {target}"
+    )
     return target
 
 

@@ -33,7 +33,9 @@ def task_spec(env_id: str) -> TaskSpec:
     return TASKS[env_id]
 
 
-def make_env(env_id: str, obs_mode: str = "state", control_mode: str = CONTROL_MODE, max_episode_steps: int | None = None):
+def make_env(
+    env_id: str, obs_mode: str = "state", control_mode: str = CONTROL_MODE, max_episode_steps: int | None = None
+):
     """A single CPU-physics ManiSkill3 env without rendering."""
     configure_vulkan()
     import gymnasium as gym

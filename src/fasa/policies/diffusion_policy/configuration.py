@@ -39,7 +39,8 @@ class DiffusionPolicyConfig:
         self.down_dims = tuple(int(d) for d in self.down_dims)
         if self.obs_dim <= 2 * self.num_joints:
             raise ValueError(
-                f"obs_dim must exceed the {2 * self.num_joints} proprio entries, got {self.obs_dim=}, {self.num_joints=}"
+                f"obs_dim must exceed the {2 * self.num_joints} proprio entries, "
+                f"got {self.obs_dim=}, {self.num_joints=}"
             )
         if self.act_dim < 1:
             raise ValueError(f"act_dim must be >= 1, got {self.act_dim=}")
@@ -53,7 +54,9 @@ class DiffusionPolicyConfig:
         # Three down blocks halve the horizon twice (the last block does not downsample).
         factor = 2 ** (len(self.down_dims) - 1)
         if self.pred_horizon % factor:
-            raise ValueError(f"pred_horizon must be divisible by {factor} for {self.down_dims=}, got {self.pred_horizon=}")
+            raise ValueError(
+                f"pred_horizon must be divisible by {factor} for {self.down_dims=}, got {self.pred_horizon=}"
+            )
         if any(d % self.n_groups for d in self.down_dims):
             raise ValueError(f"every down_dim must be divisible by n_groups, got {self.down_dims=}, {self.n_groups=}")
         if self.prediction_type not in ("epsilon", "sample"):

@@ -46,8 +46,11 @@ class DiffusionPolicy(nn.Module):
     # -- sampling ---------------------------------------------------------------------
     def noise_scheduler(self, name: str = "ddpm"):
         c = self.config
-        config = {"num_train_timesteps": c.num_train_timesteps, "beta_schedule": c.beta_schedule,
-                  "prediction_type": c.prediction_type}
+        config = {
+            "num_train_timesteps": c.num_train_timesteps,
+            "beta_schedule": c.beta_schedule,
+            "prediction_type": c.prediction_type,
+        }
         if name != "dpm":  # DPM-Solver has no x0 clipping; generate() clamps its output instead
             config["clip_sample"] = c.clip_sample
         return make_scheduler(name, **config)
@@ -110,7 +113,9 @@ class DiffusionPolicy(nn.Module):
     def save(self, directory: str | Path, extra: dict | None = None, half: bool = True) -> None:
         """Weights as safetensors (fp16 by default: half the size, same actions within noise) + JSON."""
         tensors = {k: (v.half() if half and v.is_floating_point() else v) for k, v in self.state_dict().items()}
-        save_checkpoint(Path(directory), tensors, {"policy": "diffusion_policy", "config": self.config.to_dict(), **(extra or {})})
+        save_checkpoint(
+            Path(directory), tensors, {"policy": "diffusion_policy", "config": self.config.to_dict(), **(extra or {})}
+        )
 
     @classmethod
     def load(cls, directory: str | Path) -> DiffusionPolicy:

@@ -1,0 +1,116 @@
+"""The real pieces, small: ManiSkill3 demonstrations, training, evaluation in the simulator."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fasa.bench.evaluate import EPISODES_FILE, SUMMARY_FILE, EvalArgs, evaluate
+from fasa.data.demos import generate_demos, load_demos
+from fasa.policies.diffusion_policy import DiffusionPolicy
+from fasa.train import STATE_FILE, TrainArgs, train
+
+pytestmark = pytest.mark.sim
+TASK = "PickCube-v1"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory, maniskill):
+    root = tmp_path_factory.mktemp("demos")
+    generate_demos(TASK, num_demos=2, root=root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory, demos):
+    run = tmp_path_factory.mktemp("train")
+    args = dict(task=TASK, demos=demos, out=run, batch_size=8, down_dims=(16, 32, 64), checkpoint_every=2, warmup=1)
+    train(TrainArgs(iterations=2, **args))
+    first = (run / STATE_FILE).stat().st_mtime_ns
+    exported = train(TrainArgs(iterations=4, **args))  # resumes at step 2
+    assert (run / STATE_FILE).stat().st_mtime_ns > first
+    assert json.loads((run / "args.json").read_text())["iterations"] == 4
+    return exported
+
+
+def test_demos_are_generated_converted_and_reused(demos, capsys):
+    observations, actions, meta = load_demos(demos / TASK)
+    assert meta["converted"] == len(observations) == 2
+    assert meta["planning_failures"] >= 0 and meta["conversion_failures"] == 0
+    for obs, act in zip(observations, actions, strict=True):
+        assert obs.shape == (len(act) + 1, 42) and act.shape[1] == 4
+        assert np.all(np.abs(act) <= 1.0 + 1e-6)
+    generate_demos(TASK, num_demos=2, root=demos)
+    assert "reusing" in capsys.readouterr().out
+    with pytest.raises(FileExistsError):
+        generate_demos(TASK, num_demos=3, root=demos)
+    assert not any(p.name.endswith(".partial") for p in demos.iterdir())
+
+
+def test_trained_policy_loads_and_samples(tiny_policy):
+    policy = DiffusionPolicy.load(tiny_policy)
+    stats = policy.extra["fasa_stats"]
+    assert stats["motion_std"] > 0 and stats["requests"] > 0
+    assert policy.extra["training"]["iterations"] == 4
+    encoding = policy.encode(np.zeros((2, 42), dtype=np.float32))
+    for steps in (1, 4, 100):
+        assert policy.generate(encoding, steps).shape == (8, 4)
+
+
+def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
+    out = tmp_path / "eval"
+    args = EvalArgs(
+        task=TASK,
+        modes=("baseline", "fasa", "static-match"),
+        episodes=2,
+        sampler="ddim",
+        base_steps=3,
+        policy=tiny_policy,
+        out=out,
+    )
+    summary = evaluate(args)
+    lines = [json.loads(x) for x in (out / EPISODES_FILE).read_text().splitlines()]
+    assert sorted((x["mode"], x["episode"]) for x in lines) == sorted(
+        (m, i) for m in ("baseline", "fasa", "static-match") for i in range(2)
+    )
+    assert {x["seed"] for x in lines} == {1000, 1001}
+    for key in ("task", "policy", "sampler", "base_steps", "episodes", "seed", "modes"):
+        assert key in summary
+    assert summary["sampler"] == "ddim" and summary["base_steps"] == 3
+    for mode in ("baseline", "fasa", "static-match"):
+        m = summary["modes"][mode]
+        for key in (
+            "success_rate",
+            "success_ci95",
+            "mean_steps",
+            "latency_ms",
+            "controller_us",
+            "speedup",
+            "step_ratio",
+            "requests",
+        ):
+            assert key in m
+        assert set(m["latency_ms"]) == {"mean", "median", "p95"}
+    assert summary["modes"]["baseline"]["mean_steps"] == 3.0
+    base_lines = [x for x in lines if x["mode"] == "baseline"]
+    assert all(len(x["steps"]) == len(x["latency_ms"]) > 0 for x in base_lines)
+
+    # A kill after three episodes, one line torn: the rerun redoes only what is missing.
+    kept = (out / EPISODES_FILE).read_text().splitlines()[:3]
+    (out / EPISODES_FILE).write_text("\n".join(kept) + '\n{"mode": "fa')
+    (out / SUMMARY_FILE).unlink()
+    again = evaluate(args)
+    rerun = [json.loads(x) for x in (out / EPISODES_FILE).read_text().splitlines()]
+    assert len(rerun) == 6 and rerun[:3] == [json.loads(x) for x in kept]
+    assert again["modes"]["baseline"]["success_rate"] == summary["modes"]["baseline"]["success_rate"]
+    # Paired noise: a rerun episode takes the same actions, so it gets the same steps.
+    assert [x["steps"] for x in rerun if x["mode"] == "baseline"] == [x["steps"] for x in base_lines]
+
+    # A finished folder is returned, never overwritten; a different request is refused.
+    assert evaluate(args)["modes"].keys() == again["modes"].keys()
+    with pytest.raises(FileExistsError):
+        evaluate(
+            EvalArgs(
+                task=TASK, modes=("baseline",), episodes=2, sampler="ddim", base_steps=3, policy=tiny_policy, out=out
+            )
+        )
