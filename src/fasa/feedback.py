@@ -9,9 +9,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 _EPS = 1e-8
+
+
+def _norm(v: np.ndarray) -> float:
+    # math.sqrt of a dot product: np.linalg.norm costs several microseconds of dispatch per call.
+    return math.sqrt(float(np.dot(v, v)))
 
 
 def _as_vector(name: str, value) -> np.ndarray | None:
@@ -48,14 +55,14 @@ class Feedback:
         """Name of the first field holding a NaN or inf, or None when all are finite."""
         for name in ("vision", "force", "qpos", "qvel"):
             value = getattr(self, name)
-            if value is not None and not np.all(np.isfinite(value)):
+            if value is not None and not np.isfinite(value).all():
                 return name
         return None
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
     """a.b / (max(|a|, eps) max(|b|, eps)): a zero vector gives 0, as torch's cosine_similarity."""
-    return float(np.dot(a, b) / (max(np.linalg.norm(a), _EPS) * max(np.linalg.norm(b), _EPS)))
+    return float(np.dot(a, b)) / (max(_norm(a), _EPS) * max(_norm(b), _EPS))
 
 
 def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | None) -> float:
@@ -66,8 +73,8 @@ def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | N
     """
     if threshold is None:
         return cosine(force, previous)
-    touching_now = np.linalg.norm(force) >= threshold
-    touching_before = np.linalg.norm(previous) >= threshold
+    touching_now = _norm(force) >= threshold
+    touching_before = _norm(previous) >= threshold
     if not touching_now and not touching_before:
         return 1.0
     if touching_now != touching_before:
@@ -77,9 +84,9 @@ def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | N
 
 def motion_index(qpos: np.ndarray, qvel: np.ndarray, previous_qpos: np.ndarray | None) -> float:
     """MotionIndex = |qdot_t| + |q_t - q_t-1| (Euclidean norms; the second term is 0 on the first step)."""
-    index = float(np.linalg.norm(qvel))
+    index = _norm(qvel)
     if previous_qpos is not None:
-        index += float(np.linalg.norm(qpos - previous_qpos))
+        index += _norm(qpos - previous_qpos)
     return index
 
 
