@@ -114,3 +114,16 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
                 task=TASK, modes=("baseline",), episodes=2, sampler="ddim", base_steps=3, policy=tiny_policy, out=out
             )
         )
+
+
+def test_ship_writes_manifest_with_baseline_success(tiny_policy, tmp_path):
+    from fasa.ship import ShipArgs, ship
+
+    target = ship(
+        ShipArgs(task=TASK, run=tiny_policy.parent, dest=tmp_path / "ck", episodes=1, results=tmp_path / "results")
+    )
+    manifest = json.loads((target / "manifest.json").read_text())
+    assert manifest["baseline"]["episodes"] == 1 and manifest["baseline"]["steps"] == 100
+    assert manifest["iterations"] == 4 and manifest["demonstrations"] == 2
+    assert "fasa train --task PickCube-v1" in manifest["commands"]["train"]
+    assert DiffusionPolicy.load(target).config.obs_dim == 42

@@ -14,19 +14,24 @@ from fasa.config import MODES
 
 @dataclass(frozen=True)
 class BenchArgs:
-    """Run the FASA controller over a synthetic grasp episode and print each mode's step schedule.
+    """The main job: the shipped PickCube policy in ManiSkill3, baseline (100 DDPM steps) against FASA.
 
-    (The simulator benchmark of the evaluation issue will take this command over.)
+    Without a shipped checkpoint (or with --synthetic) it replays the controller over a
+    synthetic grasp episode instead and prints each mode's step schedule.
     """
 
+    task: str = "PickCube-v1"
+    episodes: int = 20
+    """Paired episodes per mode (env seeds 1000, 1001, ...)."""
+    modes: tuple[str, ...] = ("baseline", "fasa")
+    workers: int = 2
+    """Episodes at once (one process each)."""
+    out: Path | None = None
+    """Result folder; default runs/bench/TASK-<time>."""
+    synthetic: bool = False
+    """Only replay the controller over a synthetic trace (no simulator, no policy)."""
     base_steps: int = 100
-    """K, the fixed step count of the baseline policy."""
-    modes: tuple[str, ...] = MODES
-    """Controller modes to compare."""
-    seed: int = 0
-    """Seed of the synthetic feedback trace."""
-    contact_threshold: float | None = None
-    """Contact-aware force cosine (newtons); None is the paper's plain cosine."""
+    """K for the synthetic schedule."""
 
 
 @dataclass(frozen=True)
@@ -55,27 +60,39 @@ class TimingArgs:
 
 
 def bench(args: BenchArgs) -> None:
+    from fasa.bench.evaluate import EvalArgs, default_policy_path, evaluate
+
+    if args.synthetic or not (default_policy_path(args.task) / "model.safetensors").exists():
+        if not args.synthetic:
+            print(f"no shipped policy for {args.task}: showing the controller on a synthetic trace\n")
+        synthetic_schedule(args.base_steps)
+        return
+    import time
+
+    out = args.out or Path("runs/bench") / f"{args.task}-{time.strftime('%Y%m%d-%H%M%S')}"
+    evaluate(EvalArgs(task=args.task, modes=args.modes, episodes=args.episodes, out=out, workers=args.workers))
+    print(f"\nper-episode traces and summary.json in {out}")
+
+
+def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = MODES) -> None:
     from fasa.bench.trace import schedules
 
-    bad = [m for m in args.modes if m not in MODES]
-    if bad:
-        raise SystemExit(f"unknown mode(s) {bad}; choose from {MODES}")
-    rows = schedules(args.base_steps, args.modes, args.seed, contact_threshold=args.contact_threshold)
-    width = max(len(m) for m in args.modes) + 2
-    print(f"FASA step schedule on a synthetic grasp episode (K = {args.base_steps})\n")
-    header = f"{'req':>3} {'phase':<6} {'alpha':>6} {'motion':>6} " + "".join(f"{m:>{width}}" for m in args.modes)
+    rows = schedules(base_steps, modes)
+    width = max(len(m) for m in modes) + 2
+    print(f"FASA step schedule on a synthetic grasp episode (K = {base_steps})\n")
+    header = f"{'req':>3} {'phase':<6} {'alpha':>6} {'motion':>6} " + "".join(f"{m:>{width}}" for m in modes)
     print(header)
     print("-" * len(header))
     for row in rows:
-        full = row.decisions[args.modes[0]]
+        full = row.decisions[modes[0]]
         print(
             f"{row.request:>3} {row.phase:<6} {full.alpha:>6.2f} {full.motion_index:>6.2f} "
-            + "".join(f"{row.decisions[m].steps:>{width}}" for m in args.modes)
+            + "".join(f"{row.decisions[m].steps:>{width}}" for m in modes)
         )
     print("-" * len(header))
-    means = {m: sum(r.decisions[m].steps for r in rows) / len(rows) for m in args.modes}
-    print(f"{'mean steps':<25}" + "".join(f"{means[m]:>{width}.1f}" for m in args.modes))
-    print(f"{'step ratio vs K':<25}" + "".join(f"{args.base_steps / means[m]:>{width}.2f}" for m in args.modes))
+    means = {m: sum(r.decisions[m].steps for r in rows) / len(rows) for m in modes}
+    print(f"{'mean steps':<25}" + "".join(f"{means[m]:>{width}.1f}" for m in modes))
+    print(f"{'step ratio vs K':<25}" + "".join(f"{base_steps / means[m]:>{width}.2f}" for m in modes))
 
 
 def data(args: DataArgs) -> None:
@@ -103,6 +120,7 @@ def timing(args: TimingArgs) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     from fasa.bench.evaluate import EvalArgs, evaluate
+    from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
     from fasa.train import main as train
 
@@ -111,6 +129,7 @@ def main(argv: list[str] | None = None) -> None:
         "data": (data, DataArgs),
         "eval": (evaluate, EvalArgs),
         "train": (train, TrainArgs),
+        "ship": (ship, ShipArgs),
         "timing": (timing, TimingArgs),
     }
     args = tyro.extras.subcommand_cli_from_dict(

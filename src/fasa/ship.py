@@ -1,0 +1,109 @@
+"""`fasa ship`: copy a trained policy into checkpoints/ with a manifest and its baseline success.
+
+The manifest records how the policy was made (the data and training commands, the
+demonstrations, iterations and wall time on the training machine) and its baseline success
+rate: success_once over EPISODES episodes at the policy's own 100 DDPM steps, on env seeds
+from 1000 on, which training never used (demonstrations are planned from seed 0 upward).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from fasa.policies.checkpoint import CONFIG_FILE, MANIFEST_FILE, WEIGHTS_FILE, read_json, write_json_atomic
+
+MAX_CHECKPOINT_BYTES = 10 * 1024 * 1024
+
+
+@dataclass(frozen=True)
+class ShipArgs:
+    """Evaluate a trained policy's baseline and ship it to checkpoints/TASK with a manifest."""
+
+    task: str = "PickCube-v1"
+    run: Path | None = None
+    """Training run folder; default runs/train/TASK."""
+    dest: Path = Path("checkpoints")
+    episodes: int = 100
+    seed: int = 1000
+    workers: int = 1
+    results: Path = Path("results/baseline")
+    """Where the baseline evaluation's episodes.jsonl and summary.json are kept."""
+
+
+def ship(args: ShipArgs) -> Path:
+    from fasa.bench.evaluate import EvalArgs, evaluate
+
+    run = Path(args.run) if args.run is not None else Path("runs/train") / args.task
+    exported = run / "policy"
+    meta = read_json(exported / CONFIG_FILE)
+    training = meta.get("training", {})
+    if training.get("task") != args.task:
+        raise ValueError(f"{exported} was trained on {training.get('task')!r}, not {args.task!r}")
+    size = (exported / WEIGHTS_FILE).stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:
+        raise ValueError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")
+
+    target = Path(args.dest) / args.task
+    target.mkdir(parents=True, exist_ok=True)
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        shutil.copyfile(exported / name, target / name)
+
+    out = Path(args.results) / f"{args.task}-ddpm-100"
+    eval_command = (
+        f"fasa eval --task {args.task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
+        f"--sampler ddpm --base-steps 100 --policy {target} --out {out}"
+    )
+    summary = evaluate(
+        EvalArgs(
+            task=args.task,
+            modes=("baseline",),
+            episodes=args.episodes,
+            seed=args.seed,
+            sampler="ddpm",
+            base_steps=100,
+            policy=target,
+            out=out,
+            workers=args.workers,
+        )
+    )
+    baseline = summary["modes"]["baseline"]
+    train_args = read_json(run / "args.json")
+    demo_meta = training.get("demo_meta", {})
+    manifest = {
+        "task": args.task,
+        "policy": "diffusion_policy (state), ConditionalUnet1D, EMA weights, fp16 storage",
+        "commands": {
+            "data": f"fasa data --tasks {args.task} --num-demos {demo_meta.get('request', {}).get('num_demos', 100)}",
+            "train": (
+                f"fasa train --task {args.task} --iterations {train_args['iterations']} "
+                f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
+            ),
+            "ship": f"fasa ship --task {args.task} --episodes {args.episodes} --seed {args.seed}",
+            "baseline_eval": eval_command,
+        },
+        "demonstrations": training.get("demonstrations"),
+        "demonstration_source": {
+            k: demo_meta.get(k) for k in ("planning_failures", "conversion_failures", "last_seed", "converted")
+        },
+        "iterations": training.get("iterations"),
+        "batch_size": training.get("batch_size"),
+        "train_wall_time_min": round(training.get("train_seconds", 0) / 60, 1),
+        "train_machine": "2-core x86-64 CPU, no GPU",
+        "weights_bytes": size,
+        "baseline": {
+            "sampler": "ddpm",
+            "steps": 100,
+            "episodes": baseline["episodes"],
+            "env_seeds": [args.seed, args.seed + args.episodes - 1],
+            "success_once": baseline["success_rate"],
+            "success_ci95": baseline["success_ci95"],
+            "results": str(out / "summary.json"),
+        },
+    }
+    write_json_atomic(target / MANIFEST_FILE, manifest)
+    print(
+        f"shipped {target}: baseline success {100 * baseline['success_rate']:.1f}% over {baseline['episodes']} episodes"
+    )
+    return target
