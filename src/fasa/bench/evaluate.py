@@ -157,7 +157,6 @@ def _run_job(job: dict) -> dict:
 
     policy = _WORKER["policy"]
     config = FASAConfig.from_dict(job["config"])
-    policy.base_steps = config.base_steps
     runtime = FASARuntime(policy, config)
     record = run_episode(runtime, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
