@@ -120,6 +120,7 @@ def timing(args: TimingArgs) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     from fasa.bench.evaluate import EvalArgs, evaluate
+    from fasa.bench.report import ReportArgs, report
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
     from fasa.train import main as train
@@ -129,6 +130,7 @@ def main(argv: list[str] | None = None) -> None:
         "data": (data, DataArgs),
         "eval": (evaluate, EvalArgs),
         "train": (train, TrainArgs),
+        "report": (report, ReportArgs),
         "ship": (ship, ShipArgs),
         "timing": (timing, TimingArgs),
     }

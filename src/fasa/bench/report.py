@@ -1,0 +1,190 @@
+"""`fasa report DIR...`: tables shaped like the paper's (Table 2, Table 4) and plots.
+
+Reads the ``summary.json`` and ``episodes.jsonl`` that `fasa eval` writes; writes
+``report.md``, ``fig3_<task>.png`` (one episode's steps, bounds and signals) and
+``success_latency_<task>.png`` (every mode on the success-latency plane, static budgets as
+a curve) into OUT.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from fasa.bench.evaluate import EPISODES_FILE, SUMMARY_FILE
+
+
+@dataclass(frozen=True)
+class ReportArgs:
+    """Render Markdown tables and PNG plots from `fasa eval` result folders."""
+
+    dirs: tyro.conf.Positional[tuple[Path, ...]]
+    """Result folders of `fasa eval` (one per task and sampler)."""
+    out: Path = Path("results/report")
+    mode: str = "fasa"
+    """Mode whose episode the Fig. 3 plot shows."""
+    episode: int = 0
+    """Episode index the Fig. 3 plot shows."""
+
+
+def load_run(folder: Path) -> tuple[dict, list[dict]]:
+    folder = Path(folder)
+    summary_path = folder / SUMMARY_FILE
+    if not summary_path.exists():
+        raise FileNotFoundError(f"{folder}: no {SUMMARY_FILE} (is the evaluation finished?)")
+    summary = json.loads(summary_path.read_text())
+    episodes_path = folder / EPISODES_FILE
+    lines = [json.loads(x) for x in episodes_path.read_text().splitlines()] if episodes_path.exists() else []
+    return summary, lines
+
+
+def _pct(value: float) -> str:
+    return f"{100 * value:.1f}"
+
+
+def _x(value: float | None) -> str:
+    return f"{value:.2f}x" if value else "-"
+
+
+def main_table(summaries: list[dict], mode: str = "fasa") -> str:
+    """Table 2: per task the baseline and FASA success, their average, and FASA's speedup."""
+    rows = [s for s in summaries if "baseline" in s["modes"] and mode in s["modes"]]
+    if not rows:
+        return ""
+    head = "| | " + " | ".join(s["task"] for s in rows) + " | average | speedup |\n"
+    head += "|---" * (len(rows) + 3) + "|\n"
+    lines = []
+    for name in ("baseline", mode):
+        rates = [s["modes"][name]["success_rate"] for s in rows]
+        speedups = [s["modes"][name]["speedup"] or 1.0 for s in rows]
+        label = f"{name} ({rows[0]['sampler']}, K={rows[0]['base_steps']})" if name == "baseline" else name
+        lines.append(
+            f"| {label} | " + " | ".join(_pct(r) for r in rates) + f" | {_pct(sum(rates) / len(rates))} | "
+            f"{_x(sum(speedups) / len(speedups))} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def ablation_table(summary: dict) -> str:
+    """Table 4 for one run: every mode's success (with its interval), latency, steps and speedup."""
+    out = (
+        f"**{summary['task']}**, {summary['sampler']} K={summary['base_steps']}, {summary['episodes']} episodes\n\n"
+        "| mode | success % | 95 % CI | Δ vs baseline (95 % CI) | mean steps | latency ms (mean / p95) "
+        "| speedup | step ratio |\n|---|---|---|---|---|---|---|---|\n"
+    )
+    for mode, m in summary["modes"].items():
+        label = mode + (f" (N={m['static_steps']})" if "static_steps" in m else "")
+        diff = m.get("success_diff_vs_baseline")
+        diff_text = (
+            f"{100 * diff['mean']:+.1f} ({100 * diff['ci95'][0]:+.1f}, {100 * diff['ci95'][1]:+.1f})" if diff else "-"
+        )
+        lo, hi = m["success_ci95"]
+        out += (
+            f"| {label} | {_pct(m['success_rate'])} | {_pct(lo)}–{_pct(hi)} | {diff_text} | {m['mean_steps']:.1f} | "
+            f"{m['latency_ms']['mean']:.0f} / {m['latency_ms']['p95']:.0f} | {_x(m['speedup'])} | "
+            f"{_x(m['step_ratio'])} |\n"
+        )
+    return out
+
+
+def plot_episode(lines: list[dict], mode: str, episode: int, path: Path, title: str) -> Path:
+    """The paper's Fig. 3: steps per request within the [s_min, s_max] band, and the signals below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    matches = [x for x in lines if x["mode"] == mode and x["episode"] == episode]
+    if not matches:
+        raise ValueError(f"no episode {episode} of mode {mode!r} in the results")
+    ep = matches[0]
+    t = list(range(len(ep["steps"])))
+
+    def clean(values):
+        return [float("nan") if v is None else v for v in values]
+
+    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True, height_ratios=[2, 1, 1, 1])
+    axes[0].fill_between(t, ep["s_min"], ep["s_max"], alpha=0.25, step="mid", label="[s_min, s_max]")
+    axes[0].step(t, ep["steps"], where="mid", color="C3", label="steps")
+    axes[0].set_ylabel("denoising steps")
+    axes[0].legend(loc="upper right")
+    axes[0].set_title(
+        f"{title}: {mode}, episode {episode} (seed {ep['seed']}, {'success' if ep['success'] else 'failure'})"
+    )
+    axes[1].plot(t, ep["force_norm"], color="C1")
+    axes[1].set_ylabel("|F| (N)")
+    axes[2].plot(t, clean(ep["delta_vision"]), color="C2", label="δ vision")
+    axes[2].plot(t, clean(ep["delta_force"]), color="C1", ls="--", label="δ force")
+    axes[2].set_ylabel("δ = −cos")
+    axes[2].legend(loc="upper right")
+    axes[3].plot(t, clean(ep["motion_index"]), color="C4")
+    axes[3].set_ylabel("MotionIndex")
+    axes[3].set_xlabel("action request")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_success_latency(summary: dict, path: Path) -> Path:
+    """Success against mean latency: each mode a point, the static budgets joined as a curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    static = []
+    for mode, m in summary["modes"].items():
+        x, y = m["latency_ms"]["mean"], 100 * m["success_rate"]
+        lo, hi = (100 * v for v in m["success_ci95"])
+        if mode.startswith("static"):
+            static.append((x, y, m.get("static_steps") or mode))
+            ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="s", color="gray", alpha=0.6, capsize=2)
+            continue
+        ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", capsize=3, label=mode)
+    if "baseline" in summary["modes"]:
+        b = summary["modes"]["baseline"]
+        static.append((b["latency_ms"]["mean"], 100 * b["success_rate"], summary["base_steps"]))
+    if len(static) > 1:
+        static.sort()
+        ax.plot([s[0] for s in static], [s[1] for s in static], color="gray", ls="--", label="static budgets")
+        for x, y, n in static:
+            ax.annotate(f"N={n}", (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7, color="gray")
+    ax.set_xlabel("mean latency per request (ms)")
+    ax.set_ylabel("success %")
+    ax.set_title(f"{summary['task']} ({summary['sampler']}, K={summary['base_steps']})")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def report(args: ReportArgs) -> Path:
+    runs = [load_run(d) for d in args.dirs]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = [s for s, _ in runs]
+    parts = ["# FASA evaluation report\n"]
+    for sampler in dict.fromkeys(s["sampler"] for s in summaries):
+        table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
+        if table:
+            parts.append(f"## Success and speedup ({sampler})\n\n{table}")
+    parts.append("## Per run\n")
+    for (summary, lines), folder in zip(runs, args.dirs, strict=True):
+        stem = f"{summary['task']}-{summary['sampler']}-{summary['base_steps']}"
+        parts.append(ablation_table(summary))
+        plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
+        parts.append(f"![success vs latency]({plane.name})\n")
+        if any(x["mode"] == args.mode and x["episode"] == args.episode for x in lines):
+            fig = plot_episode(lines, args.mode, args.episode, out / f"fig3_{stem}.png", summary["task"])
+            parts.append(f"![episode trace]({fig.name})\n")
+        parts.append(f"_source: `{folder}`_\n")
+    path = out / "report.md"
+    path.write_text("\n".join(parts))
+    print(path.read_text())
+    return path

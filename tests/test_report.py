@@ -1,0 +1,35 @@
+"""`fasa report` from a small fixture run (2 real PickCube episodes of a tiny policy, 3 modes)."""
+
+from pathlib import Path
+
+import pytest
+
+from fasa.bench.report import ReportArgs, ablation_table, load_run, main_table, report
+
+FIXTURE = Path(__file__).parent / "fixtures" / "eval_small"
+
+
+def test_tables_carry_the_summary_numbers():
+    summary, lines = load_run(FIXTURE)
+    table = main_table([summary])
+    assert "PickCube-v1" in table and "baseline (ddim, K=4)" in table
+    fasa_row = next(line for line in table.splitlines() if line.startswith("| fasa"))
+    assert f"{summary['modes']['fasa']['speedup']:.2f}x" in fasa_row
+    ablation = ablation_table(summary)
+    assert "static-match (N=4)" in ablation
+    assert len([line for line in ablation.splitlines() if line.startswith("| ")]) == 1 + len(summary["modes"])
+
+
+def test_report_writes_markdown_and_plots(tmp_path):
+    path = report(ReportArgs(dirs=(FIXTURE,), out=tmp_path))
+    text = path.read_text()
+    assert "# FASA evaluation report" in text
+    for png in ("fig3_PickCube-v1-ddim-4.png", "success_latency_PickCube-v1-ddim-4.png"):
+        assert f"({png})" in text
+        data = (tmp_path / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_missing_summary_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        load_run(tmp_path)
