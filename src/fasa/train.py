@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +38,8 @@ class TrainArgs:
     """Train on the first N demonstrations only (default: all)."""
     iterations: int = 8000
     """Optimizer steps."""
-    batch_size: int = 256
+    batch_size: int = 128
+    """Windows per step (128 at ~0.75 s per step on one core of this project's CPU)."""
     lr: float = 1e-4
     weight_decay: float = 1e-6
     warmup: int = 500
@@ -52,7 +53,6 @@ class TrainArgs:
     seed: int = 0
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
-    policy_extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "checkpoint_every"):
@@ -155,7 +155,7 @@ def train(args: TrainArgs) -> Path:
         observations, actions = observations[: args.num_demos], actions[: args.num_demos]
 
     config = DiffusionPolicyConfig(
-        obs_dim=observations[0].shape[1], act_dim=actions[0].shape[1], down_dims=args.down_dims, extra=args.policy_extra
+        obs_dim=observations[0].shape[1], act_dim=actions[0].shape[1], down_dims=args.down_dims
     )
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
