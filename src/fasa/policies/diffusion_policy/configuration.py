@@ -34,6 +34,7 @@ class DiffusionPolicyConfig:
     delta_action_dims: int = 3
     """Leading action dims that are deltas (pd_ee_delta_pos): padded with 0 past a demo's end."""
     extra: dict = field(default_factory=dict)
+    """Free-form notes saved with the config."""
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(int(d) for d in self.down_dims)
