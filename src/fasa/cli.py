@@ -103,12 +103,13 @@ def data(args: DataArgs) -> None:
 
 
 def timing(args: TimingArgs) -> None:
+    import os
     import platform
 
     from fasa.bench.timing import controller_decision_us, sampler_overhead
 
     result = {
-        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {__import__('os').cpu_count()} cores",
+        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores",
         "command": "fasa timing " + " ".join(sys.argv[2:]),
         "controller": controller_decision_us(),
         "sampler": sampler_overhead(args.num_steps, args.repeats, args.threads),
