@@ -11,16 +11,16 @@ WORKERS=${WORKERS:-2}
 
 for task in ${TASKS[@]}; do
   # 1. Paper-faithful: DDPM, K = 100, FASA, its ablations and the equal-budget statics.
-  $FASA eval --task "$task" --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
+  $FASA eval --task "$task" --policy "checkpoints/$task" --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
     --modes baseline fasa fasa-plus range-only step-only static-match static-match:fasa-plus \
     --out "results/eval/$task-ddpm-100"
   # 2. On a fast sampler: DDIM, K = 16.
-  $FASA eval --task "$task" --sampler ddim --base-steps 16 --episodes "$EPISODES" --workers "$WORKERS" \
+  $FASA eval --task "$task" --policy "checkpoints/$task" --sampler ddim --base-steps 16 --episodes "$EPISODES" --workers "$WORKERS" \
     --modes baseline fasa fasa-plus static-match static-match:fasa-plus \
     --out "results/eval/$task-ddim-16"
 done
 # 3. The force-free variant (w_force = 0, the paper's LIBERO setting) on one task.
-$FASA eval --task PickCube-v1 --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
+$FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1 --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
   --modes baseline fasa-force-free static-match:fasa-force-free --out results/eval/PickCube-v1-ddpm-100-force-free
 
 $FASA report results/eval/*/ --out results/report
