@@ -362,6 +362,7 @@ def evaluate(args: EvalArgs) -> dict:
 
     summary = summarize(lines, run)
     summary["wall_time_s"] = round(time.time() - started, 1)
+    summary["workers"] = args.workers  # wall time depends on it; kept out of run.json so resuming with more works
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
     return summary
