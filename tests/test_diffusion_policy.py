@@ -53,6 +53,19 @@ def test_generates_chunks_at_any_step_count(sampler):
     np.testing.assert_array_equal(again, chunks[3])
 
 
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
+def test_traced_unet_samples_the_same_actions(sampler):
+    policy = small_policy()
+    policy.use_sampler(sampler, 10)
+    encoding = policy.encode(observation())
+    eager = {n: policy.generate(encoding, n, torch.Generator().manual_seed(3)) for n in (1, 4, 10)}
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    assert not policy.traced and policy.trace_for_inference().traced
+    assert policy.state_dict().keys() == state.keys()  # the traced copy is no submodule: saving is unchanged
+    for n, chunk in eager.items():
+        np.testing.assert_allclose(policy.generate(encoding, n, torch.Generator().manual_seed(3)), chunk, atol=1e-5)
+
+
 def test_runtime_drives_the_policy():
     policy = small_policy()
     runtime = FASARuntime(policy, FASAConfig(base_steps=10))

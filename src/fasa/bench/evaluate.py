@@ -55,6 +55,9 @@ class EvalArgs:
     """Episodes run at once, one process each (2 fit this 2-core CPU)."""
     threads: int = 1
     """torch threads per worker."""
+    trace: bool = True
+    """Sample through a traced, frozen U-Net (same actions, ~1.4x faster on CPU); --no-trace
+    runs it eagerly. Like --workers it changes timings only, so a run may resume with either."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -148,6 +151,8 @@ def _init_worker(args_dict: dict) -> None:
     torch.set_num_threads(args_dict["threads"])
     policy = DiffusionPolicy.load(args_dict["policy"])
     policy.use_sampler(args_dict["sampler"], args_dict["k"])
+    if args_dict["trace"]:
+        policy.trace_for_inference()
     _WORKER.update(policy=policy, env=make_env(args_dict["task"]))
 
 
@@ -161,6 +166,7 @@ def _run_job(job: dict) -> dict:
     record = run_episode(runtime, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
+    line["traced"] = _WORKER["policy"].traced
     return line
 
 
@@ -287,6 +293,7 @@ def evaluate(args: EvalArgs) -> dict:
         "k": args.k,
         "task": args.task,
         "threads": args.threads,
+        "trace": args.trace,
     }
     direct = [m for m in args.modes if parse_mode(m) != "static-match"]
     matched = [m for m in args.modes if parse_mode(m) == "static-match"]
@@ -363,6 +370,9 @@ def evaluate(args: EvalArgs) -> dict:
     summary = summarize(lines, run)
     summary["wall_time_s"] = round(time.time() - started, 1)
     summary["workers"] = args.workers  # wall time depends on it; kept out of run.json so resuming with more works
+    # latencies depend on it; lines written before the option existed ran eagerly
+    traced = {bool(line.get("traced", False)) for line in lines}
+    summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     print_summary(summary)
     return summary

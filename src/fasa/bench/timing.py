@@ -37,11 +37,11 @@ def sampler_overhead(num_steps: int = 20, repeats: int = 15, threads: int | None
 
     Runs, interleaved: the full sampler with the real U-Net, the same sampler with a
     zero-cost denoiser (its own overhead: scheduler math, noise, bookkeeping), and the bare
-    U-Net forward. Reports medians per denoising step, in milliseconds.
+    U-Net forward, eager and traced. Reports medians per denoising step, in milliseconds.
     """
     import torch
 
-    from fasa.policies.diffusion_policy.unet import ConditionalUnet1D
+    from fasa.policies.diffusion_policy.unet import ConditionalUnet1D, freeze_unet
     from fasa.sampling import DiffusersSampler, FlowMatchingSampler, make_scheduler
 
     if threads:
@@ -65,15 +65,23 @@ def sampler_overhead(num_steps: int = 20, repeats: int = 15, threads: int | None
         return unet(x, t, c)
 
     rows: dict[str, dict[str, list[float]]] = {name: {"loop_only": [], "with_unet": []} for name in samplers}
-    forward = []
+    forward, traced_forward = [], []
+    traced = freeze_unet(unet, shape[1], shape[2], cond.shape[1])
     with torch.inference_mode():
-        for _ in range(3):  # warm-up
+        for _ in range(3):  # warm-up (TorchScript also optimizes its graph on the first runs)
             unet(torch.randn(shape), torch.tensor(5), cond)
+            if traced is not None:
+                traced(torch.randn(shape), torch.tensor([5]), cond)
         for _ in range(repeats):
             start = time.perf_counter()
             for _ in range(num_steps):
                 unet(torch.randn(shape), torch.tensor(5), cond)
             forward.append((time.perf_counter() - start) / num_steps * 1e3)
+            if traced is not None:
+                start = time.perf_counter()
+                for _ in range(num_steps):
+                    traced(torch.randn(shape), torch.tensor([5]), cond)
+                traced_forward.append((time.perf_counter() - start) / num_steps * 1e3)
             for name, sampler in samplers.items():
                 for key, fn in (("loop_only", free), ("with_unet", model)):
                     start = time.perf_counter()
@@ -85,6 +93,8 @@ def sampler_overhead(num_steps: int = 20, repeats: int = 15, threads: int | None
         "torch_threads": torch.get_num_threads(),
         "unet_params_m": round(sum(p.numel() for p in unet.parameters()) / 1e6, 2),
         "unet_forward_ms": statistics.median(forward),
+        # DiffusionPolicy.trace_for_inference(), which `fasa eval` uses by default
+        "unet_forward_traced_ms": statistics.median(traced_forward) if traced_forward else None,
         "samplers": {},
     }
     for name, row in rows.items():

@@ -17,7 +17,7 @@ from torch import nn
 
 from fasa.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
-from fasa.policies.diffusion_policy.unet import ConditionalUnet1D
+from fasa.policies.diffusion_policy.unet import ConditionalUnet1D, freeze_unet
 from fasa.runtime import Encoding
 from fasa.sampling import DiffusersSampler, make_scheduler
 
@@ -42,6 +42,7 @@ class DiffusionPolicy(nn.Module):
         self.register_buffer("obs_mean", mean.clone())
         self.register_buffer("obs_std", std.clamp_min(MIN_STD).clone())
         self.use_sampler("ddpm", config.num_inference_steps)
+        self._traced_unet: torch.jit.ScriptModule | None = None
 
     # -- sampling ---------------------------------------------------------------------
     def noise_scheduler(self, name: str = "ddpm"):
@@ -62,6 +63,33 @@ class DiffusionPolicy(nn.Module):
         self.sampler_name = name
         self.sampler = DiffusersSampler(self.noise_scheduler(name))
         self.base_steps = base_steps
+
+    def trace_for_inference(self) -> DiffusionPolicy:
+        """Sample through a traced, frozen copy of the U-Net (same actions, faster on CPU).
+
+        TorchScript's freezing folds the weights into the graph and skips Python dispatch,
+        which dominates these small batch-1 convolutions: about 1.4x faster per denoising
+        step on this project's CPU (`make timing`). Call again after changing the weights.
+        """
+        self.eval()
+        c = self.config
+        traced = freeze_unet(self.unet, c.pred_horizon, c.act_dim, c.obs_horizon * c.obs_dim)
+        if traced is None:
+            return self
+        # a plain attribute, not a submodule: state_dict() and save() must not see it
+        object.__setattr__(self, "_traced_unet", traced)
+        return self
+
+    @property
+    def traced(self) -> bool:
+        return self._traced_unet is not None
+
+    def _denoise(self, sample: torch.Tensor, timestep: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        if self._traced_unet is None:
+            return self.unet(sample, timestep, condition)
+        # the trace fixed a (B,) timestep; diffusers hands out 0-d ones
+        timestep = torch.as_tensor(timestep).reshape(-1).expand(sample.shape[0])
+        return self._traced_unet(sample, timestep, condition)
 
     # -- FASAPolicy -------------------------------------------------------------------
     @torch.inference_mode()
@@ -87,7 +115,7 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         condition = encoding.condition
         trajectory = self.sampler.sample(
-            lambda x, t, cond: self.unet(x, t, cond),
+            self._denoise,
             (condition.shape[0], c.pred_horizon, c.act_dim),
             num_steps,
             condition=condition,

@@ -9,6 +9,7 @@ blocks per level) follows Diffusion Policy and ManiSkill3's baseline.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -111,3 +112,21 @@ class ConditionalUnet1D(nn.Module):
             x = torch.cat([x, skips.pop()], dim=1)
             x = upsample(second(first(x, cond), cond))
         return self.final(x).transpose(1, 2)
+
+
+def freeze_unet(unet: ConditionalUnet1D, horizon: int, action_dim: int, cond_dim: int) -> torch.jit.ScriptModule | None:
+    """A traced, frozen copy of ``unet`` for inference, or None where TorchScript fails.
+
+    Freezing folds the weights into the graph and skips Python dispatch, which dominates
+    these small batch-1 convolutions on a CPU. The trace takes a (B,) timestep tensor.
+    """
+    example = (torch.zeros(1, horizon, action_dim), torch.zeros(1, dtype=torch.long), torch.zeros(1, cond_dim))
+    # torch marks TorchScript deprecated (its suggested torch.compile needs a C++ compiler
+    # and a minute of compiling); the tracer's own warnings concern shapes fixed by design
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return torch.jit.freeze(torch.jit.trace(unet.eval(), example, check_trace=False))
+        except Exception as error:  # a torch without TorchScript: stay eager, say so
+            warnings.warn(f"could not trace the U-Net ({error}); it runs eagerly", stacklevel=2)
+            return None
