@@ -22,7 +22,7 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
     folder = CHECKPOINTS / task
     assert (folder / "model.safetensors").stat().st_size <= 10 * 1024 * 1024
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["task"] == task
+    assert manifest.get("name", manifest["task"]) == task
     assert {"data", "train", "baseline_eval"} <= set(manifest["commands"])
     baseline = manifest["baseline"]
     assert baseline["episodes"] >= 100 and baseline["steps"] == 100 and baseline["env_seeds"][0] >= 1000

@@ -127,3 +127,67 @@ def test_ship_writes_manifest_with_baseline_success(tiny_policy, tmp_path):
     assert manifest["iterations"] == 4 and manifest["demonstrations"] == 2
     assert "fasa train --task PickCube-v1" in manifest["commands"]["train"]
     assert DiffusionPolicy.load(target).config.obs_dim == 42
+
+
+# -- visuomotor: the camera rendered on the CPU (lavapipe), an RGB policy in the loop -----------
+RGB_SIDE = 32  # small frames keep the test quick; the shipped policy uses 64
+
+
+def test_the_camera_renders_real_frames(maniskill):
+    from fasa.envs.maniskill import make_env, split_rgb_obs
+
+    env = make_env(TASK, obs_mode="rgb", image_size=64)
+    frames = []
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        state, image = split_rgb_obs(obs)
+        frames.append(image[0])
+    env.close()
+    assert state.shape == (1, 29) and frames[0].shape == (64, 64, 3) and frames[0].dtype == np.uint8
+    assert frames[0].std() > 10  # a scene, not a blank buffer
+    assert np.abs(frames[0].astype(int) - frames[1].astype(int)).mean() > 0.5  # the cube moved with the seed
+
+
+@pytest.fixture(scope="module")
+def rgb_policy(tmp_path_factory, demos):
+    from fasa.data.demos import generate_rgb_demos
+
+    generate_rgb_demos(TASK, root=demos, image_size=RGB_SIDE)
+    run = tmp_path_factory.mktemp("train_rgb")
+    return train(
+        TrainArgs(
+            task=TASK,
+            demos=demos,
+            out=run,
+            obs_mode="rgb",
+            image_size=RGB_SIDE,
+            iterations=2,
+            batch_size=4,
+            down_dims=(16, 32, 64),
+            warmup=1,
+        )
+    )
+
+
+def test_rgb_demos_match_the_state_demos(demos, rgb_policy):
+    from fasa.data.demos import load_rgb_demos, rgb_demo_dir
+
+    states, frames, actions, meta = load_rgb_demos(rgb_demo_dir(demos, TASK, RGB_SIDE))
+    _, state_actions, _ = load_demos(demos / TASK)
+    assert meta["converted"] == len(frames) == 2
+    for state, image, act, reference in zip(states, frames, actions, state_actions, strict=True):
+        assert state.shape == (len(act) + 1, 29) and image.shape == (len(act) + 1, RGB_SIDE, RGB_SIDE, 3)
+        np.testing.assert_allclose(act, reference, atol=1e-6)  # the same plans, converted the same way
+        assert image[0].std() > 5 and np.abs(image[-1].astype(int) - image[0].astype(int)).mean() > 1
+
+
+def test_rgb_policy_runs_an_episode_with_fasa(rgb_policy, tmp_path):
+    policy = DiffusionPolicy.load(rgb_policy)
+    assert policy.config.image_size == RGB_SIDE and policy.extra["training"]["obs_mode"] == "rgb"
+    summary = evaluate(
+        EvalArgs(task=TASK, modes=("fasa",), episodes=1, sampler="ddim", base_steps=4, policy=rgb_policy, out=tmp_path)
+    )
+    line = json.loads((tmp_path / EPISODES_FILE).read_text().splitlines()[0])
+    assert summary["modes"]["fasa"]["requests"] == len(line["steps"]) > 1
+    # the vision term reads the encoder's feature: it changes between requests as the scene does
+    assert all(v is not None for v in line["delta_vision"][1:]) and len(set(line["delta_vision"][1:])) > 1

@@ -36,7 +36,7 @@ class BenchArgs:
 
 @dataclass(frozen=True)
 class DataArgs:
-    """Generate motion-planned demonstrations and convert them to pd_ee_delta_pos / state."""
+    """Generate motion-planned demonstrations and convert them to pd_ee_delta_pos / state (or rgb)."""
 
     tasks: tuple[str, ...] = ("PickCube-v1",)
     """ManiSkill3 env ids (PickCube-v1, PushCube-v1, StackCube-v1)."""
@@ -46,6 +46,11 @@ class DataArgs:
     """Where demonstrations go (ROOT/TASK); finished sets are reused."""
     start_seed: int = 0
     """First environment seed of the planner (evaluation seeds start at 1000)."""
+    obs_mode: str = "state"
+    """state, or rgb: the state set's plans converted again with the camera rendered
+    (needs the state set first, which is made when missing); goes to ROOT/TASK/rgbSIZE."""
+    image_size: int = 64
+    """Camera width and height of rgb demonstrations."""
 
 
 @dataclass(frozen=True)
@@ -96,10 +101,14 @@ def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = MODES) -> None:
 
 
 def data(args: DataArgs) -> None:
-    from fasa.data.demos import generate_demos
+    from fasa.data.demos import generate_demos, generate_rgb_demos
 
+    if args.obs_mode not in ("state", "rgb"):
+        raise SystemExit(f"--obs-mode must be state or rgb, got {args.obs_mode!r}")
     for task in args.tasks:
         generate_demos(task, args.num_demos, args.root, args.start_seed)
+        if args.obs_mode == "rgb":
+            generate_rgb_demos(task, args.root, args.image_size)
 
 
 def timing(args: TimingArgs) -> None:

@@ -19,11 +19,15 @@ MAX_CHECKPOINT_BYTES = 10 * 1024 * 1024
 
 @dataclass(frozen=True)
 class ShipArgs:
-    """Evaluate a trained policy's baseline and ship it to checkpoints/TASK with a manifest."""
+    """Evaluate a trained policy's baseline and ship it to checkpoints/TASK (rgb: TASK-rgbSIZE) with a manifest."""
 
     task: str = "PickCube-v1"
+    obs_mode: str = "state"
+    """state, or rgb for a visuomotor policy (as given to `fasa train`)."""
+    image_size: int = 64
+    """Camera size of an rgb policy."""
     run: Path | None = None
-    """Training run folder; default runs/train/TASK."""
+    """Training run folder; default that of `fasa train` with the same task and obs mode."""
     dest: Path = Path("checkpoints")
     episodes: int = 100
     seed: int = 1000
@@ -34,23 +38,30 @@ class ShipArgs:
 
 def ship(args: ShipArgs) -> Path:
     from fasa.bench.evaluate import EvalArgs, evaluate
+    from fasa.train import TrainArgs
 
-    run = Path(args.run) if args.run is not None else Path("runs/train") / args.task
+    trained = TrainArgs(task=args.task, obs_mode=args.obs_mode, image_size=args.image_size)
+    run = Path(args.run) if args.run is not None else trained.run_dir
+    rgb = args.obs_mode == "rgb"
+    name = f"{args.task}-rgb{args.image_size}" if rgb else args.task
+    mode_flags = f" --obs-mode rgb --image-size {args.image_size}" if rgb else ""
     exported = run / "policy"
     meta = read_json(exported / CONFIG_FILE)
     training = meta.get("training", {})
     if training.get("task") != args.task:
         raise ValueError(f"{exported} was trained on {training.get('task')!r}, not {args.task!r}")
+    if training.get("obs_mode", "state") != args.obs_mode:
+        raise ValueError(f"{exported} is a {training.get('obs_mode', 'state')} policy, not {args.obs_mode}")
     size = (exported / WEIGHTS_FILE).stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
         raise ValueError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")
 
-    target = Path(args.dest) / args.task
+    target = Path(args.dest) / name
     target.mkdir(parents=True, exist_ok=True)
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         shutil.copyfile(exported / name, target / name)
 
-    out = Path(args.results) / f"{args.task}-ddpm-100"
+    out = Path(args.results) / f"{name}-ddpm-100"
     eval_command = (
         f"fasa eval --task {args.task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
         f"--sampler ddpm --base-steps 100 --policy {target} --out {out}"
@@ -71,21 +82,34 @@ def ship(args: ShipArgs) -> Path:
     baseline = summary["modes"]["baseline"]
     train_args = read_json(run / "args.json")
     demo_meta = training.get("demo_meta", {})
+    planning = demo_meta.get("planning", demo_meta)  # an rgb set keeps its state set's planning record
     manifest = {
         "task": args.task,
-        "policy": "diffusion_policy (state), ConditionalUnet1D, EMA weights, fp16 storage",
+        "name": name,
+        "policy": (
+            f"diffusion_policy (rgb {args.image_size}x{args.image_size} + state, PlainConv encoder)"
+            if rgb
+            else "diffusion_policy (state)"
+        )
+        + ", ConditionalUnet1D, EMA weights, fp16 storage",
         "commands": {
-            "data": f"fasa data --tasks {args.task} --num-demos {demo_meta.get('request', {}).get('num_demos', 100)}",
+            "data": (
+                f"fasa data --tasks {args.task} --num-demos "
+                f"{planning.get('request', {}).get('num_demos', 100)}{mode_flags}"
+            ),
             "train": (
-                f"fasa train --task {args.task} --iterations {train_args['iterations']} "
+                f"fasa train --task {args.task}{mode_flags} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
             ),
-            "ship": f"fasa ship --task {args.task} --episodes {args.episodes} --seed {args.seed}",
+            "ship": f"fasa ship --task {args.task}{mode_flags} --episodes {args.episodes} --seed {args.seed}",
             "baseline_eval": eval_command,
         },
         "demonstrations": training.get("demonstrations"),
         "demonstration_source": {
-            k: demo_meta.get(k) for k in ("planning_failures", "conversion_failures", "last_seed", "converted")
+            "planning_failures": planning.get("planning_failures"),
+            "last_seed": planning.get("last_seed"),
+            "conversion_failures": demo_meta.get("conversion_failures"),
+            "converted": demo_meta.get("converted"),
         },
         "iterations": training.get("iterations"),
         "batch_size": training.get("batch_size"),

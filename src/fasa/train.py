@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fasa.data.demos import demo_dir, load_demos
-from fasa.data.windows import make_windows
+from fasa.data.demos import demo_dir, load_demos, load_rgb_demos, rgb_demo_dir
+from fasa.data.windows import action_chunks, window_indices
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
@@ -26,7 +26,7 @@ STATE_FILE = "state.safetensors"
 
 @dataclass(frozen=True)
 class TrainArgs:
-    """Train a state-based Diffusion Policy for one ManiSkill3 task."""
+    """Train a Diffusion Policy (state-based, or visuomotor with --obs-mode rgb) for one ManiSkill3 task."""
 
     task: str = "PickCube-v1"
     """ManiSkill3 env id whose demonstrations to train on."""
@@ -49,6 +49,11 @@ class TrainArgs:
     ema_max: float = 0.9999
     down_dims: tuple[int, ...] = (64, 128, 256)
     """U-Net channel widths (64, 128, 256 is ManiSkill3's baseline; ~4.4M parameters)."""
+    obs_mode: str = "state"
+    """state, or rgb: a visuomotor policy on the camera frames of `fasa data --obs-mode rgb`
+    (its conv encoder trains with the denoiser; use a smaller --batch-size, e.g. 64)."""
+    image_size: int = 64
+    """Camera size of the rgb demonstrations (read from DEMOS/TASK/rgbSIZE)."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
@@ -60,12 +65,22 @@ class TrainArgs:
                 raise ValueError(f"TrainArgs.{name} must be >= 1, got {getattr(self, name)}")
         if self.num_demos is not None and self.num_demos < 1:
             raise ValueError(f"TrainArgs.num_demos must be >= 1, got {self.num_demos=}")
+        if self.obs_mode not in ("state", "rgb"):
+            raise ValueError(f"TrainArgs.obs_mode must be 'state' or 'rgb', got {self.obs_mode=}")
         if not 0 < self.ema_max < 1:
             raise ValueError(f"TrainArgs.ema_max must be in (0, 1), got {self.ema_max=}")
 
     @property
     def run_dir(self) -> Path:
-        return Path(self.out) if self.out is not None else Path("runs/train") / self.task
+        if self.out is not None:
+            return Path(self.out)
+        return Path("runs/train") / (self.task if self.obs_mode == "state" else f"{self.task}-rgb{self.image_size}")
+
+    @property
+    def demo_folder(self) -> Path:
+        if self.obs_mode == "rgb":
+            return rgb_demo_dir(self.demos, self.task, self.image_size)
+        return demo_dir(self.demos, self.task)
 
 
 def request_motion_stats(observations: list[np.ndarray], policy: DiffusionPolicy) -> dict:
@@ -146,26 +161,36 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     run = args.run_dir
     run.mkdir(parents=True, exist_ok=True)
-    observations, actions, demo_meta = load_demos(demo_dir(args.demos, args.task))
+    frames = None
+    if args.obs_mode == "rgb":
+        observations, frames, actions, demo_meta = load_rgb_demos(args.demo_folder)
+    else:
+        observations, actions, demo_meta = load_demos(args.demo_folder)
     if args.num_demos is not None:
         if args.num_demos > len(observations):
-            raise ValueError(
-                f"asked for {args.num_demos} demonstrations, {demo_dir(args.demos, args.task)} has {len(observations)}"
-            )
+            raise ValueError(f"asked for {args.num_demos} demonstrations, {args.demo_folder} has {len(observations)}")
         observations, actions = observations[: args.num_demos], actions[: args.num_demos]
+        frames = frames[: args.num_demos] if frames is not None else None
 
     config = DiffusionPolicyConfig(
-        obs_dim=observations[0].shape[1], act_dim=actions[0].shape[1], down_dims=args.down_dims
+        obs_dim=observations[0].shape[1],
+        act_dim=actions[0].shape[1],
+        down_dims=args.down_dims,
+        image_size=args.image_size if args.obs_mode == "rgb" else None,
     )
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
     model = DiffusionPolicy(config, obs_mean=stacked.mean(0), obs_std=stacked.std(0))
-    obs_windows, action_windows = make_windows(
-        observations, actions, config.obs_horizon, config.pred_horizon, config.act_horizon, config.delta_action_dims
+    frame_index, action_index, past_end = window_indices(
+        [len(a) for a in actions], config.obs_horizon, config.pred_horizon, config.act_horizon
     )
-    obs_windows, action_windows = torch.from_numpy(obs_windows), torch.from_numpy(action_windows)
+    # windows of states and actions are small: materialize them; frames are gathered per batch
+    obs_windows = torch.from_numpy(stacked[frame_index])
+    action_windows = torch.from_numpy(action_chunks(actions, action_index, past_end, config.delta_action_dims))
+    all_frames = torch.from_numpy(np.concatenate(frames)) if frames is not None else None
+    frame_index = torch.from_numpy(frame_index)
     scheduler = model.noise_scheduler("ddpm")
-    optimizer = torch.optim.AdamW(model.unet.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     ema = EMA(model, args.ema_power, args.ema_max)
 
     state_path = run / STATE_FILE
@@ -183,7 +208,8 @@ def train(args: TrainArgs) -> Path:
     with tqdm(total=args.iterations, initial=step, desc=f"train {args.task}", unit="it") as bar:
         while step < args.iterations:
             index = torch.randint(0, len(obs_windows), (args.batch_size,))
-            loss = model.compute_loss(obs_windows[index], action_windows[index], scheduler)
+            batch_frames = all_frames[frame_index[index]] if all_frames is not None else None
+            loss = model.compute_loss(obs_windows[index], action_windows[index], scheduler, batch_frames)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -211,6 +237,7 @@ def train(args: TrainArgs) -> Path:
         "fasa_stats": request_motion_stats(observations, policy),
         "training": {
             "task": args.task,
+            "obs_mode": args.obs_mode,
             "demonstrations": len(observations),
             "windows": len(obs_windows),
             "iterations": args.iterations,

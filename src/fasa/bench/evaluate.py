@@ -153,7 +153,9 @@ def _init_worker(args_dict: dict) -> None:
     policy.use_sampler(args_dict["sampler"], args_dict["k"])
     if args_dict["trace"]:
         policy.trace_for_inference()
-    _WORKER.update(policy=policy, env=make_env(args_dict["task"]))
+    c = policy.config
+    env = make_env(args_dict["task"], obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size)
+    _WORKER.update(policy=policy, env=env)
 
 
 def _run_job(job: dict) -> dict:

@@ -7,8 +7,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fasa.envs.maniskill import finger_forces, flat_obs
+from fasa.envs.maniskill import finger_forces, flat_obs, split_rgb_obs
 from fasa.runtime import FASARuntime
+
+
+def _frame(obs, uses_images: bool):
+    """What the policy keeps of one env step: the state vector, or (state, camera frame)."""
+    if not uses_images:
+        return flat_obs(obs)
+    state, image = split_rgb_obs(obs)
+    return state[0], image[0]
+
+
+def _stack(frames, uses_images: bool):
+    if not uses_images:
+        return np.stack(frames)
+    return {"state": np.stack([f[0] for f in frames]), "rgb": np.stack([f[1] for f in frames])}
 
 
 def request_seed(episode_seed: int, request: int) -> int:
@@ -43,8 +57,9 @@ def run_episode(
 
     policy = runtime.policy
     horizon = policy.config.obs_horizon
+    uses_images = getattr(policy.config, "uses_images", False)
     obs, _ = env.reset(seed=seed)
-    frames = deque([flat_obs(obs)] * horizon, maxlen=horizon)
+    frames = deque([_frame(obs, uses_images)] * horizon, maxlen=horizon)
     runtime.reset()
     record = EpisodeRecord(seed=seed, success=False, env_steps=0)
     done = False
@@ -52,7 +67,7 @@ def run_episode(
     while not done:
         force = finger_forces(env)
         generator = torch.Generator().manual_seed(request_seed(seed, request))
-        result = runtime.act(np.stack(frames), force=force if use_force else None, generator=generator)
+        result = runtime.act(_stack(frames, uses_images), force=force if use_force else None, generator=generator)
         d = result.decision
         record.steps.append(d.steps)
         record.latency_ms.append(result.timing_ms["total"])
@@ -67,7 +82,7 @@ def run_episode(
         request += 1
         for action in result.actions:
             obs, _, terminated, truncated, info = env.step(action)
-            frames.append(flat_obs(obs))
+            frames.append(_frame(obs, uses_images))
             record.env_steps += 1
             if bool(np.asarray(info["success"]).any()):
                 record.success = True

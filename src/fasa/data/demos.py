@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fasa.envs.maniskill import CONTROL_MODE, task_spec
+from fasa.envs.maniskill import CONTROL_MODE, render_kwargs, split_rgb_obs, task_spec
 from fasa.envs.vulkan import configure_vulkan
 
 META_FILE = "meta.json"
@@ -148,6 +148,87 @@ def generate_demos(
         f"{counts['conversion_failures']} conversion failures) in {meta['wall_time_s']} s -> {target}"
     )
     return target
+
+
+def rgb_demo_dir(root: Path, env_id: str, image_size: int) -> Path:
+    return demo_dir(root, env_id) / f"rgb{image_size}"
+
+
+def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size: int = 64) -> Path:
+    """Convert a finished state set's motion plans again, to ``rgb`` observations.
+
+    The same raw plans go through the same replay tool (``-o rgb``), with the camera
+    rendered at ``image_size`` on the CPU: the env options travel in a copy of the plans'
+    JSON, which the tool reads its env from. Lives in ``ROOT/TASK/rgbSIZE``, made and reused
+    the same way as the state set.
+    """
+    source = demo_dir(root, env_id)
+    source_meta = source / META_FILE
+    if not source_meta.exists():
+        raise FileNotFoundError(f"{source}: no finished state demonstrations; run `fasa data --tasks {env_id}` first")
+    configure_vulkan()
+    target = rgb_demo_dir(root, env_id, image_size)
+    request = {"env_id": env_id, "obs_mode": "rgb", "image_size": image_size, "plans": str(source / f"{RAW_NAME}.h5")}
+    meta_path = target / META_FILE
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("request") == request:
+            print(f"reusing {meta['converted']} rgb demonstrations in {target}")
+            return target
+        raise FileExistsError(f"{target} holds demonstrations made with {meta.get('request')}; remove it first")
+    work = target.with_name(target.name + ".partial")
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    started = time.time()
+    shutil.copy(source / f"{RAW_NAME}.h5", work / f"{RAW_NAME}.h5")
+    plans = json.loads((source / f"{RAW_NAME}.json").read_text())
+    plans["env_info"]["env_kwargs"].update(render_kwargs(image_size))
+    (work / f"{RAW_NAME}.json").write_text(json.dumps(plans))
+    counts = _convert(work, "rgb")
+    (work / f"{RAW_NAME}.h5").unlink()  # the plans stay in the state set
+    meta = {
+        "request": request,
+        "file": f"{converted_name('rgb')}.h5",
+        "wall_time_s": round(time.time() - started, 1),
+        "planning": {k: v for k, v in json.loads(source_meta.read_text()).items() if k != "file"},
+        **counts,
+    }
+    (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    shutil.rmtree(target, ignore_errors=True)
+    work.rename(target)
+    print(f"{env_id}: {counts['converted']} rgb demonstrations at {image_size}x{image_size} in {meta['wall_time_s']} s")
+    return target
+
+
+def load_rgb_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], dict]:
+    """The episodes of an rgb demo folder: per-episode state (L+1, D), frames (L+1, H, W, 3), actions (L, A)."""
+    import h5py
+
+    folder = Path(folder)
+    meta_path = folder / META_FILE
+    if not meta_path.exists():
+        raise FileNotFoundError(
+            f"{folder}: no finished rgb demonstrations ({META_FILE} missing); run `fasa data --obs-mode rgb`"
+        )
+    meta = json.loads(meta_path.read_text())
+    episodes = json.loads((folder / meta["file"]).with_suffix(".json").read_text())["episodes"]
+    states, frames, actions = [], [], []
+    with h5py.File(folder / meta["file"], "r") as file:
+        for episode in episodes:
+            if not episode.get("success", True):
+                continue
+            group = file[f"traj_{episode['episode_id']}"]
+            state, image = split_rgb_obs(_read_group(group["obs"]))
+            states.append(state)
+            frames.append(image)
+            actions.append(np.asarray(group["actions"], dtype=np.float32))
+    return states, frames, actions, meta
+
+
+def _read_group(group) -> dict:
+    import h5py
+
+    return {k: _read_group(v) if isinstance(v, h5py.Group) else np.asarray(v) for k, v in group.items()}
 
 
 def load_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], dict]:

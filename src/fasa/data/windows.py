@@ -5,6 +5,40 @@ from __future__ import annotations
 import numpy as np
 
 
+def window_indices(
+    lengths: list[int], obs_horizon: int, pred_horizon: int, act_horizon: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where every training window reads, as indices into the episodes laid end to end.
+
+    Episode e has ``lengths[e]`` actions and one more frame. Returns ``frames`` (N,
+    obs_horizon) into the concatenated frames, ``actions`` (N, pred_horizon) into the
+    concatenated actions, and ``past_end`` (N, pred_horizon), true where a window runs past
+    its episode's last action (those entries point at that last action).
+    Indices let image windows gather frames at batch time instead of copying them.
+    """
+    frames, actions, past_end = [], [], []
+    frame_offset = action_offset = 0
+    for length in lengths:
+        for start in range(-(obs_horizon - 1), length - pred_horizon + act_horizon):
+            steps = np.arange(start, start + pred_horizon)
+            frames.append(frame_offset + np.clip(np.arange(start, start + obs_horizon), 0, length))
+            actions.append(action_offset + np.clip(steps, 0, length - 1))
+            past_end.append(steps >= length)
+        frame_offset += length + 1
+        action_offset += length
+    return np.array(frames), np.array(actions), np.array(past_end)
+
+
+def action_chunks(
+    actions: list[np.ndarray], action_index: np.ndarray, past_end: np.ndarray, delta_action_dims: int
+) -> np.ndarray:
+    """The windows' action chunks; past an episode's end a 'stay' action: zero deltas, the
+    gripper as last commanded."""
+    chunks = np.concatenate(actions)[action_index].astype(np.float32)
+    chunks[..., :delta_action_dims][past_end] = 0.0
+    return chunks
+
+
 def make_windows(
     observations: list[np.ndarray],
     actions: list[np.ndarray],
@@ -20,18 +54,11 @@ def make_windows(
     (first frame and first action repeated) and run ``act_horizon-1`` past its end (padded
     with a 'stay' action: zero deltas, the gripper as last commanded).
     """
-    all_obs, all_actions = [], []
     for obs, act in zip(observations, actions, strict=True):
-        length = len(act)
-        if len(obs) != length + 1:
-            raise ValueError(f"an episode needs one more observation than actions, got {len(obs)} and {length}")
-        stay = act[-1].copy()
-        stay[:delta_action_dims] = 0.0
-        for start in range(-(obs_horizon - 1), length - pred_horizon + act_horizon):
-            frames = np.clip(np.arange(start, start + obs_horizon), 0, length)
-            steps = np.arange(start, start + pred_horizon)
-            chunk = act[np.clip(steps, 0, length - 1)].copy()
-            chunk[steps >= length] = stay
-            all_obs.append(obs[frames])
-            all_actions.append(chunk)
-    return np.stack(all_obs).astype(np.float32), np.stack(all_actions).astype(np.float32)
+        if len(obs) != len(act) + 1:
+            raise ValueError(f"an episode needs one more observation than actions, got {len(obs)} and {len(act)}")
+    frame_index, action_index, past_end = window_indices(
+        [len(a) for a in actions], obs_horizon, pred_horizon, act_horizon
+    )
+    chunks = action_chunks(actions, action_index, past_end, delta_action_dims)
+    return np.concatenate(observations)[frame_index].astype(np.float32), chunks

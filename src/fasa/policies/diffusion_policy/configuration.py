@@ -7,11 +7,13 @@ from dataclasses import asdict, dataclass, field
 
 @dataclass
 class DiffusionPolicyConfig:
-    """Shapes, network and noise schedule of a state-based Diffusion Policy.
+    """Shapes, network and noise schedule of a Diffusion Policy, state-based or visuomotor.
 
-    The observation is ManiSkill3's flat ``state`` vector, whose first ``2 * num_joints``
-    entries are the joint positions then velocities (``obs["agent"]``); the rest is the
-    world (object, goal, tool-centre poses), which FASA reads as the policy's "visual" feature.
+    The state vector's first ``2 * num_joints`` entries are the joint positions then
+    velocities (``obs["agent"]``). Without ``image_size`` the state is ManiSkill3's flat
+    ``state`` observation and its rest (object, goal, tool-centre poses) is what FASA reads
+    as the policy's "visual" feature. With ``image_size`` the policy also sees the camera
+    frame through a conv encoder, and FASA's visual feature is that encoder's output.
     """
 
     obs_dim: int
@@ -33,11 +35,26 @@ class DiffusionPolicyConfig:
     """K: the policy's own fixed step count (the baseline FASA is compared with)."""
     delta_action_dims: int = 3
     """Leading action dims that are deltas (pd_ee_delta_pos): padded with 0 past a demo's end."""
+    image_size: int | None = None
+    """Camera frames of image_size x image_size RGB (None: a state policy)."""
+    vision_feature_dim: int = 256
+    """Width of the image encoder's output (ManiSkill3's RGB baseline: 256)."""
+    encoder_channels: tuple[int, ...] = (16, 32, 64, 128)
+    """Channels of the encoder's 3x3 conv + 2x2 max-pool stages."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
+        if self.image_size is not None:
+            stages = len(self.encoder_channels)
+            if self.image_size < 2**stages or self.image_size % 2**stages:
+                raise ValueError(
+                    f"image_size must be a multiple of {2**stages} for {self.encoder_channels=}, got {self.image_size=}"
+                )
+            if self.vision_feature_dim < 1:
+                raise ValueError(f"vision_feature_dim must be >= 1, got {self.vision_feature_dim=}")
         if self.obs_dim <= 2 * self.num_joints:
             raise ValueError(
                 f"obs_dim must exceed the {2 * self.num_joints} proprio entries, "
@@ -68,9 +85,23 @@ class DiffusionPolicyConfig:
                 f"{self.num_train_timesteps=}"
             )
 
+    @property
+    def uses_images(self) -> bool:
+        return self.image_size is not None
+
+    @property
+    def frame_dim(self) -> int:
+        """Condition entries per observed frame: the state, plus the image feature."""
+        return self.obs_dim + (self.vision_feature_dim if self.uses_images else 0)
+
+    @property
+    def global_cond_dim(self) -> int:
+        return self.obs_horizon * self.frame_dim
+
     def to_dict(self) -> dict:
         data = asdict(self)
         data["down_dims"] = list(self.down_dims)
+        data["encoder_channels"] = list(self.encoder_channels)
         return data
 
     @classmethod

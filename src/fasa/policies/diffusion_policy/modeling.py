@@ -1,9 +1,11 @@
 """The reference Diffusion Policy, implementing :class:`fasa.runtime.FASAPolicy`.
 
-Observations are normalized with the training set's mean and std; the denoiser is
-conditioned on the flattened ``obs_horizon`` normalized frames. FASA's signals come out of
-that same forward: the proprio part (joint positions, velocities) for the MotionIndex and
-the rest (object, goal and tool-centre poses) as the "visual" feature of a state policy.
+States are normalized with the training set's mean and std; the denoiser is conditioned
+on the flattened ``obs_horizon`` normalized states (a visuomotor policy puts each camera
+frame's encoder feature beside its state). FASA's signals come out of that same forward:
+the proprio part (joint positions, velocities) for the MotionIndex, and as the visual
+feature the image encoder's output, or for a state policy the rest of the state (object,
+goal and tool-centre poses).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from torch import nn
 from fasa.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
 from fasa.policies.diffusion_policy.unet import ConditionalUnet1D, freeze_unet
+from fasa.policies.diffusion_policy.vision import PlainConvEncoder
 from fasa.runtime import Encoding
 from fasa.sampling import DiffusersSampler, make_scheduler
 
@@ -31,7 +34,7 @@ class DiffusionPolicy(nn.Module):
         self.config = config
         self.unet = ConditionalUnet1D(
             input_dim=config.act_dim,
-            global_cond_dim=config.obs_horizon * config.obs_dim,
+            global_cond_dim=config.global_cond_dim,
             diffusion_step_embed_dim=config.diffusion_step_embed_dim,
             down_dims=config.down_dims,
             kernel_size=config.kernel_size,
@@ -39,6 +42,11 @@ class DiffusionPolicy(nn.Module):
         )
         mean = torch.zeros(config.obs_dim) if obs_mean is None else torch.as_tensor(obs_mean, dtype=torch.float32)
         std = torch.ones(config.obs_dim) if obs_std is None else torch.as_tensor(obs_std, dtype=torch.float32)
+        self.encoder = (
+            PlainConvEncoder(config.image_size, config.vision_feature_dim, config.encoder_channels)
+            if config.uses_images
+            else None
+        )
         self.register_buffer("obs_mean", mean.clone())
         self.register_buffer("obs_std", std.clamp_min(MIN_STD).clone())
         self.use_sampler("ddpm", config.num_inference_steps)
@@ -73,7 +81,7 @@ class DiffusionPolicy(nn.Module):
         """
         self.eval()
         c = self.config
-        traced = freeze_unet(self.unet, c.pred_horizon, c.act_dim, c.obs_horizon * c.obs_dim)
+        traced = freeze_unet(self.unet, c.pred_horizon, c.act_dim, c.global_cond_dim)
         if traced is None:
             return self
         # a plain attribute, not a submodule: state_dict() and save() must not see it
@@ -92,21 +100,57 @@ class DiffusionPolicy(nn.Module):
         return self._traced_unet(sample, timestep, condition)
 
     # -- FASAPolicy -------------------------------------------------------------------
-    @torch.inference_mode()
-    def encode(self, observation: np.ndarray) -> Encoding:
-        """``observation``: the last ``obs_horizon`` state vectors, shape (obs_horizon, obs_dim)."""
+    def condition(self, state: torch.Tensor, frames: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The denoiser's condition from a batch of observations, and each frame's feature.
+
+        ``state``: (B, obs_horizon, obs_dim); ``frames``: uint8 (B, obs_horizon, H, W, 3) for a
+        visuomotor policy. Returns the flat condition (B, global_cond_dim) and the per-frame
+        features (B, obs_horizon, F): the image encoder's output, or for a state policy the
+        normalized world part of the state. FASA reads the current frame's row.
+        """
         c = self.config
-        obs = torch.as_tensor(np.asarray(observation), dtype=torch.float32)
+        normalized = (state - self.obs_mean) / self.obs_std
+        if self.encoder is None:
+            return normalized.flatten(1), normalized[..., 2 * c.num_joints :]
+        if frames is None:
+            raise ValueError("a visuomotor policy needs camera frames")
+        batch, horizon = frames.shape[:2]
+        features = self.encoder(frames.reshape(batch * horizon, *frames.shape[2:])).reshape(batch, horizon, -1)
+        return torch.cat([features, normalized], dim=-1).flatten(1), features
+
+    @torch.inference_mode()
+    def encode(self, observation: np.ndarray | dict) -> Encoding:
+        """The last ``obs_horizon`` observations: a state array (obs_horizon, obs_dim), or for a
+        visuomotor policy ``{"state": (obs_horizon, obs_dim), "rgb": uint8 (obs_horizon, H, W, 3)}``.
+
+        One forward: the encoder runs once over the observed frames, and the same output
+        conditions the denoiser and becomes FASA's visual feature (no extra encoder call).
+        """
+        c = self.config
+        if c.uses_images:
+            if not isinstance(observation, dict) or set(observation) != {"state", "rgb"}:
+                raise ValueError("a visuomotor policy takes {'state': ..., 'rgb': ...} observations")
+            state, frames = observation["state"], torch.as_tensor(np.asarray(observation["rgb"]))
+            side = c.image_size
+            if frames.shape != (c.obs_horizon, side, side, 3) or frames.dtype != torch.uint8:
+                raise ValueError(
+                    f"rgb must be uint8 of shape {(c.obs_horizon, side, side, 3)}, "
+                    f"got {frames.dtype} {tuple(frames.shape)}"
+                )
+            frames = frames[None]
+        else:
+            state, frames = observation, None
+        obs = torch.as_tensor(np.asarray(state), dtype=torch.float32)
         if obs.shape != (c.obs_horizon, c.obs_dim):
             raise ValueError(f"observation must have shape {(c.obs_horizon, c.obs_dim)}, got {tuple(obs.shape)}")
-        normalized = (obs - self.obs_mean) / self.obs_std
-        current = normalized[-1].numpy().astype(np.float64)
+        condition, features = self.condition(obs[None], frames)
+        current = ((obs[-1] - self.obs_mean) / self.obs_std).numpy().astype(np.float64)
         j = c.num_joints
         return Encoding(
-            condition=normalized.reshape(1, -1),
+            condition=condition,
             qpos=current[:j],
             qvel=current[j : 2 * j],
-            vision=current[2 * j :],
+            vision=features[0, -1].numpy().astype(np.float64),
         )
 
     @torch.inference_mode()
@@ -127,9 +171,12 @@ class DiffusionPolicy(nn.Module):
         return trajectory[0, start : start + c.act_horizon].numpy()
 
     # -- training ---------------------------------------------------------------------
-    def compute_loss(self, obs: torch.Tensor, actions: torch.Tensor, scheduler) -> torch.Tensor:
-        """Denoising loss on a batch: obs (B, obs_horizon, obs_dim), actions (B, pred_horizon, act_dim)."""
-        condition = ((obs - self.obs_mean) / self.obs_std).flatten(1)
+    def compute_loss(
+        self, obs: torch.Tensor, actions: torch.Tensor, scheduler, frames: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Denoising loss on a batch: obs (B, obs_horizon, obs_dim), actions (B, pred_horizon, act_dim),
+        and for a visuomotor policy uint8 frames (B, obs_horizon, H, W, 3); the encoder trains with it."""
+        condition, _ = self.condition(obs, frames)
         noise = torch.randn_like(actions)
         timesteps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
         noisy = scheduler.add_noise(actions, noise, timesteps)

@@ -1,0 +1,34 @@
+"""The image encoder of the visuomotor Diffusion Policy.
+
+A plain conv net, as ManiSkill3's own RGB Diffusion Policy baseline uses: 3x3 conv + ReLU +
+2x2 max-pool stages, then one linear layer to the feature. Small enough to train on a CPU
+at 64x64; its output conditions the denoiser and is FASA's visual feature.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class PlainConvEncoder(nn.Module):
+    def __init__(self, image_size: int, feature_dim: int = 256, channels: tuple[int, ...] = (16, 32, 64, 128)) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = 3
+        for out in channels:
+            layers += [nn.Conv2d(width, out, 3, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+            width = out
+        self.convs = nn.Sequential(*layers)
+        side = image_size // 2 ** len(channels)
+        self.project = nn.Sequential(nn.Flatten(), nn.Linear(width * side * side, feature_dim), nn.ReLU())
+        self.image_size = image_size
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """``frames``: uint8 (N, H, W, 3) as the camera gives them; returns (N, feature_dim)."""
+        if frames.shape[1:] != (self.image_size, self.image_size, 3):
+            raise ValueError(
+                f"frames must be (N, {self.image_size}, {self.image_size}, 3) uint8, got {tuple(frames.shape)}"
+            )
+        x = frames.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
+        return self.project(self.convs(x))
