@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from fasa.bench.report import ReportArgs, ablation_table, load_run, main_table, report
+from fasa.bench.report import BEGIN, END, ReportArgs, ablation_table, load_run, main_table, report, static_verdicts
 
 FIXTURE = Path(__file__).parent / "fixtures" / "eval_small"
 
@@ -33,3 +33,30 @@ def test_report_writes_markdown_and_plots(tmp_path):
 def test_missing_summary_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="summary.json"):
         load_run(tmp_path)
+
+
+def test_static_verdict_compares_fasa_with_its_equal_budget_schedule():
+    summary, lines = load_run(FIXTURE)
+    text = static_verdicts(summary, lines)
+    n = summary["modes"]["static-match"]["static_steps"]
+    assert text.startswith(f"- fasa vs static-{n} (its mean budget)") and "over 2 episodes" in text
+    fasa = [x["success"] for x in lines if x["mode"] == "fasa"]
+    static = [x["success"] for x in lines if x["mode"] == "static-match"]
+    if fasa == static:  # no paired difference at all: the verdict must not claim a winner
+        assert "does not beat the static schedule" in text
+
+
+def test_report_fills_the_readme_block_and_keeps_the_rest(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n{BEGIN}\nold numbers\n{END}\nafter\n")
+    report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme))
+    text = readme.read_text()
+    assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{END}\nafter\n")
+    assert "old numbers" not in text and "static-match (N=" in text
+    assert "](results/report/success_latency_PickCube-v1-ddim-4.png)" in text
+    again = readme.read_text()
+    report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme))
+    assert readme.read_text() == again  # regenerating changes nothing
+    readme.write_text("no markers")
+    with pytest.raises(ValueError, match="block"):
+        report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme))

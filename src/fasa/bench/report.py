@@ -28,6 +28,9 @@ class ReportArgs:
     """Mode whose episode the Fig. 3 plot shows."""
     episode: int = 0
     """Episode index the Fig. 3 plot shows."""
+    readme: Path | None = None
+    """Also write the tables into this Markdown file, between the lines
+    `<!-- fasa report: begin -->` and `<!-- fasa report: end -->` (the README's results)."""
 
 
 def load_run(folder: Path) -> tuple[dict, list[dict]]:
@@ -88,6 +91,42 @@ def ablation_table(summary: dict) -> str:
             f"{_x(m['step_ratio'])} |\n"
         )
     return out
+
+
+def static_verdicts(summary: dict, lines: list[dict]) -> str:
+    """For each static-match:MODE, MODE against the static schedule of its own mean budget.
+
+    Success is compared on the same episodes (paired difference with its 95 % interval),
+    latency by the two modes' mean per request; the sentence says plainly who wins.
+    """
+    from fasa.bench.stats import paired_difference
+
+    out = []
+    for mode, m in summary["modes"].items():
+        if not mode.startswith("static-match") or m.get("static_steps") is None:
+            continue
+        target = mode.split(":", 1)[1] if ":" in mode else "fasa"
+        if target not in summary["modes"]:
+            continue
+        adaptive = {x["episode"]: x["success"] for x in lines if x["mode"] == target}
+        static = {x["episode"]: x["success"] for x in lines if x["mode"] == mode}
+        common = sorted(set(adaptive) & set(static))
+        diff = paired_difference([adaptive[i] for i in common], [static[i] for i in common])
+        t, lo, hi = (100 * v for v in (diff["mean"], *diff["ci95"]))
+        latency = summary["modes"][target]["latency_ms"]["mean"] / m["latency_ms"]["mean"]
+        if lo > 0:
+            verdict = f"{target} beats the static schedule"
+        elif hi < 0:
+            verdict = f"{target} loses to the static schedule"
+        else:
+            verdict = f"{target} does not beat the static schedule (no difference this run can resolve)"
+        out.append(
+            f"- {target} vs static-{m['static_steps']} (its mean budget): success "
+            f"{_pct(summary['modes'][target]['success_rate'])} vs {_pct(m['success_rate'])} %, paired difference "
+            f"{t:+.1f} ({lo:+.1f}, {hi:+.1f}) over {diff['pairs']} episodes, "
+            f"latency {target} / static {latency:.2f}: **{verdict}**."
+        )
+    return "\n".join(out) + "\n" if out else ""
 
 
 def plot_episode(lines: list[dict], mode: str, episode: int, path: Path, title: str) -> Path:
@@ -178,6 +217,10 @@ def report(args: ReportArgs) -> Path:
     for (summary, lines), folder in zip(runs, args.dirs, strict=True):
         stem = f"{summary['task']}-{summary['sampler']}-{summary['base_steps']}"
         parts.append(ablation_table(summary))
+        verdicts = static_verdicts(summary, lines)
+        if verdicts:
+            parts.append(verdicts)
+        parts.append(_provenance(summary))
         plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
         parts.append(f"![success vs latency]({plane.name})\n")
         if any(x["mode"] == args.mode and x["episode"] == args.episode for x in lines):
@@ -187,4 +230,33 @@ def report(args: ReportArgs) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(parts))
     print(path.read_text())
+    if args.readme is not None:
+        write_readme_block(Path(args.readme), "\n".join(parts[1:]), out)
     return path
+
+
+BEGIN, END = "<!-- fasa report: begin -->", "<!-- fasa report: end -->"
+
+
+def _provenance(summary: dict) -> str:
+    extras = [f"machine: {summary['machine']}"] if summary.get("machine") else []
+    if summary.get("workers"):
+        extras.append(f"{summary['workers']} worker(s)")
+    extras.append(f"U-Net {summary.get('unet', 'eager')}")
+    return "_" + ", ".join(extras) + "_\n"
+
+
+def write_readme_block(readme: Path, body: str, out: Path) -> None:
+    """Replace the text between the report markers of ``readme``; image links follow the move."""
+    import os
+
+    text = readme.read_text()
+    if BEGIN not in text or END not in text:
+        raise ValueError(f"{readme} has no '{BEGIN}' ... '{END}' block to fill")
+    prefix = Path(os.path.relpath(out, readme.parent)).as_posix()
+    for name in sorted({p.name for p in out.glob("*.png")}):
+        body = body.replace(f"]({name})", f"]({prefix}/{name})")
+    body = body.replace("## ", "#### ")  # nested under the README's results heading
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    readme.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")
