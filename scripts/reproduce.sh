@@ -23,4 +23,4 @@ done
 $FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1 --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
   --modes baseline fasa-force-free static-match:fasa-force-free --out results/eval/PickCube-v1-ddpm-100-force-free
 
-$FASA report results/eval/*/ --out results/report
+$FASA report results/eval/*/ --out results/report --readme README.md

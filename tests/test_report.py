@@ -33,6 +33,16 @@ def test_report_writes_markdown_and_plots(tmp_path):
 def test_missing_summary_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="summary.json"):
         load_run(tmp_path)
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        report(ReportArgs(dirs=(tmp_path,), out=tmp_path / "r"))
+
+
+def test_unfinished_runs_are_listed_not_reported(tmp_path):
+    running = tmp_path / "running"
+    running.mkdir()
+    (running / "episodes.jsonl").write_text('{"mode": "baseline"}\n' * 3)
+    text = report(ReportArgs(dirs=(FIXTURE, running), out=tmp_path / "r")).read_text()
+    assert f"`{running}` (3 episode lines)" in text and "static-match (N=" in text
 
 
 def test_static_verdict_compares_fasa_with_its_equal_budget_schedule():

@@ -204,17 +204,28 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
 
 
 def report(args: ReportArgs) -> Path:
-    runs = [load_run(d) for d in args.dirs]
+    finished = [Path(d) for d in args.dirs if (Path(d) / SUMMARY_FILE).exists()]
+    unfinished = [Path(d) for d in args.dirs if not (Path(d) / SUMMARY_FILE).exists()]
+    if not finished:
+        raise FileNotFoundError(f"none of {[str(d) for d in args.dirs]} holds a {SUMMARY_FILE} (finished evaluation)")
+    runs = [load_run(d) for d in finished]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summaries = [s for s, _ in runs]
     parts = ["# FASA evaluation report\n"]
+    if unfinished:
+        print(f"skipping unfinished evaluations (no {SUMMARY_FILE}): {', '.join(map(str, unfinished))}")
+        parts.append(
+            "Not finished yet (resume with `bash scripts/reproduce.sh`): "
+            + ", ".join(f"`{d}` ({_count_lines(d)} episode lines)" for d in unfinished)
+            + "\n"
+        )
     for sampler in dict.fromkeys(s["sampler"] for s in summaries):
         table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
         if table:
             parts.append(f"## Success and speedup ({sampler})\n\n{table}")
     parts.append("## Per run\n")
-    for (summary, lines), folder in zip(runs, args.dirs, strict=True):
+    for (summary, lines), folder in zip(runs, finished, strict=True):
         stem = f"{summary['task']}-{summary['sampler']}-{summary['base_steps']}"
         parts.append(ablation_table(summary))
         verdicts = static_verdicts(summary, lines)
@@ -233,6 +244,11 @@ def report(args: ReportArgs) -> Path:
     if args.readme is not None:
         write_readme_block(Path(args.readme), "\n".join(parts[1:]), out)
     return path
+
+
+def _count_lines(folder: Path) -> int:
+    path = folder / EPISODES_FILE
+    return len(path.read_text().splitlines()) if path.exists() else 0
 
 
 BEGIN, END = "<!-- fasa report: begin -->", "<!-- fasa report: end -->"
