@@ -1,5 +1,6 @@
 """The real pieces, small: ManiSkill3 demonstrations, training, evaluation in the simulator."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -99,6 +100,10 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
     kept = (out / EPISODES_FILE).read_text().splitlines()[:3]
     (out / EPISODES_FILE).write_text("\n".join(kept) + '\n{"mode": "fa')
     (out / SUMMARY_FILE).unlink()
+    # The run was measured with the traced U-Net: resuming it eagerly would mix latencies.
+    assert json.loads((out / "run.json").read_text())["unet"] == summary["unet"] == "traced"
+    with pytest.raises(ValueError, match="mix latencies"):
+        evaluate(dataclasses.replace(args, trace=False))
     again = evaluate(args)
     rerun = [json.loads(x) for x in (out / EPISODES_FILE).read_text().splitlines()]
     assert len(rerun) == 6 and rerun[:3] == [json.loads(x) for x in kept]

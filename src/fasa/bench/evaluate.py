@@ -55,9 +55,10 @@ class EvalArgs:
     """Episodes run at once, one process each (2 fit this 2-core CPU)."""
     threads: int = 1
     """torch threads per worker."""
-    trace: bool = True
-    """Sample through a traced, frozen U-Net (same actions, ~1.4x faster on CPU); --no-trace
-    runs it eagerly. Like --workers it changes timings only, so a run may resume with either."""
+    trace: bool | None = None
+    """Sample through a traced, frozen U-Net (same actions, ~1.5x faster on this CPU), or
+    eagerly (False). Default: traced for a new run; a resumed run keeps what its run.json
+    records, so the latencies inside one run are never mixed."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -278,9 +279,15 @@ def evaluate(args: EvalArgs) -> dict:
         if (out / SUMMARY_FILE).exists():
             print(f"{out} is already finished; its summary is {out / SUMMARY_FILE}")
             return json.loads((out / SUMMARY_FILE).read_text())
+        unet = previous.get("unet", "eager")  # runs from before the option ran eagerly
+        if args.trace is not None and args.trace != (unet == "traced"):
+            raise ValueError(
+                f"{out} was measured with the U-Net {unet}; resuming it "
+                f"{'traced' if args.trace else 'eager'} would mix latencies (leave --trace out to resume)"
+            )
     else:
-        run["machine"] = _machine()
-        run_path.write_text(json.dumps(run, indent=2) + "\n")
+        unet = "eager" if args.trace is False else "traced"
+        run_path.write_text(json.dumps({**run, "machine": _machine(), "unet": unet}, indent=2) + "\n")
     run["machine"] = json.loads(run_path.read_text()).get("machine")
 
     episodes_path = out / EPISODES_FILE
@@ -295,7 +302,7 @@ def evaluate(args: EvalArgs) -> dict:
         "k": args.k,
         "task": args.task,
         "threads": args.threads,
-        "trace": args.trace,
+        "trace": unet == "traced",
     }
     direct = [m for m in args.modes if parse_mode(m) != "static-match"]
     matched = [m for m in args.modes if parse_mode(m) == "static-match"]
