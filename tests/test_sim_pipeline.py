@@ -193,6 +193,9 @@ def test_rgb_policy_runs_an_episode_with_fasa(rgb_policy, tmp_path):
         EvalArgs(task=TASK, modes=("fasa",), episodes=1, sampler="ddim", base_steps=4, policy=rgb_policy, out=tmp_path)
     )
     line = json.loads((tmp_path / EPISODES_FILE).read_text().splitlines()[0])
-    assert summary["modes"]["fasa"]["requests"] == len(line["steps"]) > 1
+    fasa = summary["modes"]["fasa"]
+    assert fasa["requests"] == len(line["steps"]) > 1
+    # the encoder runs inside each request's measured latency, once
+    assert 0 < fasa["encode_ms"] < fasa["latency_ms"]["median"] and len(line["encode_ms"]) == len(line["steps"])
     # the vision term reads the encoder's feature: it changes between requests as the scene does
     assert all(v is not None for v in line["delta_vision"][1:]) and len(set(line["delta_vision"][1:])) > 1

@@ -177,6 +177,10 @@ def _round_floats(values: list, digits: int = 4) -> list:
     return [None if v is None or (isinstance(v, float) and math.isnan(v)) else round(v, digits) for v in values]
 
 
+def _median_or_none(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
 # -- summary -------------------------------------------------------------------------------
 def summarize(lines: list[dict], run: dict) -> dict:
     by_mode: dict[str, list[dict]] = {}
@@ -207,6 +211,8 @@ def summarize(lines: list[dict], run: dict) -> dict:
                 "p95": float(np.percentile(latency, 95)),
             },
             "controller_us": float(np.median([x for e in episodes for x in e["controller_us"]])),
+            # lines from before encode_ms was recorded have none
+            "encode_ms": _median_or_none([x for e in episodes for x in e.get("encode_ms", [])]),
             "speedup": base_latency / float(latency.mean()) if base_latency else None,
             "step_ratio": base_steps / float(steps.mean()) if base_steps else None,
             "requests": int(len(steps)),
@@ -335,6 +341,7 @@ def evaluate(args: EvalArgs) -> dict:
                 for key in (
                     "latency_ms",
                     "controller_us",
+                    "encode_ms",
                     "s_min",
                     "s_max",
                     "motion_index",

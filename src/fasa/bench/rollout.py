@@ -40,6 +40,8 @@ class EpisodeRecord:
     latency_ms: list[float] = field(default_factory=list)
     """Per request: encoder + controller + denoising (the policy call only)."""
     controller_us: list[float] = field(default_factory=list)
+    encode_ms: list[float] = field(default_factory=list)
+    """Per request: the policy's encoder forward (the image encoder of a visuomotor policy)."""
     s_min: list[float] = field(default_factory=list)
     s_max: list[float] = field(default_factory=list)
     motion_index: list[float] = field(default_factory=list)
@@ -72,6 +74,7 @@ def run_episode(
         record.steps.append(d.steps)
         record.latency_ms.append(result.timing_ms["total"])
         record.controller_us.append(result.timing_ms["controller"] * 1e3)
+        record.encode_ms.append(result.timing_ms["encode"])
         record.s_min.append(d.s_min)
         record.s_max.append(d.s_max)
         record.motion_index.append(d.motion_index)
