@@ -108,6 +108,36 @@ def _convert(work: Path, obs_mode: str) -> dict:
     }
 
 
+def _reusable(target: Path, request: dict) -> bool:
+    """True where ``target`` is a finished set made by ``request``; a different one is refused."""
+    meta_path = target / META_FILE
+    if not meta_path.exists():
+        return False
+    meta = json.loads(meta_path.read_text())
+    if meta.get("request") != request:
+        raise FileExistsError(
+            f"{target} holds demonstrations made with {meta.get('request')}; "
+            f"remove it or choose another --root for {request}"
+        )
+    print(f"reusing {meta['converted']} demonstrations in {target}")
+    return True
+
+
+def _fresh_work_dir(target: Path) -> Path:
+    """An empty TARGET.partial: a killed run leaves only this, which the next run redoes."""
+    work = target.with_name(target.name + ".partial")
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    return work
+
+
+def _publish(work: Path, target: Path, meta: dict) -> None:
+    """meta.json last, then the rename: only a complete set ever sits at ``target``."""
+    (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    shutil.rmtree(target, ignore_errors=True)
+    work.rename(target)
+
+
 def generate_demos(
     env_id: str, num_demos: int = 100, root: Path = Path("data/demos"), start_seed: int = 0, obs_mode: str = "state"
 ) -> Path:
@@ -118,19 +148,9 @@ def generate_demos(
     configure_vulkan()
     target = demo_dir(root, env_id)
     request = {"env_id": env_id, "num_demos": num_demos, "start_seed": start_seed, "obs_mode": obs_mode}
-    meta_path = target / META_FILE
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("request") == request:
-            print(f"reusing {meta['converted']} demonstrations in {target}")
-            return target
-        raise FileExistsError(
-            f"{target} holds demonstrations made with {meta.get('request')}; "
-            f"remove it or choose another --root for {request}"
-        )
-    work = target.with_name(target.name + ".partial")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
+    if _reusable(target, request):
+        return target
+    work = _fresh_work_dir(target)
     started = time.time()
     counts = _plan(env_id, num_demos, start_seed, work, max_attempts=max(20, 5 * num_demos))
     counts.update(_convert(work, obs_mode))
@@ -140,9 +160,7 @@ def generate_demos(
         "wall_time_s": round(time.time() - started, 1),
         **counts,
     }
-    (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-    shutil.rmtree(target, ignore_errors=True)
-    work.rename(target)
+    _publish(work, target, meta)
     print(
         f"{env_id}: {counts['converted']} demonstrations ({counts['planning_failures']} planning failures, "
         f"{counts['conversion_failures']} conversion failures) in {meta['wall_time_s']} s -> {target}"
@@ -169,16 +187,9 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
     configure_vulkan()
     target = rgb_demo_dir(root, env_id, image_size)
     request = {"env_id": env_id, "obs_mode": "rgb", "image_size": image_size, "plans": str(source / f"{RAW_NAME}.h5")}
-    meta_path = target / META_FILE
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("request") == request:
-            print(f"reusing {meta['converted']} rgb demonstrations in {target}")
-            return target
-        raise FileExistsError(f"{target} holds demonstrations made with {meta.get('request')}; remove it first")
-    work = target.with_name(target.name + ".partial")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
+    if _reusable(target, request):
+        return target
+    work = _fresh_work_dir(target)
     started = time.time()
     shutil.copy(source / f"{RAW_NAME}.h5", work / f"{RAW_NAME}.h5")
     plans = json.loads((source / f"{RAW_NAME}.json").read_text())
@@ -193,9 +204,7 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
         "planning": {k: v for k, v in json.loads(source_meta.read_text()).items() if k != "file"},
         **counts,
     }
-    (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-    shutil.rmtree(target, ignore_errors=True)
-    work.rename(target)
+    _publish(work, target, meta)
     print(f"{env_id}: {counts['converted']} rgb demonstrations at {image_size}x{image_size} in {meta['wall_time_s']} s")
     return target
 
