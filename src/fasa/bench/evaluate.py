@@ -386,6 +386,8 @@ def evaluate(args: EvalArgs) -> dict:
     summary = summarize(lines, run)
     summary["wall_time_s"] = round(time.time() - started, 1)
     summary["workers"] = args.workers  # wall time depends on it; kept out of run.json so resuming with more works
+    image_size = meta.get("config", {}).get("image_size")
+    summary["observation"] = f"rgb{image_size}" if image_size else "state"
     # latencies depend on it; lines written before the option existed ran eagerly
     traced = {bool(line.get("traced", False)) for line in lines}
     summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"

@@ -44,6 +44,18 @@ def load_run(folder: Path) -> tuple[dict, list[dict]]:
     return summary, lines
 
 
+def run_label(summary: dict) -> str:
+    """The task, marked when the policy sees camera frames (a state and an rgb run may share a task)."""
+    observation = summary.get("observation", "state")
+    return summary["task"] if observation == "state" else f"{summary['task']} ({observation})"
+
+
+def _stem(summary: dict) -> str:
+    observation = summary.get("observation", "state")
+    task = summary["task"] if observation == "state" else f"{summary['task']}-{observation}"
+    return f"{task}-{summary['sampler']}-{summary['base_steps']}"
+
+
 def _pct(value: float) -> str:
     return f"{100 * value:.1f}"
 
@@ -57,7 +69,7 @@ def main_table(summaries: list[dict], mode: str = "fasa") -> str:
     rows = [s for s in summaries if "baseline" in s["modes"] and mode in s["modes"]]
     if not rows:
         return ""
-    head = "| | " + " | ".join(s["task"] for s in rows) + " | average | speedup |\n"
+    head = "| | " + " | ".join(run_label(s) for s in rows) + " | average | speedup |\n"
     head += "|---" * (len(rows) + 3) + "|\n"
     lines = []
     for name in ("baseline", mode):
@@ -74,7 +86,7 @@ def main_table(summaries: list[dict], mode: str = "fasa") -> str:
 def ablation_table(summary: dict) -> str:
     """Table 4 for one run: every mode's success (with its interval), latency, steps and speedup."""
     out = (
-        f"**{summary['task']}**, {summary['sampler']} K={summary['base_steps']}, {summary['episodes']} episodes\n\n"
+        f"**{run_label(summary)}**, {summary['sampler']} K={summary['base_steps']}, {summary['episodes']} episodes\n\n"
         "| mode | success % | 95 % CI | Δ vs baseline (95 % CI) | mean steps | latency ms (mean / p95) "
         "| speedup | step ratio |\n|---|---|---|---|---|---|---|---|\n"
     )
@@ -195,7 +207,7 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
             ax.annotate(f"N={n}", (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7, color="gray")
     ax.set_xlabel("mean latency per request (ms)")
     ax.set_ylabel("success %")
-    ax.set_title(f"{summary['task']} ({summary['sampler']}, K={summary['base_steps']})")
+    ax.set_title(f"{run_label(summary)}, {summary['sampler']} K={summary['base_steps']}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -226,7 +238,7 @@ def report(args: ReportArgs) -> Path:
             parts.append(f"## Success and speedup ({sampler})\n\n{table}")
     parts.append("## Per run\n")
     for (summary, lines), folder in zip(runs, finished, strict=True):
-        stem = f"{summary['task']}-{summary['sampler']}-{summary['base_steps']}"
+        stem = _stem(summary)
         parts.append(ablation_table(summary))
         verdicts = static_verdicts(summary, lines)
         if verdicts:
@@ -235,7 +247,7 @@ def report(args: ReportArgs) -> Path:
         plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
         parts.append(f"![success vs latency]({plane.name})\n")
         if any(x["mode"] == args.mode and x["episode"] == args.episode for x in lines):
-            fig = plot_episode(lines, args.mode, args.episode, out / f"fig3_{stem}.png", summary["task"])
+            fig = plot_episode(lines, args.mode, args.episode, out / f"fig3_{stem}.png", run_label(summary))
             parts.append(f"![episode trace]({fig.name})\n")
         parts.append(f"_source: `{folder}`_\n")
     path = out / "report.md"
