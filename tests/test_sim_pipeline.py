@@ -199,3 +199,18 @@ def test_rgb_policy_runs_an_episode_with_fasa(rgb_policy, tmp_path):
     assert 0 < fasa["encode_ms"] < fasa["latency_ms"]["median"] and len(line["encode_ms"]) == len(line["steps"])
     # the vision term reads the encoder's feature: it changes between requests as the scene does
     assert all(v is not None for v in line["delta_vision"][1:]) and len(set(line["delta_vision"][1:])) > 1
+
+
+def test_ship_keeps_an_rgb_policy_apart_from_the_state_one(rgb_policy, tmp_path):
+    from fasa.ship import ShipArgs, ship
+
+    args = dict(task=TASK, run=rgb_policy.parent, dest=tmp_path / "ck", episodes=1, results=tmp_path / "results")
+    with pytest.raises(ValueError, match="rgb policy"):
+        ship(ShipArgs(**args))  # shipped as a state policy: refused
+    target = ship(ShipArgs(obs_mode="rgb", image_size=RGB_SIDE, **args))
+    assert target.name == f"{TASK}-rgb{RGB_SIDE}"
+    manifest = json.loads((target / "manifest.json").read_text())
+    assert manifest["name"] == target.name and manifest["task"] == TASK
+    assert f"--obs-mode rgb --image-size {RGB_SIDE}" in manifest["commands"]["train"]
+    assert "--obs-mode rgb" in manifest["commands"]["data"] and manifest["demonstration_source"]["converted"] == 2
+    assert (tmp_path / "results" / f"{target.name}-ddpm-100" / "summary.json").exists()

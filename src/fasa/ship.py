@@ -58,8 +58,8 @@ def ship(args: ShipArgs) -> Path:
 
     target = Path(args.dest) / name
     target.mkdir(parents=True, exist_ok=True)
-    for name in (WEIGHTS_FILE, CONFIG_FILE):
-        shutil.copyfile(exported / name, target / name)
+    for file in (WEIGHTS_FILE, CONFIG_FILE):
+        shutil.copyfile(exported / file, target / file)
 
     out = Path(args.results) / f"{name}-ddpm-100"
     eval_command = (
