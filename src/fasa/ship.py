@@ -100,6 +100,11 @@ def ship(args: ShipArgs) -> Path:
             "train": (
                 f"fasa train --task {args.task}{mode_flags} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
+                + (
+                    f" --vision-feature-dim {train_args['vision_feature_dim']}"
+                    if rgb and "vision_feature_dim" in train_args
+                    else ""
+                )
             ),
             "ship": f"fasa ship --task {args.task}{mode_flags} --episodes {args.episodes} --seed {args.seed}",
             "baseline_eval": eval_command,

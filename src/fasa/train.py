@@ -54,6 +54,9 @@ class TrainArgs:
     (its conv encoder trains with the denoiser; use a smaller --batch-size, e.g. 64)."""
     image_size: int = 64
     """Camera size of the rgb demonstrations (read from DEMOS/TASK/rgbSIZE)."""
+    vision_feature_dim: int = 256
+    """Width of an rgb policy's image feature (ManiSkill3's baseline: 256). The denoiser's
+    FiLM layers grow with it: 256 makes a 12.9 MiB fp16 checkpoint, 64 a 9.5 MiB one."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
@@ -177,6 +180,7 @@ def train(args: TrainArgs) -> Path:
         act_dim=actions[0].shape[1],
         down_dims=args.down_dims,
         image_size=args.image_size if args.obs_mode == "rgb" else None,
+        vision_feature_dim=args.vision_feature_dim,
     )
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
