@@ -166,6 +166,7 @@ def rgb_policy(tmp_path_factory, demos):
             out=run,
             obs_mode="rgb",
             image_size=RGB_SIDE,
+            random_shift=2,
             iterations=2,
             batch_size=4,
             down_dims=(16, 32, 64),

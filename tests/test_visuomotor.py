@@ -6,6 +6,7 @@ import torch
 
 from fasa import FASAConfig, FASARuntime
 from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from fasa.policies.diffusion_policy.vision import random_shift
 
 STATE_DIM, ACT_DIM, SIDE = 29, 4, 32
 
@@ -102,3 +103,26 @@ def test_save_load_and_trace_keep_the_actions(tmp_path):
     np.testing.assert_allclose(a, b, atol=3e-2)  # fp16 storage
     traced = loaded.trace_for_inference().generate(loaded.encode(obs), 5, torch.Generator().manual_seed(2))
     np.testing.assert_allclose(traced, b, atol=1e-5)
+
+
+def test_random_shift_moves_a_samples_frames_together():
+    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (6, 2, SIDE, SIDE, 3), dtype=np.uint8))
+    assert random_shift(frames, 0) is frames
+    shifted = random_shift(frames, 3, torch.Generator().manual_seed(0))
+    assert shifted.shape == frames.shape and shifted.dtype == torch.uint8
+    for b in range(6):
+        # one (dy, dx) per sample: some offset in [-3, 3]^2 maps both frames onto the originals
+        matches = [
+            (dy, dx)
+            for dy in range(-3, 4)
+            for dx in range(-3, 4)
+            if all(
+                torch.equal(
+                    shifted[b, t, max(0, -dy) : SIDE - max(0, dy), max(0, -dx) : SIDE - max(0, dx)],
+                    frames[b, t, max(0, dy) : SIDE + min(0, dy), max(0, dx) : SIDE + min(0, dx)],
+                )
+                for t in range(2)
+            )
+        ]
+        assert len(matches) == 1
+    assert not torch.equal(shifted, frames)

@@ -20,6 +20,7 @@ from fasa.data.demos import demo_dir, load_demos, load_rgb_demos, rgb_demo_dir
 from fasa.data.windows import action_chunks, window_indices
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from fasa.policies.diffusion_policy.vision import random_shift
 
 STATE_FILE = "state.safetensors"
 
@@ -54,6 +55,9 @@ class TrainArgs:
     (its conv encoder trains with the denoiser; use a smaller --batch-size, e.g. 64)."""
     image_size: int = 64
     """Camera size of the rgb demonstrations (read from DEMOS/TASK/rgbSIZE)."""
+    random_shift: int = 0
+    """rgb only: shift each training sample's frames by up to this many pixels (4 is DrQ's
+    setting for 84x84; 0 = none, as the first rgb run had)."""
     vision_feature_dim: int = 256
     """Width of an rgb policy's image feature (ManiSkill3's baseline: 256). The denoiser's
     FiLM layers grow with it: 256 makes a 12.9 MiB fp16 checkpoint, 64 a 9.5 MiB one."""
@@ -68,6 +72,8 @@ class TrainArgs:
                 raise ValueError(f"TrainArgs.{name} must be >= 1, got {getattr(self, name)}")
         if self.num_demos is not None and self.num_demos < 1:
             raise ValueError(f"TrainArgs.num_demos must be >= 1, got {self.num_demos=}")
+        if self.random_shift < 0:
+            raise ValueError(f"TrainArgs.random_shift must be >= 0 pixels, got {self.random_shift=}")
         if self.obs_mode not in ("state", "rgb"):
             raise ValueError(f"TrainArgs.obs_mode must be 'state' or 'rgb', got {self.obs_mode=}")
         if not 0 < self.ema_max < 1:
@@ -212,7 +218,9 @@ def train(args: TrainArgs) -> Path:
     with tqdm(total=args.iterations, initial=step, desc=f"train {args.task}", unit="it") as bar:
         while step < args.iterations:
             index = torch.randint(0, len(obs_windows), (args.batch_size,))
-            batch_frames = all_frames[frame_index[index]] if all_frames is not None else None
+            batch_frames = None
+            if all_frames is not None:
+                batch_frames = random_shift(all_frames[frame_index[index]], args.random_shift)
             loss = model.compute_loss(obs_windows[index], action_windows[index], scheduler, batch_frames)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -32,3 +32,21 @@ class PlainConvEncoder(nn.Module):
             )
         x = frames.permute(0, 3, 1, 2).float().div(255.0).sub(0.5)
         return self.project(self.convs(x))
+
+
+def random_shift(frames: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Shift each sample's frames by up to ``pad`` pixels (edge-padded, then cropped back).
+
+    ``frames``: uint8 (B, T, H, W, 3); the T observed frames of one sample move together, so
+    the motion between them is kept. The augmentation of DrQ and of Diffusion Policy's
+    image runs (there a random crop): with 100 demonstrations an encoder otherwise learns to
+    recognize the episode instead of the scene.
+    """
+    if pad <= 0:
+        return frames
+    batch, horizon, height, width, _ = frames.shape
+    x = frames.permute(0, 1, 4, 2, 3).reshape(batch, horizon * 3, height, width).float()
+    x = torch.nn.functional.pad(x, (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (batch, 2), generator=generator)
+    out = torch.stack([x[b, :, dy : dy + height, dx : dx + width] for b, (dy, dx) in enumerate(offsets.tolist())])
+    return out.reshape(batch, horizon, 3, height, width).permute(0, 1, 3, 4, 2).to(torch.uint8)
