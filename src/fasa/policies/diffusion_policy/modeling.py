@@ -76,8 +76,8 @@ class DiffusionPolicy(nn.Module):
         """Sample through a traced, frozen copy of the U-Net (same actions, faster on CPU).
 
         TorchScript's freezing folds the weights into the graph and skips Python dispatch,
-        which dominates these small batch-1 convolutions: about 1.4x faster per denoising
-        step on this project's CPU (`make timing`). Call again after changing the weights.
+        which dominates these small batch-1 convolutions: 1.52x faster per denoising step
+        on this project's CPU (`make timing`, results/timing.json). Call again after changing the weights.
         """
         self.eval()
         c = self.config
