@@ -176,20 +176,25 @@ def rgb_policy(tmp_path_factory, demos):
 
 
 def test_rgb_demos_match_the_state_demos(demos, rgb_policy):
-    from fasa.data.demos import load_rgb_demos, rgb_demo_dir
+    from fasa.data.demos import load_privileged_states, load_rgb_demos, rgb_demo_dir
 
     states, frames, actions, meta = load_rgb_demos(rgb_demo_dir(demos, TASK, RGB_SIDE))
     _, state_actions, _ = load_demos(demos / TASK)
+    privileged = load_privileged_states(rgb_demo_dir(demos, TASK, RGB_SIDE), demos / TASK)
     assert meta["converted"] == len(frames) == 2
-    for state, image, act, reference in zip(states, frames, actions, state_actions, strict=True):
+    for state, image, act, reference, full in zip(states, frames, actions, state_actions, privileged, strict=True):
         assert state.shape == (len(act) + 1, 29) and image.shape == (len(act) + 1, RGB_SIDE, RGB_SIDE, 3)
         np.testing.assert_allclose(act, reference, atol=1e-6)  # the same plans, converted the same way
         assert image[0].std() > 5 and np.abs(image[-1].astype(int) - image[0].astype(int)).mean() > 1
+        # the state replay is the same episode step for step: its joints are the rgb set's joints
+        assert full.shape == (len(act) + 1, 42)
+        np.testing.assert_allclose(full[:, :18], state[:, :18], atol=1e-5)
 
 
 def test_rgb_policy_runs_an_episode_with_fasa(rgb_policy, tmp_path):
     policy = DiffusionPolicy.load(rgb_policy)
     assert policy.config.image_size == RGB_SIDE and policy.extra["training"]["obs_mode"] == "rgb"
+    assert policy.config.privileged_dim == 42 - 18  # trained with the auxiliary head on the world state
     summary = evaluate(
         EvalArgs(task=TASK, modes=("fasa",), episodes=1, sampler="ddim", base_steps=4, policy=rgb_policy, out=tmp_path)
     )

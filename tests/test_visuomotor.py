@@ -126,3 +126,36 @@ def test_random_shift_moves_a_samples_frames_together():
         ]
         assert len(matches) == 1
     assert not torch.equal(shifted, frames)
+
+
+def test_the_privileged_head_teaches_the_encoder_and_is_checked():
+    torch.manual_seed(0)
+    config = DiffusionPolicyConfig(
+        obs_dim=STATE_DIM,
+        act_dim=ACT_DIM,
+        down_dims=(16, 32, 64),
+        image_size=SIDE,
+        vision_feature_dim=24,
+        encoder_channels=(8, 16),
+        privileged_dim=5,
+    )
+    policy = DiffusionPolicy(config).train()
+    obs = observation()
+    frames = torch.from_numpy(obs["rgb"])[None].repeat(3, 1, 1, 1, 1)
+    state = torch.from_numpy(obs["state"])[None].repeat(3, 1, 1)
+    actions, scheduler = torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler()
+    target = torch.randn(3, 2, 5)
+    parts = policy.losses(state, actions, scheduler, frames, target)
+    # the auxiliary term is the head's regression error on each frame's feature
+    with torch.no_grad():
+        features = policy.encoder(frames.reshape(6, SIDE, SIDE, 3)).reshape(3, 2, 24)
+        expected = torch.nn.functional.mse_loss(policy.privileged_head(features), target)
+    torch.testing.assert_close(parts["privileged"].detach(), expected)
+    # its gradient alone reaches the encoder
+    parts["privileged"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.unet.parameters())
+    with pytest.raises(ValueError, match="privileged states of shape"):
+        policy.compute_loss(state, actions, scheduler, frames)
+    with pytest.raises(ValueError, match="privileged_dim"):
+        DiffusionPolicyConfig(obs_dim=STATE_DIM, act_dim=ACT_DIM, privileged_dim=5)  # a state policy has no head

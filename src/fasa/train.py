@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fasa.data.demos import demo_dir, load_demos, load_rgb_demos, rgb_demo_dir
+from fasa.data.demos import demo_dir, load_demos, load_privileged_states, load_rgb_demos, rgb_demo_dir
 from fasa.data.windows import action_chunks, window_indices
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from fasa.policies.diffusion_policy.modeling import MIN_STD
 from fasa.policies.diffusion_policy.vision import random_shift
 
 STATE_FILE = "state.safetensors"
@@ -61,6 +62,11 @@ class TrainArgs:
     vision_feature_dim: int = 256
     """Width of an rgb policy's image feature (ManiSkill3's baseline: 256). The denoiser's
     FiLM layers grow with it: 256 makes a 12.9 MiB fp16 checkpoint, 64 a 9.5 MiB one."""
+    privileged_weight: float = 1.0
+    """rgb only: weight of an auxiliary loss in which a linear head regresses the simulator's
+    object, goal and tool poses (the state demonstrations' non-proprio part) from each frame's
+    feature, so the encoder learns where things are; 0 = none, as the first rgb run had.
+    Sampling never uses the head."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
@@ -74,6 +80,8 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.num_demos must be >= 1, got {self.num_demos=}")
         if self.random_shift < 0:
             raise ValueError(f"TrainArgs.random_shift must be >= 0 pixels, got {self.random_shift=}")
+        if self.privileged_weight < 0:
+            raise ValueError(f"TrainArgs.privileged_weight must be >= 0, got {self.privileged_weight=}")
         if self.obs_mode not in ("state", "rgb"):
             raise ValueError(f"TrainArgs.obs_mode must be 'state' or 'rgb', got {self.obs_mode=}")
         if not 0 < self.ema_max < 1:
@@ -170,9 +178,12 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     run = args.run_dir
     run.mkdir(parents=True, exist_ok=True)
-    frames = None
+    frames = privileged = None
     if args.obs_mode == "rgb":
         observations, frames, actions, demo_meta = load_rgb_demos(args.demo_folder)
+        if args.privileged_weight > 0:
+            states = load_privileged_states(args.demo_folder, demo_dir(args.demos, args.task))
+            privileged = [state[:, 2 * DiffusionPolicyConfig.num_joints :] for state in states]
     else:
         observations, actions, demo_meta = load_demos(args.demo_folder)
     if args.num_demos is not None:
@@ -180,6 +191,7 @@ def train(args: TrainArgs) -> Path:
             raise ValueError(f"asked for {args.num_demos} demonstrations, {args.demo_folder} has {len(observations)}")
         observations, actions = observations[: args.num_demos], actions[: args.num_demos]
         frames = frames[: args.num_demos] if frames is not None else None
+        privileged = privileged[: args.num_demos] if privileged is not None else None
 
     config = DiffusionPolicyConfig(
         obs_dim=observations[0].shape[1],
@@ -187,6 +199,7 @@ def train(args: TrainArgs) -> Path:
         down_dims=args.down_dims,
         image_size=args.image_size if args.obs_mode == "rgb" else None,
         vision_feature_dim=args.vision_feature_dim,
+        privileged_dim=privileged[0].shape[1] if privileged is not None else 0,
     )
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
@@ -198,6 +211,11 @@ def train(args: TrainArgs) -> Path:
     obs_windows = torch.from_numpy(stacked[frame_index])
     action_windows = torch.from_numpy(action_chunks(actions, action_index, past_end, config.delta_action_dims))
     all_frames = torch.from_numpy(np.concatenate(frames)) if frames is not None else None
+    privileged_windows = None
+    if privileged is not None:
+        world = np.concatenate(privileged)
+        scale = np.maximum(world.std(0), MIN_STD)
+        privileged_windows = torch.from_numpy(((world - world.mean(0)) / scale)[frame_index].astype(np.float32))
     frame_index = torch.from_numpy(frame_index)
     scheduler = model.noise_scheduler("ddpm")
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
@@ -221,7 +239,9 @@ def train(args: TrainArgs) -> Path:
             batch_frames = None
             if all_frames is not None:
                 batch_frames = random_shift(all_frames[frame_index[index]], args.random_shift)
-            loss = model.compute_loss(obs_windows[index], action_windows[index], scheduler, batch_frames)
+            batch_privileged = privileged_windows[index] if privileged_windows is not None else None
+            parts = model.losses(obs_windows[index], action_windows[index], scheduler, batch_frames, batch_privileged)
+            loss = parts["denoise"] + args.privileged_weight * parts.get("privileged", 0.0)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -231,9 +251,13 @@ def train(args: TrainArgs) -> Path:
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 50 == 0:
-                log.write(
-                    json.dumps({"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}) + "\n"
-                )
+                record = {"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}
+                if "privileged" in parts:
+                    record |= {
+                        "denoise": round(parts["denoise"].item(), 6),
+                        "privileged": round(parts["privileged"].item(), 6),
+                    }
+                log.write(json.dumps(record) + "\n")
                 log.flush()
             if step % args.checkpoint_every == 0 or step == args.iterations:
                 seconds = elapsed_before + time.time() - started
@@ -254,6 +278,8 @@ def train(args: TrainArgs) -> Path:
             "windows": len(obs_windows),
             "iterations": args.iterations,
             "batch_size": args.batch_size,
+            "random_shift": args.random_shift,
+            "privileged_weight": args.privileged_weight if privileged is not None else 0.0,
             "train_seconds": round(train_seconds, 1),
             "torch_threads": torch.get_num_threads(),
             "demo_meta": demo_meta,

@@ -234,6 +234,38 @@ def load_rgb_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], li
     return states, frames, actions, meta
 
 
+def load_privileged_states(rgb_folder: Path, state_folder: Path) -> list[np.ndarray]:
+    """The flat ``state`` observations (L+1, D) of the episodes ``load_rgb_demos(rgb_folder)`` returns.
+
+    Both sets replay the same motion plans, so episode ``traj_i`` of one is step for step
+    episode ``traj_i`` of the other; the actions are compared to make sure. These states hold
+    what the camera shows (object poses) and serve as the visuomotor policy's auxiliary target.
+    """
+    import h5py
+
+    metas = []
+    for folder in (Path(rgb_folder), Path(state_folder)):
+        if not (folder / META_FILE).exists():
+            raise FileNotFoundError(f"{folder}: no finished demonstrations ({META_FILE} missing)")
+        metas.append(json.loads((folder / META_FILE).read_text()))
+    episodes = json.loads((Path(rgb_folder) / metas[0]["file"]).with_suffix(".json").read_text())["episodes"]
+    states = []
+    with (
+        h5py.File(Path(rgb_folder) / metas[0]["file"], "r") as rgb,
+        h5py.File(Path(state_folder) / metas[1]["file"]) as st,
+    ):
+        for episode in episodes:
+            if not episode.get("success", True):
+                continue
+            key = f"traj_{episode['episode_id']}"
+            if key not in st or not np.array_equal(np.asarray(rgb[key]["actions"]), np.asarray(st[key]["actions"])):
+                raise ValueError(
+                    f"{state_folder}: {key} is missing or differs from the rgb set's; remake the rgb demos"
+                )
+            states.append(np.asarray(st[key]["obs"], dtype=np.float32))
+    return states
+
+
 def _read_group(group) -> dict:
     import h5py
 

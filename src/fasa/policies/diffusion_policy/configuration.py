@@ -41,6 +41,10 @@ class DiffusionPolicyConfig:
     """Width of the image encoder's output (ManiSkill3's RGB baseline: 256)."""
     encoder_channels: tuple[int, ...] = (16, 32, 64, 128)
     """Channels of the encoder's 3x3 conv + 2x2 max-pool stages."""
+    privileged_dim: int = 0
+    """Visuomotor only: width of the simulator state that a linear head regresses from each
+    frame's feature while training (an auxiliary loss that teaches the encoder where the
+    objects are); 0 = no head. Sampling never uses it."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
@@ -55,6 +59,11 @@ class DiffusionPolicyConfig:
                 )
             if self.vision_feature_dim < 1:
                 raise ValueError(f"vision_feature_dim must be >= 1, got {self.vision_feature_dim=}")
+        if self.privileged_dim < 0 or (self.privileged_dim and self.image_size is None):
+            raise ValueError(
+                "privileged_dim must be 0, or > 0 for a visuomotor policy, "
+                f"got {self.privileged_dim=}, {self.image_size=}"
+            )
         if self.obs_dim <= 2 * self.num_joints:
             raise ValueError(
                 f"obs_dim must exceed the {2 * self.num_joints} proprio entries, "

@@ -47,6 +47,9 @@ class DiffusionPolicy(nn.Module):
             if config.uses_images
             else None
         )
+        self.privileged_head = (
+            nn.Linear(config.vision_feature_dim, config.privileged_dim) if config.privileged_dim else None
+        )
         self.register_buffer("obs_mean", mean.clone())
         self.register_buffer("obs_std", std.clamp_min(MIN_STD).clone())
         self.use_sampler("ddpm", config.num_inference_steps)
@@ -172,17 +175,47 @@ class DiffusionPolicy(nn.Module):
 
     # -- training ---------------------------------------------------------------------
     def compute_loss(
-        self, obs: torch.Tensor, actions: torch.Tensor, scheduler, frames: torch.Tensor | None = None
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        scheduler,
+        frames: torch.Tensor | None = None,
+        privileged: torch.Tensor | None = None,
+        privileged_weight: float = 1.0,
     ) -> torch.Tensor:
-        """Denoising loss on a batch: obs (B, obs_horizon, obs_dim), actions (B, pred_horizon, act_dim),
-        and for a visuomotor policy uint8 frames (B, obs_horizon, H, W, 3); the encoder trains with it."""
-        condition, _ = self.condition(obs, frames)
+        """Training loss on a batch: the denoising loss, plus ``privileged_weight`` x the
+        auxiliary one when the policy has a privileged head (see :meth:`losses`)."""
+        parts = self.losses(obs, actions, scheduler, frames, privileged)
+        return parts["denoise"] + privileged_weight * parts.get("privileged", 0.0)
+
+    def losses(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        scheduler,
+        frames: torch.Tensor | None = None,
+        privileged: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The loss terms on a batch: obs (B, obs_horizon, obs_dim), actions (B, pred_horizon, act_dim),
+        for a visuomotor policy uint8 frames (B, obs_horizon, H, W, 3) (the encoder trains with the
+        denoiser), and for one with a privileged head the normalized simulator state of each
+        frame (B, obs_horizon, privileged_dim), which the head regresses from the frame's feature."""
+        condition, features = self.condition(obs, frames)
         noise = torch.randn_like(actions)
         timesteps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
         noisy = scheduler.add_noise(actions, noise, timesteps)
         prediction = self.unet(noisy, timesteps, condition)
         target = noise if self.config.prediction_type == "epsilon" else actions
-        return F.mse_loss(prediction, target)
+        parts = {"denoise": F.mse_loss(prediction, target)}
+        if self.privileged_head is not None:
+            expected = (*features.shape[:2], self.config.privileged_dim)
+            if privileged is None or tuple(privileged.shape) != expected:
+                got = None if privileged is None else tuple(privileged.shape)
+                raise ValueError(
+                    f"a policy with a privileged head needs privileged states of shape {expected}, got {got}"
+                )
+            parts["privileged"] = F.mse_loss(self.privileged_head(features), privileged)
+        return parts
 
     # -- checkpoints ------------------------------------------------------------------
     def save(self, directory: str | Path, extra: dict | None = None, half: bool = True) -> None:
