@@ -191,6 +191,28 @@ def test_rgb_demos_match_the_state_demos(demos, rgb_policy):
         np.testing.assert_allclose(full[:, :18], state[:, :18], atol=1e-5)
 
 
+def test_the_env_renders_what_the_rgb_demos_recorded(demos, rgb_policy):
+    """What the policy sees in evaluation is what it was trained on: the same seed and actions
+    give the recorded frames and states, through make_env and split_rgb_obs."""
+    import torch
+
+    from fasa.data.demos import load_rgb_demos, rgb_demo_dir
+    from fasa.envs.maniskill import make_env, split_rgb_obs
+
+    folder = rgb_demo_dir(demos, TASK, RGB_SIDE)
+    states, frames, actions, meta = load_rgb_demos(folder)
+    seed = json.loads((folder / meta["file"]).with_suffix(".json").read_text())["episodes"][0]["reset_kwargs"]["seed"]
+    env = make_env(TASK, obs_mode="rgb", image_size=RGB_SIDE)
+    obs, _ = env.reset(seed=seed)
+    for t in range(len(actions[0]) + 1):
+        state, image = split_rgb_obs(obs)
+        np.testing.assert_array_equal(image[0], frames[0][t])
+        np.testing.assert_allclose(state[0], states[0][t], atol=1e-5)
+        if t < len(actions[0]):
+            obs, *_ = env.step(torch.from_numpy(actions[0][t])[None])
+    env.close()
+
+
 def test_rgb_policy_runs_an_episode_with_fasa(rgb_policy, tmp_path):
     policy = DiffusionPolicy.load(rgb_policy)
     assert policy.config.image_size == RGB_SIDE and policy.extra["training"]["obs_mode"] == "rgb"
