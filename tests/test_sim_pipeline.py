@@ -240,5 +240,6 @@ def test_ship_keeps_an_rgb_policy_apart_from_the_state_one(rgb_policy, tmp_path)
     manifest = json.loads((target / "manifest.json").read_text())
     assert manifest["name"] == target.name and manifest["task"] == TASK
     assert f"--obs-mode rgb --image-size {RGB_SIDE}" in manifest["commands"]["train"]
+    assert "--random-shift 2 --privileged-weight 1.0" in manifest["commands"]["train"]
     assert "--obs-mode rgb" in manifest["commands"]["data"] and manifest["demonstration_source"]["converted"] == 2
     assert (tmp_path / "results" / f"{target.name}-ddpm-100" / "summary.json").exists()

@@ -36,6 +36,10 @@ class ShipArgs:
     """Where the baseline evaluation's episodes.jsonl and summary.json are kept."""
 
 
+RGB_TRAIN_FLAGS = ("vision_feature_dim", "random_shift", "privileged_weight")
+"""TrainArgs of an rgb run that its manifest's train command repeats (older runs lack some)."""
+
+
 def ship(args: ShipArgs) -> Path:
     from fasa.bench.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
@@ -100,10 +104,10 @@ def ship(args: ShipArgs) -> Path:
             "train": (
                 f"fasa train --task {args.task}{mode_flags} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
-                + (
-                    f" --vision-feature-dim {train_args['vision_feature_dim']}"
-                    if rgb and "vision_feature_dim" in train_args
-                    else ""
+                + "".join(
+                    f" --{key.replace('_', '-')} {train_args[key]}"
+                    for key in RGB_TRAIN_FLAGS
+                    if rgb and key in train_args
                 )
             ),
             "ship": f"fasa ship --task {args.task}{mode_flags} --episodes {args.episodes} --seed {args.seed}",
