@@ -1,5 +1,6 @@
 """`fasa report` from a small fixture run (2 real PickCube episodes of a tiny policy, 3 modes)."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -24,7 +25,7 @@ def test_report_writes_markdown_and_plots(tmp_path):
     path = report(ReportArgs(dirs=(FIXTURE,), out=tmp_path))
     text = path.read_text()
     assert "# FASA evaluation report" in text
-    for png in ("fig3_PickCube-v1-ddim-4.png", "success_latency_PickCube-v1-ddim-4.png"):
+    for png in ("fig3_eval_small.png", "success_latency_eval_small.png"):
         assert f"({png})" in text
         data = (tmp_path / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -63,10 +64,28 @@ def test_report_fills_the_readme_block_and_keeps_the_rest(tmp_path):
     text = readme.read_text()
     assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{END}\nafter\n")
     assert "old numbers" not in text and "static-match (N=" in text
-    assert "](results/report/success_latency_PickCube-v1-ddim-4.png)" in text
+    assert "](results/report/success_latency_eval_small.png)" in text
     again = readme.read_text()
     report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme))
     assert readme.read_text() == again  # regenerating changes nothing
     readme.write_text("no markers")
     with pytest.raises(ValueError, match="block"):
         report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme))
+
+
+def test_two_runs_of_one_task_and_sampler_keep_their_plots_apart(tmp_path):
+    # a second run of the same task, sampler and K (as the force-free run is), without a `fasa` mode
+    variant = tmp_path / "eval_small-force-free"
+    summary, lines = load_run(FIXTURE)
+    summary["modes"] = {k: v for k, v in summary["modes"].items() if k != "fasa"} | {
+        "fasa-force-free": summary["modes"]["fasa"]
+    }
+    variant.mkdir()
+    (variant / "summary.json").write_text(json.dumps(summary))
+    renamed = [dict(x, mode="fasa-force-free") if x["mode"] == "fasa" else x for x in lines]
+    (variant / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in renamed))
+    text = report(ReportArgs(dirs=(FIXTURE, variant), out=tmp_path / "r")).read_text()
+    for stem in ("eval_small", "eval_small-force-free"):
+        assert f"(success_latency_{stem}.png)" in text and (tmp_path / "r" / f"success_latency_{stem}.png").exists()
+    # its episode trace shows its own adaptive mode
+    assert "(fig3_eval_small-force-free.png)" in text and "(`eval_small-force-free`)" in text

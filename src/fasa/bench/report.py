@@ -1,8 +1,8 @@
 """`fasa report DIR...`: tables shaped like the paper's (Table 2, Table 4) and plots.
 
 Reads the ``summary.json`` and ``episodes.jsonl`` that `fasa eval` writes; writes
-``report.md``, ``fig3_<task>.png`` (one episode's steps, bounds and signals) and
-``success_latency_<task>.png`` (every mode on the success-latency plane, static budgets as
+``report.md``, ``fig3_<run folder>.png`` (one episode's steps, bounds and signals) and
+``success_latency_<run folder>.png`` (every mode on the success-latency plane, static budgets as
 a curve) into OUT.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import tyro
 
-from fasa.bench.evaluate import EPISODES_FILE, SUMMARY_FILE
+from fasa.bench.evaluate import DIRECT_MODES, EPISODES_FILE, SUMMARY_FILE
 
 
 @dataclass(frozen=True)
@@ -50,12 +50,6 @@ def run_label(summary: dict) -> str:
     return summary["task"] if observation == "state" else f"{summary['task']} ({observation})"
 
 
-def _stem(summary: dict) -> str:
-    observation = summary.get("observation", "state")
-    task = summary["task"] if observation == "state" else f"{summary['task']}-{observation}"
-    return f"{task}-{summary['sampler']}-{summary['base_steps']}"
-
-
 def _pct(value: float) -> str:
     return f"{100 * value:.1f}"
 
@@ -83,10 +77,12 @@ def main_table(summaries: list[dict], mode: str = "fasa") -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def ablation_table(summary: dict) -> str:
+def ablation_table(summary: dict, folder: str | None = None) -> str:
     """Table 4 for one run: every mode's success (with its interval), latency, steps and speedup."""
+    source = f" (`{folder}`)" if folder else ""
     out = (
-        f"**{run_label(summary)}**, {summary['sampler']} K={summary['base_steps']}, {summary['episodes']} episodes\n\n"
+        f"**{run_label(summary)}**{source}, {summary['sampler']} K={summary['base_steps']}, "
+        f"{summary['episodes']} episodes\n\n"
         "| mode | success % | 95 % CI | Δ vs baseline (95 % CI) | mean steps | latency ms (mean / p95) "
         "| speedup | step ratio |\n|---|---|---|---|---|---|---|---|\n"
     )
@@ -238,16 +234,19 @@ def report(args: ReportArgs) -> Path:
             parts.append(f"## Success and speedup ({sampler})\n\n{table}")
     parts.append("## Per run\n")
     for (summary, lines), folder in zip(runs, finished, strict=True):
-        stem = _stem(summary)
-        parts.append(ablation_table(summary))
+        stem = folder.name  # unique per run: two runs of one task and sampler (e.g. force-free) keep apart
+        parts.append(ablation_table(summary, folder.name))
         verdicts = static_verdicts(summary, lines)
         if verdicts:
             parts.append(verdicts)
         parts.append(_provenance(summary))
         plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
         parts.append(f"![success vs latency]({plane.name})\n")
-        if any(x["mode"] == args.mode and x["episode"] == args.episode for x in lines):
-            fig = plot_episode(lines, args.mode, args.episode, out / f"fig3_{stem}.png", run_label(summary))
+        # the episode trace of --mode, or of the run's first adaptive mode where it lacks that one
+        adaptive = [m for m in summary["modes"] if m in DIRECT_MODES and m != "baseline"]
+        shown = args.mode if args.mode in summary["modes"] else (adaptive[0] if adaptive else None)
+        if any(x["mode"] == shown and x["episode"] == args.episode for x in lines):
+            fig = plot_episode(lines, shown, args.episode, out / f"fig3_{stem}.png", f"{run_label(summary)}, {shown}")
             parts.append(f"![episode trace]({fig.name})\n")
         parts.append(f"_source: `{folder}`_\n")
     path = out / "report.md"
