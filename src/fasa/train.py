@@ -240,8 +240,15 @@ def train(args: TrainArgs) -> Path:
             if all_frames is not None:
                 batch_frames = random_shift(all_frames[frame_index[index]], args.random_shift)
             batch_privileged = privileged_windows[index] if privileged_windows is not None else None
-            parts = model.losses(obs_windows[index], action_windows[index], scheduler, batch_frames, batch_privileged)
-            loss = parts["denoise"] + args.privileged_weight * parts.get("privileged", 0.0)
+            parts = model.losses(
+                obs_windows[index],
+                action_windows[index],
+                scheduler,
+                batch_frames,
+                batch_privileged,
+                args.privileged_weight,
+            )
+            loss = parts["loss"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -174,19 +174,9 @@ class DiffusionPolicy(nn.Module):
         return trajectory[0, start : start + c.act_horizon].numpy()
 
     # -- training ---------------------------------------------------------------------
-    def compute_loss(
-        self,
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        scheduler,
-        frames: torch.Tensor | None = None,
-        privileged: torch.Tensor | None = None,
-        privileged_weight: float = 1.0,
-    ) -> torch.Tensor:
-        """Training loss on a batch: the denoising loss, plus ``privileged_weight`` x the
-        auxiliary one when the policy has a privileged head (see :meth:`losses`)."""
-        parts = self.losses(obs, actions, scheduler, frames, privileged)
-        return parts["denoise"] + privileged_weight * parts.get("privileged", 0.0)
+    def compute_loss(self, *args, **kwargs) -> torch.Tensor:
+        """The training loss on a batch: ``losses(...)["loss"]`` (same arguments)."""
+        return self.losses(*args, **kwargs)["loss"]
 
     def losses(
         self,
@@ -195,11 +185,14 @@ class DiffusionPolicy(nn.Module):
         scheduler,
         frames: torch.Tensor | None = None,
         privileged: torch.Tensor | None = None,
+        privileged_weight: float = 1.0,
     ) -> dict[str, torch.Tensor]:
-        """The loss terms on a batch: obs (B, obs_horizon, obs_dim), actions (B, pred_horizon, act_dim),
+        """The training loss and its terms on a batch: obs (B, obs_horizon, obs_dim),
+        actions (B, pred_horizon, act_dim),
         for a visuomotor policy uint8 frames (B, obs_horizon, H, W, 3) (the encoder trains with the
         denoiser), and for one with a privileged head the normalized simulator state of each
-        frame (B, obs_horizon, privileged_dim), which the head regresses from the frame's feature."""
+        frame (B, obs_horizon, privileged_dim), which the head regresses from the frame's feature.
+        ``loss`` = ``denoise`` + ``privileged_weight`` x ``privileged`` (where there is a head)."""
         condition, features = self.condition(obs, frames)
         noise = torch.randn_like(actions)
         timesteps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
@@ -215,6 +208,7 @@ class DiffusionPolicy(nn.Module):
                     f"a policy with a privileged head needs privileged states of shape {expected}, got {got}"
                 )
             parts["privileged"] = F.mse_loss(self.privileged_head(features), privileged)
+        parts["loss"] = parts["denoise"] + privileged_weight * parts.get("privileged", 0.0)
         return parts
 
     # -- checkpoints ------------------------------------------------------------------
