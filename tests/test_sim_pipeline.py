@@ -240,6 +240,45 @@ def test_ship_keeps_an_rgb_policy_apart_from_the_state_one(rgb_policy, tmp_path)
     manifest = json.loads((target / "manifest.json").read_text())
     assert manifest["name"] == target.name and manifest["task"] == TASK
     assert f"--obs-mode rgb --image-size {RGB_SIDE}" in manifest["commands"]["train"]
-    assert "--random-shift 2 --privileged-weight 1.0" in manifest["commands"]["train"]
+    assert "--random-shift 2" in manifest["commands"]["train"]
+    assert "--privileged-weight 1.0" in manifest["commands"]["train"]
     assert "--obs-mode rgb" in manifest["commands"]["data"] and manifest["demonstration_source"]["converted"] == 2
     assert (tmp_path / "results" / f"{target.name}-ddpm-100" / "summary.json").exists()
+
+
+def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy, tmp_path):
+    """`--from-state-policy`: the camera fills the state dims the rgb observation lacks, and the
+    state policy's frozen denoiser acts on the completed state in the real simulator."""
+    import torch
+
+    state_policy = DiffusionPolicy.load(tiny_policy)
+    exported = train(
+        TrainArgs(
+            task=TASK,
+            demos=demos,
+            out=tmp_path / "run",
+            obs_mode="rgb",
+            image_size=RGB_SIDE,
+            from_state_policy=tiny_policy,
+            iterations=3,
+            batch_size=4,
+            warmup=1,
+        )
+    )
+    policy = DiffusionPolicy.load(exported)
+    completion = policy.config.state_completion
+    # PickCube's cube pose and the two vectors that involve it (13 dims) come from the camera
+    assert len(completion) == 42 and completion.count(-1) == 13 and completion[:18] == tuple(range(18))
+    for name, tensor in state_policy.unet.state_dict().items():
+        torch.testing.assert_close(policy.unet.state_dict()[name], tensor)  # the denoiser stayed frozen
+    assert policy.extra["training"]["state_policy"] == str(tiny_policy)
+    out = tmp_path / "eval"
+    summary = evaluate(
+        EvalArgs(task=TASK, modes=("fasa",), episodes=1, sampler="ddim", base_steps=4, policy=exported, out=out)
+    )
+    line = json.loads((out / EPISODES_FILE).read_text().splitlines()[0])
+    assert summary["modes"]["fasa"]["requests"] == len(line["steps"]) > 1
+    assert len(set(line["delta_vision"][1:])) > 1
+    with pytest.raises(ValueError, match="not a state policy"):
+        rgb_args = TrainArgs(task=TASK, demos=demos, obs_mode="rgb", image_size=RGB_SIDE, out=tmp_path / "bad")
+        train(dataclasses.replace(rgb_args, from_state_policy=exported))

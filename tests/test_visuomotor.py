@@ -159,3 +159,94 @@ def test_the_privileged_head_teaches_the_encoder_and_is_checked():
         policy.compute_loss(state, actions, scheduler, frames)
     with pytest.raises(ValueError, match="privileged_dim"):
         DiffusionPolicyConfig(obs_dim=STATE_DIM, act_dim=ACT_DIM, privileged_dim=5)  # a state policy has no head
+
+
+def completing_policy(seed=0):
+    """A visuomotor policy on a small state policy's denoiser: state dims 0-17 and 20 come from
+    the 21-d rgb state, dims 18, 19 and 21 from the camera."""
+    torch.manual_seed(seed)
+    state_config = DiffusionPolicyConfig(obs_dim=22, act_dim=ACT_DIM, down_dims=(16, 32, 64), num_inference_steps=10)
+    rng = np.random.default_rng(seed)
+    state_policy = DiffusionPolicy(state_config, obs_mean=rng.normal(size=22), obs_std=rng.uniform(0.5, 2, size=22))
+    completion = [*range(18), -1, -1, 20, -1]
+    policy = DiffusionPolicy.completing(state_policy, completion, SIDE, 24, obs_mean=np.zeros(21), obs_std=np.ones(21))
+    return state_policy, policy.eval()
+
+
+def test_a_completing_policy_feeds_the_state_policys_denoiser_the_estimated_state():
+    state_policy, policy = completing_policy()
+    assert policy.config.estimated_dims == 3 and policy.config.global_cond_dim == state_policy.config.global_cond_dim
+    for name, tensor in state_policy.unet.state_dict().items():
+        torch.testing.assert_close(policy.unet.state_dict()[name], tensor)
+    rng = np.random.default_rng(3)
+    obs = {
+        "state": rng.normal(size=(2, 21)).astype(np.float32),
+        "rgb": rng.integers(0, 256, size=(2, SIDE, SIDE, 3), dtype=np.uint8),
+    }
+    encoding = policy.encode(obs)
+    completed = encoding.condition.reshape(2, 22)
+    state = torch.from_numpy(obs["state"])
+    with torch.inference_mode():
+        features = policy.encoder(torch.from_numpy(obs["rgb"]))
+        estimate = policy.state_head(torch.cat([features, state], dim=-1))
+    # copied dims are the rgb state's, normalized as the state policy normalizes them
+    for target, source in [*((i, i) for i in range(18)), (20, 20)]:
+        expected = (state[:, source] - state_policy.obs_mean[target]) / state_policy.obs_std[target]
+        torch.testing.assert_close(completed[:, target], expected)
+    # the camera-only dims are the head's estimate, in order
+    torch.testing.assert_close(completed[:, [18, 19, 21]], estimate)
+    # FASA's visual feature is still the encoder output of the current frame
+    np.testing.assert_allclose(encoding.vision, features[-1].numpy(), rtol=1e-5, atol=1e-6)
+    assert policy.generate(encoding, 3).shape == (8, ACT_DIM)
+
+
+def test_a_completing_policy_trains_its_encoder_and_head_only(tmp_path):
+    _, policy = completing_policy()
+    policy.train()
+    frames = torch.randint(0, 256, (3, 2, SIDE, SIDE, 3), dtype=torch.uint8)
+    state, actions, scheduler = torch.randn(3, 2, 21), torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler()
+    target = torch.randn(3, 2, 3)
+    parts = policy.losses(state, actions, scheduler, frames, target, denoise=False)
+    assert set(parts) == {"estimate", "loss"}
+    parts["loss"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
+    assert all(p.grad is not None for p in policy.state_head.parameters())
+    assert not any(p.requires_grad for p in policy.unet.parameters())
+    with pytest.raises(ValueError, match="estimated dims' normalized targets of shape"):
+        policy.losses(state, actions, scheduler, frames, target[..., :2])
+    # the completion and the state normalization survive a save and load
+    policy.eval().save(tmp_path / "p")
+    loaded = DiffusionPolicy.load(tmp_path / "p")
+    assert loaded.config.state_completion == policy.config.state_completion
+    torch.testing.assert_close(loaded.completed_std, policy.completed_std.half().float())
+
+
+def test_state_completion_is_validated():
+    base = dict(obs_dim=21, act_dim=ACT_DIM, image_size=SIDE)
+    with pytest.raises(ValueError, match="at least one"):
+        DiffusionPolicyConfig(**base, state_completion=list(range(21)))
+    with pytest.raises(ValueError, match="rgb state dims 0..20"):
+        DiffusionPolicyConfig(**base, state_completion=[*range(18), 21, -1])
+    with pytest.raises(ValueError, match="proprio dims first"):
+        DiffusionPolicyConfig(**base, state_completion=[*range(1, 19), -1])
+    with pytest.raises(ValueError, match="visuomotor"):
+        DiffusionPolicyConfig(obs_dim=21, act_dim=ACT_DIM, state_completion=[*range(18), -1])
+
+
+def test_spatial_softmax_reads_where_a_spot_is():
+    from fasa.policies.diffusion_policy.vision import PlainConvEncoder, SpatialSoftmax
+
+    pool = SpatialSoftmax(channels=1, keypoints=1)
+    with torch.no_grad():
+        pool.to_maps.weight.fill_(1.0)
+        pool.to_maps.bias.zero_()
+    image = torch.zeros(1, 1, 9, 17)
+    image[0, 0, 2, 12] = 50.0  # a sharp spot: row 2 of 9, column 12 of 17
+    x, y = pool(image)[0].tolist()
+    assert x == pytest.approx(-1 + 2 * 12 / 16, abs=1e-4) and y == pytest.approx(-1 + 2 * 2 / 8, abs=1e-4)
+    # the keypoint encoder keeps its last map's resolution and feeds 2 numbers per keypoint on
+    encoder = PlainConvEncoder(32, feature_dim=10, channels=(8, 16), keypoints=6)
+    assert encoder(torch.zeros(3, 32, 32, 3, dtype=torch.uint8)).shape == (3, 10)
+    assert encoder.project[1].in_features == 12
+    with pytest.raises(ValueError, match="encoder_keypoints"):
+        DiffusionPolicyConfig(obs_dim=29, act_dim=4, image_size=64, encoder_keypoints=-1)

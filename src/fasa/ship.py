@@ -37,7 +37,28 @@ class ShipArgs:
 
 
 RGB_TRAIN_FLAGS = ("vision_feature_dim", "random_shift", "privileged_weight")
-"""TrainArgs of an rgb run that its manifest's train command repeats (older runs lack some)."""
+"""TrainArgs of an rgb run that its manifest's train command always repeats (older runs lack some)."""
+STATED_TRAIN_FLAGS = ("task", "obs_mode", "image_size", "iterations", "batch_size", "threads", "demos", "out")
+"""TrainArgs the train command states anyway, or that name this machine's folders."""
+
+
+def train_flags(train_args: dict, rgb: bool) -> str:
+    """The flags that repeat a run's TrainArgs: the rgb ones, and any other that left its default."""
+    from dataclasses import fields
+
+    from fasa.train import TrainArgs
+
+    flags = []
+    for field in fields(TrainArgs):
+        key = field.name
+        if key not in train_args or key in STATED_TRAIN_FLAGS:
+            continue
+        value, default = train_args[key], field.default
+        as_default = list(default) if isinstance(default, tuple) else default
+        if (rgb and key in RGB_TRAIN_FLAGS) or value != as_default:
+            text = " ".join(str(v) for v in value) if isinstance(value, list) else str(value)
+            flags.append(f" --{key.replace('_', '-')} {text}")
+    return "".join(flags)
 
 
 def ship(args: ShipArgs) -> Path:
@@ -104,11 +125,7 @@ def ship(args: ShipArgs) -> Path:
             "train": (
                 f"fasa train --task {args.task}{mode_flags} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
-                + "".join(
-                    f" --{key.replace('_', '-')} {train_args[key]}"
-                    for key in RGB_TRAIN_FLAGS
-                    if rgb and key in train_args
-                )
+                + train_flags(train_args, rgb)
             ),
             "ship": f"fasa ship --task {args.task}{mode_flags} --episodes {args.episodes} --seed {args.seed}",
             "baseline_eval": eval_command,

@@ -62,11 +62,21 @@ class TrainArgs:
     vision_feature_dim: int = 256
     """Width of an rgb policy's image feature (ManiSkill3's baseline: 256). The denoiser's
     FiLM layers grow with it: 256 makes a 12.9 MiB fp16 checkpoint, 64 a 9.5 MiB one."""
+    encoder_keypoints: int = 0
+    """rgb only: pool the encoder's last map with a spatial softmax of this many keypoints
+    instead of flattening it (0, ManiSkill3's baseline). Keypoints move with the objects, so
+    they carry positions the 100 demonstrations' few placements cannot teach a flat map."""
     privileged_weight: float = 1.0
     """rgb only: weight of an auxiliary loss in which a linear head regresses the simulator's
     object, goal and tool poses (the state demonstrations' non-proprio part) from each frame's
     feature, so the encoder learns where things are; 0 = none, as the first rgb run had.
     Sampling never uses the head."""
+    from_state_policy: Path | None = None
+    """rgb only: build the visuomotor policy on this trained state policy of the same task
+    (e.g. checkpoints/PickCube-v1): its denoiser stays frozen and conditions on the state it
+    was trained on, whose camera-only dims (the object's pose) a linear head estimates from the
+    encoder's feature and the rgb state. Only the encoder and head train, on the simulator's
+    state as the target (no U-Net in the step: several times cheaper than end to end)."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
@@ -84,6 +94,8 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.privileged_weight must be >= 0, got {self.privileged_weight=}")
         if self.obs_mode not in ("state", "rgb"):
             raise ValueError(f"TrainArgs.obs_mode must be 'state' or 'rgb', got {self.obs_mode=}")
+        if self.from_state_policy is not None and self.obs_mode != "rgb":
+            raise ValueError(f"TrainArgs.from_state_policy builds an rgb policy; got {self.obs_mode=}")
         if not 0 < self.ema_max < 1:
             raise ValueError(f"TrainArgs.ema_max must be in (0, 1), got {self.ema_max=}")
 
@@ -178,10 +190,12 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     run = args.run_dir
     run.mkdir(parents=True, exist_ok=True)
-    frames = privileged = None
+    frames = privileged = full_states = None
     if args.obs_mode == "rgb":
         observations, frames, actions, demo_meta = load_rgb_demos(args.demo_folder)
-        if args.privileged_weight > 0:
+        if args.from_state_policy is not None:
+            full_states = load_privileged_states(args.demo_folder, demo_dir(args.demos, args.task))
+        elif args.privileged_weight > 0:
             states = load_privileged_states(args.demo_folder, demo_dir(args.demos, args.task))
             privileged = [state[:, 2 * DiffusionPolicyConfig.num_joints :] for state in states]
     else:
@@ -192,18 +206,32 @@ def train(args: TrainArgs) -> Path:
         observations, actions = observations[: args.num_demos], actions[: args.num_demos]
         frames = frames[: args.num_demos] if frames is not None else None
         privileged = privileged[: args.num_demos] if privileged is not None else None
+        full_states = full_states[: args.num_demos] if full_states is not None else None
 
-    config = DiffusionPolicyConfig(
-        obs_dim=observations[0].shape[1],
-        act_dim=actions[0].shape[1],
-        down_dims=args.down_dims,
-        image_size=args.image_size if args.obs_mode == "rgb" else None,
-        vision_feature_dim=args.vision_feature_dim,
-        privileged_dim=privileged[0].shape[1] if privileged is not None else 0,
-    )
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
-    model = DiffusionPolicy(config, obs_mean=stacked.mean(0), obs_std=stacked.std(0))
+    if full_states is not None:
+        model = _completing_policy(args, observations, full_states, stacked)
+        config = model.config
+        # the head's targets: the camera-only dims, normalized as the frozen denoiser reads them
+        estimated = model._estimated_at.numpy()
+        world = np.concatenate(full_states)[:, estimated]
+        privileged = [
+            ((world - model.completed_mean.numpy()[estimated]) / model.completed_std.numpy()[estimated]).astype(
+                np.float32
+            )
+        ]
+    else:
+        config = DiffusionPolicyConfig(
+            obs_dim=observations[0].shape[1],
+            act_dim=actions[0].shape[1],
+            down_dims=args.down_dims,
+            image_size=args.image_size if args.obs_mode == "rgb" else None,
+            vision_feature_dim=args.vision_feature_dim,
+            encoder_keypoints=args.encoder_keypoints if args.obs_mode == "rgb" else 0,
+            privileged_dim=privileged[0].shape[1] if privileged is not None else 0,
+        )
+        model = DiffusionPolicy(config, obs_mean=stacked.mean(0), obs_std=stacked.std(0))
     frame_index, action_index, past_end = window_indices(
         [len(a) for a in actions], config.obs_horizon, config.pred_horizon, config.act_horizon
     )
@@ -212,13 +240,16 @@ def train(args: TrainArgs) -> Path:
     action_windows = torch.from_numpy(action_chunks(actions, action_index, past_end, config.delta_action_dims))
     all_frames = torch.from_numpy(np.concatenate(frames)) if frames is not None else None
     privileged_windows = None
-    if privileged is not None:
+    if full_states is not None:
+        privileged_windows = torch.from_numpy(privileged[0][frame_index])
+    elif privileged is not None:
         world = np.concatenate(privileged)
         scale = np.maximum(world.std(0), MIN_STD)
         privileged_windows = torch.from_numpy(((world - world.mean(0)) / scale)[frame_index].astype(np.float32))
     frame_index = torch.from_numpy(frame_index)
     scheduler = model.noise_scheduler("ddpm")
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=args.lr, weight_decay=args.weight_decay)
     ema = EMA(model, args.ema_power, args.ema_max)
 
     state_path = run / STATE_FILE
@@ -247,6 +278,7 @@ def train(args: TrainArgs) -> Path:
                 batch_frames,
                 batch_privileged,
                 args.privileged_weight,
+                denoise=full_states is None,  # a completing policy's denoiser is frozen
             )
             loss = parts["loss"]
             optimizer.zero_grad(set_to_none=True)
@@ -259,11 +291,7 @@ def train(args: TrainArgs) -> Path:
             bar.set_postfix(loss=f"{loss.item():.4f}")
             if step % 50 == 0:
                 record = {"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}
-                if "privileged" in parts:
-                    record |= {
-                        "denoise": round(parts["denoise"].item(), 6),
-                        "privileged": round(parts["privileged"].item(), 6),
-                    }
+                record |= {key: round(value.item(), 6) for key, value in parts.items() if key != "loss"}
                 log.write(json.dumps(record) + "\n")
                 log.flush()
             if step % args.checkpoint_every == 0 or step == args.iterations:
@@ -286,7 +314,8 @@ def train(args: TrainArgs) -> Path:
             "iterations": args.iterations,
             "batch_size": args.batch_size,
             "random_shift": args.random_shift,
-            "privileged_weight": args.privileged_weight if privileged is not None else 0.0,
+            "privileged_weight": args.privileged_weight if privileged is not None and full_states is None else 0.0,
+            "state_policy": str(args.from_state_policy) if full_states is not None else None,
             "train_seconds": round(train_seconds, 1),
             "torch_threads": torch.get_num_threads(),
             "demo_meta": demo_meta,
@@ -295,6 +324,34 @@ def train(args: TrainArgs) -> Path:
     policy.save(export, extra=extra)
     print(f"exported EMA policy to {export} ({train_seconds / 60:.1f} min of training)")
     return export
+
+
+def _completing_policy(
+    args: TrainArgs, observations: list[np.ndarray], full_states: list[np.ndarray], stacked: np.ndarray
+) -> DiffusionPolicy:
+    """The rgb policy on ``args.from_state_policy``'s frozen denoiser (untrained encoder and head)."""
+    from fasa.data.demos import match_state_dims
+
+    state_policy = DiffusionPolicy.load(args.from_state_policy)
+    trained_on = getattr(state_policy, "extra", {}).get("training", {}).get("task")
+    if trained_on not in (None, args.task):
+        raise ValueError(f"{args.from_state_policy} was trained on {trained_on!r}, not {args.task!r}")
+    if state_policy.config.uses_images or state_policy.config.obs_dim != full_states[0].shape[1]:
+        raise ValueError(
+            f"{args.from_state_policy} is not a state policy of {args.task}'s {full_states[0].shape[1]}-d state "
+            f"(its obs_dim is {state_policy.config.obs_dim}, image_size {state_policy.config.image_size})"
+        )
+    completion = match_state_dims(observations, full_states)
+    print(f"state completion: {completion.count(-1)} of {len(completion)} state dims come from the camera")
+    return DiffusionPolicy.completing(
+        state_policy,
+        completion,
+        args.image_size,
+        args.vision_feature_dim,
+        stacked.mean(0),
+        stacked.std(0),
+        encoder_keypoints=args.encoder_keypoints,
+    )
 
 
 def main(args: TrainArgs) -> None:

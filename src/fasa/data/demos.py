@@ -266,6 +266,25 @@ def load_privileged_states(rgb_folder: Path, state_folder: Path) -> list[np.ndar
     return states
 
 
+def match_state_dims(rgb_states: list[np.ndarray], full_states: list[np.ndarray], atol: float = 1e-5) -> list[int]:
+    """For each dim of the flat state observations, the rgb state dim that equals it in every
+    frame (-1 where none does: what only the camera shows, such as the object's pose).
+
+    Both lists hold the same episodes step for step (``load_privileged_states``). Matching by
+    value keeps the layouts' key orders out of the code: the rgb state is sorted by key, the
+    flat state is in the task's own order.
+    """
+    rgb, full = np.concatenate(rgb_states), np.concatenate(full_states)
+    if len(rgb) != len(full):
+        raise ValueError(f"the two state sets differ in length ({len(rgb)} vs {len(full)} frames)")
+    matches = []
+    for column in full.T:
+        error = np.abs(rgb - column[:, None]).max(axis=0)
+        best = int(error.argmin())
+        matches.append(best if error[best] <= atol else -1)
+    return matches
+
+
 def _read_group(group) -> dict:
     import h5py
 

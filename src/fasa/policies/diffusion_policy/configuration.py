@@ -41,10 +41,19 @@ class DiffusionPolicyConfig:
     """Width of the image encoder's output (ManiSkill3's RGB baseline: 256)."""
     encoder_channels: tuple[int, ...] = (16, 32, 64, 128)
     """Channels of the encoder's 3x3 conv + 2x2 max-pool stages."""
+    encoder_keypoints: int = 0
+    """0: the encoder flattens its last map into the feature's linear layer (ManiSkill3's
+    baseline); > 0: a spatial softmax of this many keypoints replaces the flatten."""
     privileged_dim: int = 0
     """Visuomotor only: width of the simulator state that a linear head regresses from each
     frame's feature while training (an auxiliary loss that teaches the encoder where the
     objects are); 0 = no head. Sampling never uses it."""
+    state_completion: tuple[int, ...] | None = None
+    """Visuomotor only: condition the denoiser on a completed state instead of [feature, state].
+    One entry per dim of that state (a state policy's observation layout): the index of the rgb
+    state dim it copies, or -1 where a linear head estimates it from the frame's feature and the
+    rgb state (the object pose the camera shows). Lets a state policy's trained denoiser serve an
+    rgb policy: only the encoder and the head learn (`fasa train --from-state-policy`)."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
@@ -57,8 +66,27 @@ class DiffusionPolicyConfig:
                 raise ValueError(
                     f"image_size must be a multiple of {2**stages} for {self.encoder_channels=}, got {self.image_size=}"
                 )
+            if self.encoder_keypoints < 0:
+                raise ValueError(f"encoder_keypoints must be >= 0, got {self.encoder_keypoints=}")
             if self.vision_feature_dim < 1:
                 raise ValueError(f"vision_feature_dim must be >= 1, got {self.vision_feature_dim=}")
+        if self.state_completion is not None:
+            self.state_completion = tuple(int(i) for i in self.state_completion)
+            if self.image_size is None or self.privileged_dim:
+                raise ValueError(
+                    "state_completion needs a visuomotor policy without a privileged head, "
+                    f"got {self.image_size=}, {self.privileged_dim=}"
+                )
+            if any(not -1 <= i < self.obs_dim for i in self.state_completion) or not self.estimated_dims:
+                raise ValueError(
+                    f"state_completion entries must be -1 (estimated, at least one) or rgb state dims "
+                    f"0..{self.obs_dim - 1}, got {self.state_completion=}"
+                )
+            if list(self.state_completion[: 2 * self.num_joints]) != list(range(2 * self.num_joints)):
+                raise ValueError(
+                    f"state_completion must copy the {2 * self.num_joints} proprio dims first, "
+                    f"got {self.state_completion[: 2 * self.num_joints]}"
+                )
         if self.privileged_dim < 0 or (self.privileged_dim and self.image_size is None):
             raise ValueError(
                 "privileged_dim must be 0, or > 0 for a visuomotor policy, "
@@ -99,8 +127,15 @@ class DiffusionPolicyConfig:
         return self.image_size is not None
 
     @property
+    def estimated_dims(self) -> int:
+        """Completed-state dims the head estimates (0 without state_completion)."""
+        return sum(1 for i in self.state_completion or () if i < 0)
+
+    @property
     def frame_dim(self) -> int:
-        """Condition entries per observed frame: the state, plus the image feature."""
+        """Condition entries per observed frame: the state, plus the image feature, or the completed state."""
+        if self.state_completion is not None:
+            return len(self.state_completion)
         return self.obs_dim + (self.vision_feature_dim if self.uses_images else 0)
 
     @property
@@ -111,6 +146,8 @@ class DiffusionPolicyConfig:
         data = asdict(self)
         data["down_dims"] = list(self.down_dims)
         data["encoder_channels"] = list(self.encoder_channels)
+        if self.state_completion is not None:
+            data["state_completion"] = list(self.state_completion)
         return data
 
     @classmethod

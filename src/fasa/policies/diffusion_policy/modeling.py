@@ -43,7 +43,9 @@ class DiffusionPolicy(nn.Module):
         mean = torch.zeros(config.obs_dim) if obs_mean is None else torch.as_tensor(obs_mean, dtype=torch.float32)
         std = torch.ones(config.obs_dim) if obs_std is None else torch.as_tensor(obs_std, dtype=torch.float32)
         self.encoder = (
-            PlainConvEncoder(config.image_size, config.vision_feature_dim, config.encoder_channels)
+            PlainConvEncoder(
+                config.image_size, config.vision_feature_dim, config.encoder_channels, config.encoder_keypoints
+            )
             if config.uses_images
             else None
         )
@@ -52,6 +54,21 @@ class DiffusionPolicy(nn.Module):
         )
         self.register_buffer("obs_mean", mean.clone())
         self.register_buffer("obs_std", std.clamp_min(MIN_STD).clone())
+        self.state_head = None
+        if config.state_completion is not None:
+            # the completed state is normalized as the state policy whose denoiser reads it was
+            width = len(config.state_completion)
+            self.state_head = nn.Linear(config.vision_feature_dim + config.obs_dim, config.estimated_dims)
+            self.register_buffer("completed_mean", torch.zeros(width))
+            self.register_buffer("completed_std", torch.ones(width))
+            source = torch.tensor(config.state_completion)
+            copied, estimated = torch.nonzero(source >= 0)[:, 0], torch.nonzero(source < 0)[:, 0]
+            # cat([copied dims, estimated dims])[..., order] puts every dim back in its place
+            order = torch.argsort(torch.cat([copied, estimated]))
+            self.register_buffer("_copy_from", source[copied], persistent=False)
+            self.register_buffer("_copied_at", copied, persistent=False)
+            self.register_buffer("_estimated_at", estimated, persistent=False)
+            self.register_buffer("_order", order, persistent=False)
         self.use_sampler("ddpm", config.num_inference_steps)
         self._traced_unet: torch.jit.ScriptModule | None = None
 
@@ -119,7 +136,20 @@ class DiffusionPolicy(nn.Module):
             raise ValueError("a visuomotor policy needs camera frames")
         batch, horizon = frames.shape[:2]
         features = self.encoder(frames.reshape(batch * horizon, *frames.shape[2:])).reshape(batch, horizon, -1)
-        return torch.cat([features, normalized], dim=-1).flatten(1), features
+        if self.state_head is None:
+            return torch.cat([features, normalized], dim=-1).flatten(1), features
+        return self.complete_state(state, features, normalized).flatten(1), features
+
+    def estimate_state(self, features: torch.Tensor, normalized: torch.Tensor) -> torch.Tensor:
+        """The head's estimate of the completed state's missing dims, in its normalized units."""
+        return self.state_head(torch.cat([features, normalized], dim=-1))
+
+    def complete_state(self, state: torch.Tensor, features: torch.Tensor, normalized: torch.Tensor) -> torch.Tensor:
+        """The normalized completed state (B, T, len(state_completion)): copied dims from the
+        rgb state, the rest estimated from each frame's feature."""
+        copied = state[..., self._copy_from]
+        copied = (copied - self.completed_mean[self._copied_at]) / self.completed_std[self._copied_at]
+        return torch.cat([copied, self.estimate_state(features, normalized)], dim=-1)[..., self._order]
 
     @torch.inference_mode()
     def encode(self, observation: np.ndarray | dict) -> Encoding:
@@ -186,20 +216,36 @@ class DiffusionPolicy(nn.Module):
         frames: torch.Tensor | None = None,
         privileged: torch.Tensor | None = None,
         privileged_weight: float = 1.0,
+        denoise: bool = True,
     ) -> dict[str, torch.Tensor]:
         """The training loss and its terms on a batch: obs (B, obs_horizon, obs_dim),
         actions (B, pred_horizon, act_dim),
         for a visuomotor policy uint8 frames (B, obs_horizon, H, W, 3) (the encoder trains with the
         denoiser), and for one with a privileged head the normalized simulator state of each
         frame (B, obs_horizon, privileged_dim), which the head regresses from the frame's feature.
-        ``loss`` = ``denoise`` + ``privileged_weight`` x ``privileged`` (where there is a head)."""
+        ``loss`` = ``denoise`` + ``privileged_weight`` x ``privileged`` (where there is a head).
+        A state-completing policy takes in ``privileged`` the normalized targets of its estimated
+        dims (B, obs_horizon, estimated_dims) and adds ``estimate``, its head's error, the same way;
+        ``denoise=False`` skips the U-Net (training the encoder and head alone)."""
         condition, features = self.condition(obs, frames)
-        noise = torch.randn_like(actions)
-        timesteps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
-        noisy = scheduler.add_noise(actions, noise, timesteps)
-        prediction = self.unet(noisy, timesteps, condition)
-        target = noise if self.config.prediction_type == "epsilon" else actions
-        parts = {"denoise": F.mse_loss(prediction, target)}
+        parts = {}
+        if denoise:
+            noise = torch.randn_like(actions)
+            timesteps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
+            noisy = scheduler.add_noise(actions, noise, timesteps)
+            prediction = self.unet(noisy, timesteps, condition)
+            target = noise if self.config.prediction_type == "epsilon" else actions
+            parts["denoise"] = F.mse_loss(prediction, target)
+        if self.state_head is not None:
+            expected = (*features.shape[:2], self.config.estimated_dims)
+            if privileged is None or tuple(privileged.shape) != expected:
+                got = None if privileged is None else tuple(privileged.shape)
+                raise ValueError(
+                    f"a state-completing policy needs the estimated dims' normalized targets of shape {expected}, "
+                    f"got {got}"
+                )
+            normalized = (obs - self.obs_mean) / self.obs_std
+            parts["estimate"] = F.mse_loss(self.estimate_state(features, normalized), privileged)
         if self.privileged_head is not None:
             expected = (*features.shape[:2], self.config.privileged_dim)
             if privileged is None or tuple(privileged.shape) != expected:
@@ -208,8 +254,51 @@ class DiffusionPolicy(nn.Module):
                     f"a policy with a privileged head needs privileged states of shape {expected}, got {got}"
                 )
             parts["privileged"] = F.mse_loss(self.privileged_head(features), privileged)
-        parts["loss"] = parts["denoise"] + privileged_weight * parts.get("privileged", 0.0)
+        auxiliary = parts.get("privileged", parts.get("estimate", 0.0))
+        parts["loss"] = parts.get("denoise", 0.0) + privileged_weight * auxiliary
         return parts
+
+    @classmethod
+    def completing(
+        cls,
+        state_policy: DiffusionPolicy,
+        state_completion: list[int],
+        image_size: int,
+        vision_feature_dim: int,
+        obs_mean: np.ndarray,
+        obs_std: np.ndarray,
+        encoder_keypoints: int = 0,
+    ) -> DiffusionPolicy:
+        """A visuomotor policy on ``state_policy``'s denoiser: its encoder and head (untrained)
+        fill the state dims that ``state_completion`` marks -1 from the camera.
+
+        The U-Net's weights and the completed state's normalization are the state policy's and
+        stay frozen; ``obs_mean``/``obs_std`` normalize the rgb state (``len(obs_mean)`` dims).
+        """
+        source = state_policy.config
+        if source.uses_images:
+            raise ValueError("completing() builds on a state policy, got a visuomotor one")
+        if len(state_completion) != source.obs_dim:
+            raise ValueError(
+                f"state_completion has {len(state_completion)} entries, the state policy's obs_dim is {source.obs_dim}"
+            )
+        settings = {k: v for k, v in source.to_dict().items() if k not in ("obs_dim", "extra")}
+        config = DiffusionPolicyConfig(
+            **settings
+            | {
+                "obs_dim": len(obs_mean),
+                "image_size": image_size,
+                "vision_feature_dim": vision_feature_dim,
+                "encoder_keypoints": encoder_keypoints,
+                "state_completion": tuple(state_completion),
+            }
+        )
+        policy = cls(config, obs_mean=obs_mean, obs_std=obs_std)
+        policy.unet.load_state_dict(state_policy.unet.state_dict())
+        policy.unet.requires_grad_(False)
+        policy.completed_mean.copy_(state_policy.obs_mean)
+        policy.completed_std.copy_(state_policy.obs_std)
+        return policy
 
     # -- checkpoints ------------------------------------------------------------------
     def save(self, directory: str | Path, extra: dict | None = None, half: bool = True) -> None:

@@ -11,17 +11,57 @@ import torch
 from torch import nn
 
 
+class SpatialSoftmax(nn.Module):
+    """Keypoints: a 1x1 conv to ``keypoints`` maps, each softmaxed over the image, and the
+    expected (x, y) of each, in [-1, 1] (robomimic's and Diffusion Policy's image pooling).
+
+    Where a flattened map must learn every object position from the demonstrations' few
+    placements, an expected coordinate moves with the object by construction.
+    """
+
+    def __init__(self, channels: int, keypoints: int) -> None:
+        super().__init__()
+        self.to_maps = nn.Conv2d(channels, keypoints, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        maps = self.to_maps(x)
+        batch, keypoints, height, width = maps.shape
+        weights = maps.flatten(2).softmax(-1).reshape(batch, keypoints, height, width)
+        ys = torch.linspace(-1, 1, height, device=x.device)
+        xs = torch.linspace(-1, 1, width, device=x.device)
+        expected_x = (weights.sum(2) * xs).sum(-1)
+        expected_y = (weights.sum(3) * ys).sum(-1)
+        return torch.cat([expected_x, expected_y], dim=-1)
+
+
 class PlainConvEncoder(nn.Module):
-    def __init__(self, image_size: int, feature_dim: int = 256, channels: tuple[int, ...] = (16, 32, 64, 128)) -> None:
+    """``keypoints`` = 0: ManiSkill3's baseline (flatten the last map into a linear layer);
+    > 0: the last stage keeps its resolution and a spatial softmax of that many keypoints
+    feeds the linear layer instead (same convs, same cost)."""
+
+    def __init__(
+        self,
+        image_size: int,
+        feature_dim: int = 256,
+        channels: tuple[int, ...] = (16, 32, 64, 128),
+        keypoints: int = 0,
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         width = 3
-        for out in channels:
-            layers += [nn.Conv2d(width, out, 3, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+        for stage, out in enumerate(channels):
+            layers += [nn.Conv2d(width, out, 3, padding=1), nn.ReLU(inplace=True)]
+            if not (keypoints and stage == len(channels) - 1):
+                layers.append(nn.MaxPool2d(2))
             width = out
         self.convs = nn.Sequential(*layers)
-        side = image_size // 2 ** len(channels)
-        self.project = nn.Sequential(nn.Flatten(), nn.Linear(width * side * side, feature_dim), nn.ReLU())
+        if keypoints:
+            self.project = nn.Sequential(
+                SpatialSoftmax(width, keypoints), nn.Linear(2 * keypoints, feature_dim), nn.ReLU()
+            )
+        else:
+            side = image_size // 2 ** len(channels)
+            self.project = nn.Sequential(nn.Flatten(), nn.Linear(width * side * side, feature_dim), nn.ReLU())
         self.image_size = image_size
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,33 @@
+"""`fasa ship`'s manifest repeats the training command that made the policy."""
+
+from dataclasses import asdict
+from pathlib import Path
+
+from fasa.ship import train_flags
+from fasa.train import TrainArgs
+
+
+def as_json(args: TrainArgs) -> dict:
+    values = asdict(args)
+    return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+
+
+def test_the_train_command_repeats_what_left_its_default():
+    assert train_flags(as_json(TrainArgs()), rgb=False) == ""
+    changed = TrainArgs(lr=3e-4, down_dims=(16, 32, 64), out=Path("runs/x"), iterations=10)
+    # iterations are stated anyway and the run folder names this machine's: neither repeats
+    assert train_flags(as_json(changed), rgb=False) == " --lr 0.0003 --down-dims 16 32 64"
+
+
+def test_an_rgb_command_always_states_its_encoder_settings():
+    args = TrainArgs(obs_mode="rgb", from_state_policy=Path("checkpoints/PickCube-v1"))
+    flags = train_flags(as_json(args), rgb=True)
+    assert flags == (
+        " --random-shift 0 --vision-feature-dim 256 --privileged-weight 1.0 --from-state-policy checkpoints/PickCube-v1"
+    )
+
+
+def test_older_runs_without_newer_flags_still_ship():
+    newer = ("privileged_weight", "from_state_policy")
+    old = {k: v for k, v in as_json(TrainArgs(obs_mode="rgb")).items() if k not in newer}
+    assert train_flags(old, rgb=True) == " --random-shift 0 --vision-feature-dim 256"
