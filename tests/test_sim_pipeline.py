@@ -267,8 +267,9 @@ def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy
     )
     policy = DiffusionPolicy.load(exported)
     completion = policy.config.state_completion
-    # PickCube's cube pose and the two vectors that involve it (13 dims) come from the camera
-    assert len(completion) == 42 and completion.count(-1) == 13 and completion[:18] == tuple(range(18))
+    # PickCube's cube pose comes from the camera, the two vectors that involve it follow from it
+    assert len(completion) == 42 and completion[:18] == tuple(range(18))
+    assert completion[29:] == (-1,) * 7 + (-2,) * 6
     for name, tensor in state_policy.unet.state_dict().items():
         torch.testing.assert_close(policy.unet.state_dict()[name], tensor)  # the denoiser stayed frozen
     assert policy.extra["training"]["state_policy"] == str(tiny_policy)

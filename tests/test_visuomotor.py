@@ -163,19 +163,21 @@ def test_the_privileged_head_teaches_the_encoder_and_is_checked():
 
 def completing_policy(seed=0):
     """A visuomotor policy on a small state policy's denoiser: state dims 0-17 and 20 come from
-    the 21-d rgb state, dims 18, 19 and 21 from the camera."""
+    the 21-d rgb state, dims 18 and 19 from the camera, dim 21 follows from them."""
     torch.manual_seed(seed)
     state_config = DiffusionPolicyConfig(obs_dim=22, act_dim=ACT_DIM, down_dims=(16, 32, 64), num_inference_steps=10)
     rng = np.random.default_rng(seed)
     state_policy = DiffusionPolicy(state_config, obs_mean=rng.normal(size=22), obs_std=rng.uniform(0.5, 2, size=22))
-    completion = [*range(18), -1, -1, 20, -1]
+    completion = [*range(18), -1, -1, 20, -2]
     policy = DiffusionPolicy.completing(state_policy, completion, SIDE, 24, obs_mean=np.zeros(21), obs_std=np.ones(21))
+    policy.derived_weight[0, 3], policy.derived_weight[0, 21], policy.derived_bias[0] = 2.0, -1.0, 0.5
     return state_policy, policy.eval()
 
 
 def test_a_completing_policy_feeds_the_state_policys_denoiser_the_estimated_state():
     state_policy, policy = completing_policy()
-    assert policy.config.estimated_dims == 3 and policy.config.global_cond_dim == state_policy.config.global_cond_dim
+    c = policy.config
+    assert (c.estimated_dims, c.derived_dims, c.global_cond_dim) == (2, 1, state_policy.config.global_cond_dim)
     for name, tensor in state_policy.unet.state_dict().items():
         torch.testing.assert_close(policy.unet.state_dict()[name], tensor)
     rng = np.random.default_rng(3)
@@ -193,8 +195,10 @@ def test_a_completing_policy_feeds_the_state_policys_denoiser_the_estimated_stat
     for target, source in [*((i, i) for i in range(18)), (20, 20)]:
         expected = (state[:, source] - state_policy.obs_mean[target]) / state_policy.obs_std[target]
         torch.testing.assert_close(completed[:, target], expected)
-    # the camera-only dims are the head's estimate, in order
-    torch.testing.assert_close(completed[:, [18, 19, 21]], estimate)
+    # the camera-only dims are the head's estimate, in order, and the derived one follows from
+    # them and the rgb state: 2 x rgb state dim 3 - the first estimate + 0.5 (normalized units)
+    torch.testing.assert_close(completed[:, [18, 19]], estimate)
+    torch.testing.assert_close(completed[:, 21], 2 * state[:, 3] - estimate[:, 0] + 0.5)
     # FASA's visual feature is still the encoder output of the current frame
     np.testing.assert_allclose(encoding.vision, features[-1].numpy(), rtol=1e-5, atol=1e-6)
     assert policy.generate(encoding, 3).shape == (8, ACT_DIM)
@@ -205,7 +209,7 @@ def test_a_completing_policy_trains_its_encoder_and_head_only(tmp_path):
     policy.train()
     frames = torch.randint(0, 256, (3, 2, SIDE, SIDE, 3), dtype=torch.uint8)
     state, actions, scheduler = torch.randn(3, 2, 21), torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler()
-    target = torch.randn(3, 2, 3)
+    target = torch.randn(3, 2, 2)
     parts = policy.losses(state, actions, scheduler, frames, target, denoise=False)
     assert set(parts) == {"estimate", "loss"}
     parts["loss"].backward()
@@ -213,12 +217,13 @@ def test_a_completing_policy_trains_its_encoder_and_head_only(tmp_path):
     assert all(p.grad is not None for p in policy.state_head.parameters())
     assert not any(p.requires_grad for p in policy.unet.parameters())
     with pytest.raises(ValueError, match="estimated dims' normalized targets of shape"):
-        policy.losses(state, actions, scheduler, frames, target[..., :2])
+        policy.losses(state, actions, scheduler, frames, target[..., :1])
     # the completion and the state normalization survive a save and load
     policy.eval().save(tmp_path / "p")
     loaded = DiffusionPolicy.load(tmp_path / "p")
     assert loaded.config.state_completion == policy.config.state_completion
     torch.testing.assert_close(loaded.completed_std, policy.completed_std.half().float())
+    torch.testing.assert_close(loaded.derived_weight, policy.derived_weight)
 
 
 def test_state_completion_is_validated():
@@ -250,3 +255,20 @@ def test_spatial_softmax_reads_where_a_spot_is():
     assert encoder.project[1].in_features == 12
     with pytest.raises(ValueError, match="encoder_keypoints"):
         DiffusionPolicyConfig(obs_dim=29, act_dim=4, image_size=64, encoder_keypoints=-1)
+
+
+def test_derived_dims_are_found_by_exact_linear_fits():
+    from fasa.data.demos import find_derived_dims, match_state_dims
+
+    rng = np.random.default_rng(0)
+    rgb = [rng.normal(size=(30, 4)) for _ in range(3)]  # the rgb state: 4 dims
+    cube = [rng.normal(size=(30, 2)) for _ in range(3)]  # what only the camera shows
+    # the full state: rgb dims 2 and 0, the cube, then rgb dim 1 - cube x (a derived vector)
+    full = [np.column_stack([r[:, 2], r[:, 0], c, r[:, 1] - c[:, 0]]) for r, c in zip(rgb, cube, strict=True)]
+    matched = match_state_dims(rgb, full)
+    assert matched == [2, 0, -1, -1, -1]
+    completion, weight, bias = find_derived_dims(rgb, full, matched)
+    assert completion == [2, 0, -1, -1, -2]
+    # derived = A @ [rgb state, estimated dims] + k: rgb dim 1 minus the first estimated dim
+    np.testing.assert_allclose(weight, [[0, 1, 0, 0, -1, 0]], atol=1e-9)
+    np.testing.assert_allclose(bias, [0], atol=1e-9)

@@ -330,7 +330,7 @@ def _completing_policy(
     args: TrainArgs, observations: list[np.ndarray], full_states: list[np.ndarray], stacked: np.ndarray
 ) -> DiffusionPolicy:
     """The rgb policy on ``args.from_state_policy``'s frozen denoiser (untrained encoder and head)."""
-    from fasa.data.demos import match_state_dims
+    from fasa.data.demos import find_derived_dims, match_state_dims
 
     state_policy = DiffusionPolicy.load(args.from_state_policy)
     trained_on = getattr(state_policy, "extra", {}).get("training", {}).get("task")
@@ -341,9 +341,12 @@ def _completing_policy(
             f"{args.from_state_policy} is not a state policy of {args.task}'s {full_states[0].shape[1]}-d state "
             f"(its obs_dim is {state_policy.config.obs_dim}, image_size {state_policy.config.image_size})"
         )
-    completion = match_state_dims(observations, full_states)
-    print(f"state completion: {completion.count(-1)} of {len(completion)} state dims come from the camera")
-    return DiffusionPolicy.completing(
+    completion, weight, bias = find_derived_dims(observations, full_states, match_state_dims(observations, full_states))
+    print(
+        f"state completion: of {len(completion)} state dims, {completion.count(-1)} come from the camera "
+        f"and {completion.count(-2)} follow from them"
+    )
+    policy = DiffusionPolicy.completing(
         state_policy,
         completion,
         args.image_size,
@@ -352,6 +355,15 @@ def _completing_policy(
         stacked.std(0),
         encoder_keypoints=args.encoder_keypoints,
     )
+    # the derived dims' raw-unit map, rewritten in the normalized units the layers work in
+    mean, std = policy.completed_mean.double(), policy.completed_std.double()
+    estimated, derived = policy._estimated_at, policy._derived_at
+    inputs_mean = torch.cat([policy.obs_mean.double(), mean[estimated]])
+    inputs_std = torch.cat([policy.obs_std.double(), std[estimated]])
+    weight, bias = torch.from_numpy(weight), torch.from_numpy(bias)
+    policy.derived_weight.copy_(weight * inputs_std / std[derived, None])
+    policy.derived_bias.copy_((weight @ inputs_mean + bias - mean[derived]) / std[derived])
+    return policy
 
 
 def main(args: TrainArgs) -> None:

@@ -285,6 +285,41 @@ def match_state_dims(rgb_states: list[np.ndarray], full_states: list[np.ndarray]
     return matches
 
 
+def find_derived_dims(
+    rgb_states: list[np.ndarray], full_states: list[np.ndarray], completion: list[int], atol: float = 1e-4
+) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Which camera-only dims (-1 in ``completion``) are exact linear functions of the rgb
+    state and the camera-only dims before them: PickCube's tool-to-cube and cube-to-goal
+    vectors follow from the cube's position, the tool pose and the goal.
+
+    Returns the completion with those dims marked -2, and the affine map in raw units that
+    gives them, in completion order: ``derived = A @ [rgb state, estimated dims] + k`` (A has a
+    column per rgb state dim, then one per remaining -1 dim, in order). A head that estimates
+    only the rest cannot contradict itself, as separately learned dims can.
+    """
+    rgb, full = np.concatenate(rgb_states).astype(np.float64), np.concatenate(full_states).astype(np.float64)
+    ones = np.ones((len(rgb), 1))
+    completion = list(completion)
+    base: list[int] = []
+    maps: list[tuple[int, np.ndarray]] = []
+    for dim, source in enumerate(completion):
+        if source != -1:
+            continue
+        inputs = np.concatenate([rgb, full[:, base], ones], axis=1)
+        coefficients, *_ = np.linalg.lstsq(inputs, full[:, dim], rcond=None)
+        if np.abs(inputs @ coefficients - full[:, dim]).max() <= atol:
+            completion[dim] = -2
+            maps.append((len(base), coefficients))
+        else:
+            base.append(dim)
+    weight = np.zeros((len(maps), rgb.shape[1] + len(base)))
+    bias = np.zeros(len(maps))
+    for row, (known, coefficients) in enumerate(maps):
+        weight[row, : rgb.shape[1] + known] = coefficients[:-1]
+        bias[row] = coefficients[-1]
+    return completion, weight, bias
+
+
 def _read_group(group) -> dict:
     import h5py
 

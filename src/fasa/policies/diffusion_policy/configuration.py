@@ -51,9 +51,11 @@ class DiffusionPolicyConfig:
     state_completion: tuple[int, ...] | None = None
     """Visuomotor only: condition the denoiser on a completed state instead of [feature, state].
     One entry per dim of that state (a state policy's observation layout): the index of the rgb
-    state dim it copies, or -1 where a linear head estimates it from the frame's feature and the
-    rgb state (the object pose the camera shows). Lets a state policy's trained denoiser serve an
-    rgb policy: only the encoder and the head learn (`fasa train --from-state-policy`)."""
+    state dim it copies, -1 where a linear head estimates it from the frame's feature and the
+    rgb state (the object pose the camera shows), or -2 where it is a fixed linear function of
+    the rgb state and the -1 dims (e.g. the tool-to-object vector; weights in the checkpoint).
+    Lets a state policy's trained denoiser serve an rgb policy: only the encoder and the head
+    learn (`fasa train --from-state-policy`)."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
@@ -77,9 +79,9 @@ class DiffusionPolicyConfig:
                     "state_completion needs a visuomotor policy without a privileged head, "
                     f"got {self.image_size=}, {self.privileged_dim=}"
                 )
-            if any(not -1 <= i < self.obs_dim for i in self.state_completion) or not self.estimated_dims:
+            if any(not -2 <= i < self.obs_dim for i in self.state_completion) or not self.estimated_dims:
                 raise ValueError(
-                    f"state_completion entries must be -1 (estimated, at least one) or rgb state dims "
+                    f"state_completion entries must be -1 (estimated, at least one), -2 (derived) or rgb state dims "
                     f"0..{self.obs_dim - 1}, got {self.state_completion=}"
                 )
             if list(self.state_completion[: 2 * self.num_joints]) != list(range(2 * self.num_joints)):
@@ -129,7 +131,12 @@ class DiffusionPolicyConfig:
     @property
     def estimated_dims(self) -> int:
         """Completed-state dims the head estimates (0 without state_completion)."""
-        return sum(1 for i in self.state_completion or () if i < 0)
+        return sum(1 for i in self.state_completion or () if i == -1)
+
+    @property
+    def derived_dims(self) -> int:
+        """Completed-state dims derived linearly from the rgb state and the estimated dims."""
+        return sum(1 for i in self.state_completion or () if i == -2)
 
     @property
     def frame_dim(self) -> int:

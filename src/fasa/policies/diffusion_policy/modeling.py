@@ -62,13 +62,19 @@ class DiffusionPolicy(nn.Module):
             self.register_buffer("completed_mean", torch.zeros(width))
             self.register_buffer("completed_std", torch.ones(width))
             source = torch.tensor(config.state_completion)
-            copied, estimated = torch.nonzero(source >= 0)[:, 0], torch.nonzero(source < 0)[:, 0]
-            # cat([copied dims, estimated dims])[..., order] puts every dim back in its place
-            order = torch.argsort(torch.cat([copied, estimated]))
+            copied, estimated, derived = (
+                torch.nonzero(mask)[:, 0] for mask in (source >= 0, source == -1, source == -2)
+            )
+            # cat([copied, estimated, derived dims])[..., order] puts every dim back in its place
+            order = torch.argsort(torch.cat([copied, estimated, derived]))
             self.register_buffer("_copy_from", source[copied], persistent=False)
             self.register_buffer("_copied_at", copied, persistent=False)
             self.register_buffer("_estimated_at", estimated, persistent=False)
+            self.register_buffer("_derived_at", derived, persistent=False)
             self.register_buffer("_order", order, persistent=False)
+            # normalized derived dims = [normalized rgb state, estimated dims] @ weight.T + bias
+            self.register_buffer("derived_weight", torch.zeros(config.derived_dims, config.obs_dim + len(estimated)))
+            self.register_buffer("derived_bias", torch.zeros(config.derived_dims))
         self.use_sampler("ddpm", config.num_inference_steps)
         self._traced_unet: torch.jit.ScriptModule | None = None
 
@@ -149,7 +155,9 @@ class DiffusionPolicy(nn.Module):
         rgb state, the rest estimated from each frame's feature."""
         copied = state[..., self._copy_from]
         copied = (copied - self.completed_mean[self._copied_at]) / self.completed_std[self._copied_at]
-        return torch.cat([copied, self.estimate_state(features, normalized)], dim=-1)[..., self._order]
+        estimated = self.estimate_state(features, normalized)
+        derived = torch.cat([normalized, estimated], dim=-1) @ self.derived_weight.T + self.derived_bias
+        return torch.cat([copied, estimated, derived], dim=-1)[..., self._order]
 
     @torch.inference_mode()
     def encode(self, observation: np.ndarray | dict) -> Encoding:
