@@ -255,6 +255,7 @@ def train(args: TrainArgs) -> Path:
     state_path = run / STATE_FILE
     step, elapsed_before = 0, 0.0
     if state_path.exists():
+        _check_resumable(run, args)
         step, meta = _load_state(state_path, model, ema, optimizer)
         elapsed_before = float(meta.get("train_seconds", 0.0))
         print(f"resuming {run} at step {step}/{args.iterations}")
@@ -324,6 +325,30 @@ def train(args: TrainArgs) -> Path:
     policy.save(export, extra=extra)
     print(f"exported EMA policy to {export} ({train_seconds / 60:.1f} min of training)")
     return export
+
+
+RESUME_MAY_CHANGE = ("iterations", "threads", "checkpoint_every", "out", "demos")
+"""TrainArgs a resumed run may change: a longer run continues its cosine; the rest is bookkeeping."""
+
+
+def _check_resumable(run: Path, args: TrainArgs) -> None:
+    """Refuse to resume a run folder that was started with other settings (the weights would not fit)."""
+    stored_path = run / "args.json"
+    if not stored_path.exists():
+        return
+    stored = json.loads(stored_path.read_text())
+    current = json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(args).items()}))
+    defaults = json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(TrainArgs()).items()}))
+    changed = [
+        f"{key} {stored.get(key, defaults[key])!r} -> {value!r}"
+        for key, value in current.items()
+        if key not in RESUME_MAY_CHANGE and stored.get(key, defaults[key]) != value
+    ]
+    if changed:
+        raise ValueError(
+            f"{run} holds a run started with other settings ({'; '.join(changed)}); "
+            "resume it with its own settings or train into a new --out"
+        )
 
 
 def _completing_policy(
