@@ -61,6 +61,25 @@ def train_flags(train_args: dict, rgb: bool) -> str:
     return "".join(flags)
 
 
+def describe_policy(config: dict, training: dict) -> str:
+    """One line for the manifest: what the policy sees and how its parts were made."""
+    if not config.get("image_size"):
+        return "diffusion_policy (state), ConditionalUnet1D, EMA weights, fp16 storage"
+    side = config["image_size"]
+    pooling = (
+        f"{config['encoder_keypoints']} spatial-softmax keypoints" if config.get("encoder_keypoints") else "flatten"
+    )
+    encoder = f"PlainConv encoder ({pooling}, {config['vision_feature_dim']}-d feature)"
+    if config.get("state_completion") is not None:
+        completion = config["state_completion"]
+        return (
+            f"diffusion_policy (rgb {side}x{side} + state), {encoder}; a linear head estimates the "
+            f"{completion.count(-1)} state dims only the camera shows ({completion.count(-2)} more follow from them) "
+            f"for the frozen ConditionalUnet1D of {training.get('state_policy')}; EMA weights, fp16 storage"
+        )
+    return f"diffusion_policy (rgb {side}x{side} + state), {encoder}, ConditionalUnet1D, EMA weights, fp16 storage"
+
+
 def ship(args: ShipArgs) -> Path:
     from fasa.bench.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
@@ -111,12 +130,7 @@ def ship(args: ShipArgs) -> Path:
     manifest = {
         "task": args.task,
         "name": name,
-        "policy": (
-            f"diffusion_policy (rgb {args.image_size}x{args.image_size} + state, PlainConv encoder)"
-            if rgb
-            else "diffusion_policy (state)"
-        )
-        + ", ConditionalUnet1D, EMA weights, fp16 storage",
+        "policy": describe_policy(meta["config"], training),
         "commands": {
             "data": (
                 f"fasa data --tasks {args.task} --num-demos "
