@@ -31,3 +31,15 @@ def test_older_runs_without_newer_flags_still_ship():
     newer = ("privileged_weight", "from_state_policy")
     old = {k: v for k, v in as_json(TrainArgs(obs_mode="rgb")).items() if k not in newer}
     assert train_flags(old, rgb=True) == " --random-shift 0 --vision-feature-dim 256"
+
+
+def test_the_manifest_says_what_an_rgb_policy_is_made_of():
+    from fasa.ship import describe_policy
+
+    assert describe_policy({"image_size": None}, {}).startswith("diffusion_policy (state)")
+    end_to_end = {"image_size": 64, "vision_feature_dim": 64, "encoder_keypoints": 0}
+    assert "PlainConv encoder (flatten, 64-d feature), ConditionalUnet1D" in describe_policy(end_to_end, {})
+    completing = end_to_end | {"encoder_keypoints": 32, "state_completion": [0, 1, -1, -1, -2]}
+    text = describe_policy(completing, {"state_policy": "checkpoints/PickCube-v1"})
+    assert "32 spatial-softmax keypoints" in text and "estimates the 2 state dims only the camera shows" in text
+    assert "(1 more follow from them) for the frozen ConditionalUnet1D of checkpoints/PickCube-v1" in text
