@@ -22,10 +22,14 @@ done
 # 3. The force-free variant (w_force = 0, the paper's LIBERO setting) on one task.
 $FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1 --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
   --modes baseline fasa-force-free static-match:fasa-force-free --out results/eval/PickCube-v1-ddpm-100-force-free
-# 4. The visuomotor policy (camera frames; its encoder is FASA's vision), once it is shipped.
+# 4. The visuomotor policy (camera frames; its encoder is FASA's vision), once it is shipped:
+#    DDIM-16 first (about 6 s per episode here), then the paper's DDPM-100 (about 15 s).
 if [ -f checkpoints/PickCube-v1-rgb64/model.safetensors ]; then
-  $FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1-rgb64 --sampler ddpm --base-steps 100 --episodes "$EPISODES" --workers "$WORKERS" \
-    --modes baseline fasa fasa-force-free range-only step-only static-match --out results/eval/PickCube-v1-rgb64-ddpm-100
+  for sampler in "ddim 16" "ddpm 100"; do
+    set -- $sampler
+    $FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1-rgb64 --sampler "$1" --base-steps "$2" --episodes "$EPISODES" --workers "$WORKERS" \
+      --modes baseline fasa fasa-force-free range-only step-only static-match --out "results/eval/PickCube-v1-rgb64-$1-$2"
+  done
 fi
 
 $FASA report results/eval/*/ --out results/report --readme README.md

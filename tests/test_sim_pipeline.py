@@ -267,9 +267,27 @@ def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy
     )
     policy = DiffusionPolicy.load(exported)
     completion = policy.config.state_completion
-    # PickCube's cube pose comes from the camera, the two vectors that involve it follow from it
+    # the 13 dims the rgb state lacks (the cube's pose and two vectors that involve it) come from
+    # the camera or follow from it (with 100 demonstrations 7 and 6; two may not confirm the fit)
     assert len(completion) == 42 and completion[:18] == tuple(range(18))
-    assert completion[29:] == (-1,) * 7 + (-2,) * 6
+    assert set(completion[29:]) <= {-1, -2} and -1 not in completion[:29] and completion[29:36] == (-1,) * 7
+    # given the true camera-only dims, the completed state is the state policy's normalized state
+    from fasa.data.demos import load_privileged_states, load_rgb_demos, rgb_demo_dir
+
+    states, _, _, _ = load_rgb_demos(rgb_demo_dir(demos, TASK, RGB_SIDE))
+    full = torch.from_numpy(np.concatenate(load_privileged_states(rgb_demo_dir(demos, TASK, RGB_SIDE), demos / TASK)))
+    rgb = torch.from_numpy(np.concatenate(states))
+    target = (full - policy.completed_mean) / policy.completed_std
+    derived = (
+        torch.cat([(rgb - policy.obs_mean) / policy.obs_std, target[:, policy._estimated_at]], dim=-1)
+        @ policy.derived_weight.T
+        + policy.derived_bias
+    )
+    torch.testing.assert_close(derived, target[:, policy._derived_at], atol=2e-3, rtol=0)
+    copied = (rgb[:, policy._copy_from] - policy.completed_mean[policy._copied_at]) / policy.completed_std[
+        policy._copied_at
+    ]
+    torch.testing.assert_close(copied, target[:, policy._copied_at])
     for name, tensor in state_policy.unet.state_dict().items():
         torch.testing.assert_close(policy.unet.state_dict()[name], tensor)  # the denoiser stayed frozen
     assert policy.extra["training"]["state_policy"] == str(tiny_policy)

@@ -272,3 +272,8 @@ def test_derived_dims_are_found_by_exact_linear_fits():
     # derived = A @ [rgb state, estimated dims] + k: rgb dim 1 minus the first estimated dim
     np.testing.assert_allclose(weight, [[0, 1, 0, 0, -1, 0]], atol=1e-9)
     np.testing.assert_allclose(bias, [0], atol=1e-9)
+    # too few frames fit any column exactly: the fit must also hold on the episodes it did not see
+    few_rgb = [rng.normal(size=(2, 4)) for _ in range(2)]
+    few_full = [np.column_stack([r[:, 0], rng.normal(size=2)]) for r in few_rgb]
+    assert find_derived_dims(few_rgb, few_full, [0, -1])[0] == [0, -1]
+    assert find_derived_dims(rgb[:1], full[:1], matched)[0] == matched  # one episode derives nothing

@@ -296,8 +296,13 @@ def find_derived_dims(
     gives them, in completion order: ``derived = A @ [rgb state, estimated dims] + k`` (A has a
     column per rgb state dim, then one per remaining -1 dim, in order). A head that estimates
     only the rest cannot contradict itself, as separately learned dims can.
+
+    The fit uses every other episode and must hold on all of them: on a few episodes an
+    object that barely moves fits some linear map exactly by chance. Fewer than two
+    episodes derive nothing.
     """
     rgb, full = np.concatenate(rgb_states).astype(np.float64), np.concatenate(full_states).astype(np.float64)
+    fitted = np.concatenate([np.full(len(episode), index % 2 == 0) for index, episode in enumerate(rgb_states)])
     ones = np.ones((len(rgb), 1))
     completion = list(completion)
     base: list[int] = []
@@ -306,8 +311,8 @@ def find_derived_dims(
         if source != -1:
             continue
         inputs = np.concatenate([rgb, full[:, base], ones], axis=1)
-        coefficients, *_ = np.linalg.lstsq(inputs, full[:, dim], rcond=None)
-        if np.abs(inputs @ coefficients - full[:, dim]).max() <= atol:
+        coefficients, *_ = np.linalg.lstsq(inputs[fitted], full[fitted, dim], rcond=None)
+        if len(rgb_states) > 1 and np.abs(inputs @ coefficients - full[:, dim]).max() <= atol:
             completion[dim] = -2
             maps.append((len(base), coefficients))
         else:
