@@ -245,22 +245,19 @@ class DiffusionPolicy(nn.Module):
             target = noise if self.config.prediction_type == "epsilon" else actions
             parts["denoise"] = F.mse_loss(prediction, target)
         if self.state_head is not None:
-            expected = (*features.shape[:2], self.config.estimated_dims)
-            if privileged is None or tuple(privileged.shape) != expected:
-                got = None if privileged is None else tuple(privileged.shape)
-                raise ValueError(
-                    f"a state-completing policy needs the estimated dims' normalized targets of shape {expected}, "
-                    f"got {got}"
-                )
+            _check_target(
+                privileged,
+                (*features.shape[:2], self.config.estimated_dims),
+                "a state-completing policy needs the estimated dims' normalized targets",
+            )
             normalized = (obs - self.obs_mean) / self.obs_std
             parts["estimate"] = F.mse_loss(self.estimate_state(features, normalized), privileged)
         if self.privileged_head is not None:
-            expected = (*features.shape[:2], self.config.privileged_dim)
-            if privileged is None or tuple(privileged.shape) != expected:
-                got = None if privileged is None else tuple(privileged.shape)
-                raise ValueError(
-                    f"a policy with a privileged head needs privileged states of shape {expected}, got {got}"
-                )
+            _check_target(
+                privileged,
+                (*features.shape[:2], self.config.privileged_dim),
+                "a policy with a privileged head needs privileged states",
+            )
             parts["privileged"] = F.mse_loss(self.privileged_head(features), privileged)
         auxiliary = parts.get("privileged", parts.get("estimate", 0.0))
         parts["loss"] = parts.get("denoise", 0.0) + privileged_weight * auxiliary
@@ -339,3 +336,9 @@ class DiffusionPolicy(nn.Module):
         policy.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in tensors.items()})
         policy.extra = {k: v for k, v in meta.items() if k not in ("policy", "config")}
         return policy.eval()
+
+
+def _check_target(target: torch.Tensor | None, expected: tuple[int, ...], what: str) -> None:
+    if target is None or tuple(target.shape) != expected:
+        got = None if target is None else tuple(target.shape)
+        raise ValueError(f"{what} of shape {expected}, got {got}")
