@@ -64,8 +64,8 @@ class TrainArgs:
     FiLM layers grow with it: 256 makes a 12.9 MiB fp16 checkpoint, 64 a 9.5 MiB one."""
     encoder_keypoints: int = 0
     """rgb only: pool the encoder's last map with a spatial softmax of this many keypoints
-    instead of flattening it (0, ManiSkill3's baseline). Keypoints move with the objects, so
-    they carry positions the 100 demonstrations' few placements cannot teach a flat map."""
+    instead of flattening it (0, ManiSkill3's baseline). A keypoint moves with an object by
+    construction, where a flattened map must learn each position from the demonstrations."""
     privileged_weight: float = 1.0
     """rgb only: weight of an auxiliary loss in which a linear head regresses the simulator's
     object, goal and tool poses (the state demonstrations' non-proprio part) from each frame's
