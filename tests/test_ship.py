@@ -1,6 +1,5 @@
 """`fasa ship`'s manifest repeats the training command that made the policy."""
 
-from dataclasses import asdict
 from pathlib import Path
 
 from fasa.ship import train_flags
@@ -8,8 +7,7 @@ from fasa.train import TrainArgs
 
 
 def as_json(args: TrainArgs) -> dict:
-    values = asdict(args)
-    return {k: str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+    return args.to_json()
 
 
 def test_the_train_command_repeats_what_left_its_default():

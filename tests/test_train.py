@@ -1,7 +1,6 @@
 """Training's bookkeeping that needs no simulator: resuming only what can be resumed."""
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -11,7 +10,7 @@ from fasa.train import TrainArgs, _check_resumable
 
 def write_args(run: Path, args: TrainArgs, drop: tuple[str, ...] = ()) -> None:
     run.mkdir(parents=True, exist_ok=True)
-    values = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(args).items() if k not in drop}
+    values = {k: v for k, v in args.to_json().items() if k not in drop}
     (run / "args.json").write_text(json.dumps(values))
 
 

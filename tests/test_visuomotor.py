@@ -169,7 +169,10 @@ def completing_policy(seed=0):
     rng = np.random.default_rng(seed)
     state_policy = DiffusionPolicy(state_config, obs_mean=rng.normal(size=22), obs_std=rng.uniform(0.5, 2, size=22))
     completion = [*range(18), -1, -1, 20, -2]
-    policy = DiffusionPolicy.completing(state_policy, completion, SIDE, 24, obs_mean=np.zeros(21), obs_std=np.ones(21))
+    no_map = (np.zeros((1, 21 + 2)), np.zeros(1))  # set below, directly in normalized units
+    policy = DiffusionPolicy.completing(
+        state_policy, completion, SIDE, 24, obs_mean=np.zeros(21), obs_std=np.ones(21), derived_map=no_map
+    )
     policy.derived_weight[0, 3], policy.derived_weight[0, 21], policy.derived_bias[0] = 2.0, -1.0, 0.5
     return state_policy, policy.eval()
 

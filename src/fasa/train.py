@@ -99,6 +99,10 @@ class TrainArgs:
         if not 0 < self.ema_max < 1:
             raise ValueError(f"TrainArgs.ema_max must be in (0, 1), got {self.ema_max=}")
 
+    def to_json(self) -> dict:
+        """The args as args.json stores them (paths as strings, tuples as lists)."""
+        return json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}))
+
     @property
     def run_dir(self) -> Path:
         if self.out is not None:
@@ -210,17 +214,11 @@ def train(args: TrainArgs) -> Path:
 
     stacked = np.concatenate(observations)
     torch.manual_seed(args.seed)
+    targets = None  # per frame, what the auxiliary head regresses (normalized)
     if full_states is not None:
         model = _completing_policy(args, observations, full_states, stacked)
         config = model.config
-        # the head's targets: the camera-only dims, normalized as the frozen denoiser reads them
-        estimated = model._estimated_at.numpy()
-        world = np.concatenate(full_states)[:, estimated]
-        privileged = [
-            ((world - model.completed_mean.numpy()[estimated]) / model.completed_std.numpy()[estimated]).astype(
-                np.float32
-            )
-        ]
+        targets = model.estimation_targets(np.concatenate(full_states))
     else:
         config = DiffusionPolicyConfig(
             obs_dim=observations[0].shape[1],
@@ -232,6 +230,9 @@ def train(args: TrainArgs) -> Path:
             privileged_dim=privileged[0].shape[1] if privileged is not None else 0,
         )
         model = DiffusionPolicy(config, obs_mean=stacked.mean(0), obs_std=stacked.std(0))
+        if privileged is not None:
+            world = np.concatenate(privileged)
+            targets = ((world - world.mean(0)) / np.maximum(world.std(0), MIN_STD)).astype(np.float32)
     frame_index, action_index, past_end = window_indices(
         [len(a) for a in actions], config.obs_horizon, config.pred_horizon, config.act_horizon
     )
@@ -239,13 +240,7 @@ def train(args: TrainArgs) -> Path:
     obs_windows = torch.from_numpy(stacked[frame_index])
     action_windows = torch.from_numpy(action_chunks(actions, action_index, past_end, config.delta_action_dims))
     all_frames = torch.from_numpy(np.concatenate(frames)) if frames is not None else None
-    privileged_windows = None
-    if full_states is not None:
-        privileged_windows = torch.from_numpy(privileged[0][frame_index])
-    elif privileged is not None:
-        world = np.concatenate(privileged)
-        scale = np.maximum(world.std(0), MIN_STD)
-        privileged_windows = torch.from_numpy(((world - world.mean(0)) / scale)[frame_index].astype(np.float32))
+    privileged_windows = torch.from_numpy(targets[frame_index]) if targets is not None else None
     frame_index = torch.from_numpy(frame_index)
     scheduler = model.noise_scheduler("ddpm")
     trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
@@ -260,7 +255,7 @@ def train(args: TrainArgs) -> Path:
         elapsed_before = float(meta.get("train_seconds", 0.0))
         print(f"resuming {run} at step {step}/{args.iterations}")
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, args.warmup, args.iterations, last_epoch=step - 1)
-    write_json_atomic(run / "args.json", {k: str(v) if isinstance(v, Path) else v for k, v in asdict(args).items()})
+    write_json_atomic(run / "args.json", args.to_json())
 
     log = (run / "train_log.jsonl").open("a")
     started = time.time()
@@ -315,7 +310,7 @@ def train(args: TrainArgs) -> Path:
             "iterations": args.iterations,
             "batch_size": args.batch_size,
             "random_shift": args.random_shift,
-            "privileged_weight": args.privileged_weight if privileged is not None and full_states is None else 0.0,
+            "privileged_weight": args.privileged_weight if privileged is not None else 0.0,
             "state_policy": str(args.from_state_policy) if full_states is not None else None,
             "train_seconds": round(train_seconds, 1),
             "torch_threads": torch.get_num_threads(),
@@ -337,8 +332,7 @@ def _check_resumable(run: Path, args: TrainArgs) -> None:
     if not stored_path.exists():
         return
     stored = json.loads(stored_path.read_text())
-    current = json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(args).items()}))
-    defaults = json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(TrainArgs()).items()}))
+    current, defaults = args.to_json(), TrainArgs().to_json()
     changed = [
         f"{key} {stored.get(key, defaults[key])!r} -> {value!r}"
         for key, value in current.items()
@@ -371,7 +365,7 @@ def _completing_policy(
         f"state completion: of {len(completion)} state dims, {completion.count(-1)} come from the camera "
         f"and {completion.count(-2)} follow from them"
     )
-    policy = DiffusionPolicy.completing(
+    return DiffusionPolicy.completing(
         state_policy,
         completion,
         args.image_size,
@@ -379,16 +373,8 @@ def _completing_policy(
         stacked.mean(0),
         stacked.std(0),
         encoder_keypoints=args.encoder_keypoints,
+        derived_map=(weight, bias),
     )
-    # the derived dims' raw-unit map, rewritten in the normalized units the layers work in
-    mean, std = policy.completed_mean.double(), policy.completed_std.double()
-    estimated, derived = policy._estimated_at, policy._derived_at
-    inputs_mean = torch.cat([policy.obs_mean.double(), mean[estimated]])
-    inputs_std = torch.cat([policy.obs_std.double(), std[estimated]])
-    weight, bias = torch.from_numpy(weight), torch.from_numpy(bias)
-    policy.derived_weight.copy_(weight * inputs_std / std[derived, None])
-    policy.derived_bias.copy_((weight @ inputs_mean + bias - mean[derived]) / std[derived])
-    return policy
 
 
 def main(args: TrainArgs) -> None:

@@ -273,12 +273,15 @@ class DiffusionPolicy(nn.Module):
         obs_mean: np.ndarray,
         obs_std: np.ndarray,
         encoder_keypoints: int = 0,
+        derived_map: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> DiffusionPolicy:
         """A visuomotor policy on ``state_policy``'s denoiser: its encoder and head (untrained)
         fill the state dims that ``state_completion`` marks -1 from the camera.
 
         The U-Net's weights and the completed state's normalization are the state policy's and
         stay frozen; ``obs_mean``/``obs_std`` normalize the rgb state (``len(obs_mean)`` dims).
+        ``derived_map``: the -2 dims' affine map in raw units, ``(A, k)`` as
+        :func:`fasa.data.demos.find_derived_dims` returns it.
         """
         source = state_policy.config
         if source.uses_images:
@@ -303,7 +306,32 @@ class DiffusionPolicy(nn.Module):
         policy.unet.requires_grad_(False)
         policy.completed_mean.copy_(state_policy.obs_mean)
         policy.completed_std.copy_(state_policy.obs_std)
+        if config.derived_dims:
+            if derived_map is None:
+                raise ValueError(f"state_completion derives {config.derived_dims} dims: pass their derived_map")
+            policy._set_derived_map(*derived_map)
         return policy
+
+    def _set_derived_map(self, weight: np.ndarray, bias: np.ndarray) -> None:
+        """Store the derived dims' raw-unit map ``A @ [rgb state, estimated dims] + k`` in the
+        normalized units the layers work in."""
+        mean, std = self.completed_mean.double(), self.completed_std.double()
+        inputs_mean = torch.cat([self.obs_mean.double(), mean[self._estimated_at]])
+        inputs_std = torch.cat([self.obs_std.double(), std[self._estimated_at]])
+        weight, bias = torch.as_tensor(weight, dtype=torch.float64), torch.as_tensor(bias, dtype=torch.float64)
+        expected = (self.config.derived_dims, len(inputs_mean))
+        if tuple(weight.shape) != expected or tuple(bias.shape) != expected[:1]:
+            raise ValueError(f"derived_map must be A {expected} and k {expected[:1]}, got {tuple(weight.shape)}")
+        derived_std = std[self._derived_at]
+        self.derived_weight.copy_(weight * inputs_std / derived_std[:, None])
+        self.derived_bias.copy_((weight @ inputs_mean + bias - mean[self._derived_at]) / derived_std)
+
+    def estimation_targets(self, full_states: np.ndarray) -> np.ndarray:
+        """The head's training targets from flat simulator states (N, len(state_completion)): the
+        camera-only dims, normalized as the frozen denoiser reads them."""
+        estimated = self._estimated_at.numpy()
+        mean, std = self.completed_mean.numpy()[estimated], self.completed_std.numpy()[estimated]
+        return ((full_states[:, estimated] - mean) / std).astype(np.float32)
 
     # -- checkpoints ------------------------------------------------------------------
     def save(self, directory: str | Path, extra: dict | None = None, half: bool = True) -> None:
