@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from fasa.bench.rollout import ROLLOUT_VERSION
 from fasa.bench.stats import paired_difference, wilson_interval
 from fasa.config import FASAConfig
+from fasa.errors import UsageError
+from fasa.io import append_json_line, drop_torn_tail, read_json_lines, write_json_atomic
+from fasa.provenance import provenance
 
 DIRECT_MODES = ("baseline", "fasa", "fasa-plus", "fasa-force-free", "range-only", "step-only")
 SAMPLERS = ("ddpm", "ddim", "dpm")
@@ -238,24 +241,6 @@ def summarize(lines: list[dict], run: dict) -> dict:
     }
 
 
-def _read_lines(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    lines = []
-    for raw in path.read_text().splitlines():
-        try:
-            lines.append(json.loads(raw))
-        except json.JSONDecodeError:
-            break  # a line cut off by a kill: everything after it is redone
-    return lines
-
-
-def _machine() -> str:
-    import platform
-
-    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores"
-
-
 def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
     from tqdm import tqdm
@@ -285,6 +270,12 @@ def evaluate(args: EvalArgs) -> dict:
         if (out / SUMMARY_FILE).exists():
             print(f"{out} is already finished; its summary is {out / SUMMARY_FILE}")
             return json.loads((out / SUMMARY_FILE).read_text())
+        rollout = previous.get("rollout", 1)  # runs from before the field used the history-dependent rollout
+        if rollout != ROLLOUT_VERSION:
+            raise UsageError(
+                f"{out} was made with rollout {rollout}, this fasa rolls out episodes with version "
+                f"{ROLLOUT_VERSION}; resuming would mix the two (start a new --out)"
+            )
         unet = previous.get("unet", "eager")  # runs from before the option ran eagerly
         if args.trace is not None and args.trace != (unet == "traced"):
             raise ValueError(
@@ -293,12 +284,13 @@ def evaluate(args: EvalArgs) -> dict:
             )
     else:
         unet = "eager" if args.trace is False else "traced"
-        run_path.write_text(json.dumps({**run, "machine": _machine(), "unet": unet}, indent=2) + "\n")
+        write_json_atomic(run_path, {**run, "unet": unet, "rollout": ROLLOUT_VERSION, **provenance()})
     run["machine"] = json.loads(run_path.read_text()).get("machine")
 
     episodes_path = out / EPISODES_FILE
-    lines = _read_lines(episodes_path)
-    episodes_path.write_text("".join(json.dumps(line) + "\n" for line in lines))  # drop a torn last line
+    lines, torn = read_json_lines(episodes_path)
+    if torn:
+        drop_torn_tail(episodes_path, lines)
     done = {(line["mode"], line["episode"]) for line in lines}
     stats = meta.get("fasa_stats")
 
@@ -350,8 +342,7 @@ def evaluate(args: EvalArgs) -> dict:
                     "force_norm",
                 ):
                     line[key] = _round_floats(line[key])
-                file.write(json.dumps(line) + "\n")
-                file.flush()
+                append_json_line(file, line)
                 lines.append(line)
                 bar.update(1)
                 rates = {}
@@ -391,7 +382,8 @@ def evaluate(args: EvalArgs) -> dict:
     # latencies depend on it; lines written before the option existed ran eagerly
     traced = {bool(line.get("traced", False)) for line in lines}
     summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
-    (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    summary["rollout"] = json.loads(run_path.read_text()).get("rollout", 1)
+    write_json_atomic(out / SUMMARY_FILE, summary)
     print_summary(summary)
     return summary
 

@@ -25,6 +25,22 @@ def _stack(frames, uses_images: bool):
     return {"state": np.stack([f[0] for f in frames]), "rgb": np.stack([f[1] for f in frames])}
 
 
+ROLLOUT_VERSION = 2
+"""How episodes are rolled out; run.json records it. 1 (runs without the field): one env
+object reused across ``reset(seed=...)``, whose physics carried state from earlier episodes,
+so an episode depended on what its worker ran before. 2: the scene is rebuilt at every reset,
+so an episode is a function of (task, policy, mode, seed) alone."""
+
+
+def reset_episode(env, seed: int):
+    """Reset to env seed ``seed`` with the scene rebuilt, as if the env were new.
+
+    A plain ``reset(seed=...)`` keeps the physics scene, whose solver state (contact caches,
+    warm starts) leaks from one episode into the next; ``reconfigure`` builds a new one.
+    """
+    return env.reset(seed=seed, options={"reconfigure": True})
+
+
 def request_seed(episode_seed: int, request: int) -> int:
     """The sampler noise seed of one request: the same in every mode, so modes are paired."""
     return episode_seed * 10_000 + request
@@ -60,7 +76,7 @@ def run_episode(
     policy = runtime.policy
     horizon = policy.config.obs_horizon
     uses_images = getattr(policy.config, "uses_images", False)
-    obs, _ = env.reset(seed=seed)
+    obs, _ = reset_episode(env, seed)
     frames = deque([_frame(obs, uses_images)] * horizon, maxlen=horizon)
     runtime.reset()
     record = EpisodeRecord(seed=seed, success=False, env_steps=0)

@@ -1,0 +1,70 @@
+"""Result files that never lose a line or tear: atomic JSON, append-only JSON lines (no torch)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as file:
+        file.write(json.dumps(data, indent=2) + "\n")
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(tmp, path)
+
+
+class CorruptLinesError(ValueError):
+    """A JSON-lines file holds a bad line that is not the last one (more than a kill can explain)."""
+
+
+def read_json_lines(path: Path) -> tuple[list[dict], bool]:
+    """The records of a JSON-lines file, and whether its last line was torn.
+
+    Only the last line may be torn (a process killed mid-write); that one is dropped. A bad
+    line anywhere else means the file was damaged some other way: :class:`CorruptLinesError`
+    names the file and line, and the file is not touched.
+    """
+    path = Path(path)
+    if not path.exists():
+        return [], False
+    raw = path.read_text()
+    rows = raw.split("\n")
+    if rows and rows[-1] == "":
+        rows.pop()  # the newline that ends the last complete record
+    records = []
+    for number, row in enumerate(rows, start=1):
+        try:
+            record = json.loads(row)
+            if not isinstance(record, dict):
+                raise ValueError(f"expected a JSON object, got {type(record).__name__}")
+        except ValueError as error:
+            last_and_unterminated = number == len(rows) and not raw.endswith("\n")
+            if last_and_unterminated:
+                return records, True
+            message = f"{path}, line {number}: not a JSON record ({error}); the file was left as it is"
+            raise CorruptLinesError(message) from None
+        records.append(record)
+    return records, False
+
+
+def drop_torn_tail(path: Path, records: list[dict]) -> None:
+    """Rewrite ``path`` atomically as exactly ``records`` (after :func:`read_json_lines` found a torn tail)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps(record) + "\n" for record in records))
+    os.replace(tmp, path)
+
+
+def append_json_line(file, record: dict) -> None:
+    """Append one record as one line and push it to disk, so a kill loses at most this line."""
+    file.write(json.dumps(record) + "\n")
+    file.flush()
+    os.fsync(file.fileno())
+
+
+__all__ = ["CorruptLinesError", "append_json_line", "drop_torn_tail", "read_json_lines", "write_json_atomic"]
