@@ -48,3 +48,10 @@ def test_round_trips_through_a_dict():
 def test_frozen():
     with pytest.raises(AttributeError):
         FASAConfig(base_steps=10).beta = 2.0
+
+
+@pytest.mark.parametrize("n", [1, 16, 250])
+def test_a_static_schedule_keeps_k_and_may_run_above_it(n):
+    cfg = FASAConfig(base_steps=16, mode="baseline", min_steps=1, max_steps=n)
+    assert (cfg.base_steps, cfg.min_steps, cfg.max_steps) == (16, 1, n)
+    assert cfg.clip(cfg.s_max0) <= n and FASAConfig.from_dict(cfg.to_dict()) == cfg

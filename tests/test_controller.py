@@ -124,6 +124,16 @@ def test_step_only_and_baseline_keep_bounds(mode, steps):
         assert (d.s_min, d.s_max, d.steps) == (6.0, 12.0, steps)
 
 
+@pytest.mark.parametrize("n", [1, 4, 12, 16])
+def test_baseline_runs_max_steps_a_static_schedule(n):
+    # static-N keeps the policy's K and runs N = max_steps, also above K.
+    cfg = FASAConfig(base_steps=12, mode="baseline", min_steps=1, max_steps=n)
+    ctrl = FASAController(cfg)
+    decisions = [ctrl.step(fb(vision=v, force=E1, qvel=np.array([q, 0.0]))) for v, q in ((E1, 0), (-E1, 5), (E2, 50))]
+    assert [d.steps for d in decisions] == [n, n, n]
+    assert ctrl.step(fb(vision=np.array([np.nan, 0.0]))).steps == n  # and so does a fallback
+
+
 def test_reset_restores_initial_state():
     ctrl = FASAController(FASAConfig(base_steps=10))
     ctrl.step(fb(vision=E1))
@@ -165,7 +175,73 @@ def test_rejects_non_config():
         FASAController({"base_steps": 10})
 
 
-vectors = st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3).map(np.array)
+# -- finite but extreme feedback: no NaN, no exception, no lost state ----------------------------------------------
+
+
+def assert_sane(cfg, ctrl, d):
+    assert type(d.steps) is int and cfg.min_steps <= d.steps <= cfg.max_steps
+    for bound in (d.s_min, d.s_max, ctrl.s_min, ctrl.s_max):
+        assert math.isfinite(bound) and cfg.min_steps <= bound <= cfg.max_steps
+    assert d.s_min <= d.s_max
+
+
+@pytest.mark.parametrize("field", ["vision", "force"])
+@pytest.mark.parametrize("threshold", [None, 0.5])
+def test_huge_vision_or_force_is_ordinary_feedback(field, threshold):
+    # Regression: 1e200 entries overflowed the cosine's dot products, NaN went into s_min/s_max, and every
+    # later call raised "cannot convert float NaN to integer" until reset().
+    cfg = FASAConfig(base_steps=10, contact_threshold=threshold)
+    huge, unit = FASAController(cfg), FASAController(cfg)
+    for signal in (E1, E1, -E1, E2, E1):
+        d = huge.step(fb(**{field: 1e200 * signal}))
+        expected = unit.step(fb(**{field: signal}))
+        assert not d.fallback and math.isfinite(d.alpha)
+        assert_sane(cfg, huge, d)
+        assert (d.steps, d.alpha, d.s_min, d.s_max) == (
+            expected.steps,
+            pytest.approx(expected.alpha),
+            pytest.approx(expected.s_min),
+            pytest.approx(expected.s_max),
+        )
+
+
+def test_huge_velocity_is_ordinary_feedback():
+    # Regression: qvel near 1e308 gave MotionIndex = inf with fallback=False.
+    cfg = FASAConfig(base_steps=10)
+    d = FASAController(cfg).step(fb(qvel=np.array([1e308, 1e308])))
+    assert not d.fallback and d.motion_index == pytest.approx(math.sqrt(2) * 1e308)
+    assert d.s_opt == d.s_max and d.steps == 10  # sigmoid(huge) = 1
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        fb(qvel=np.array([1.5e308, 1.5e308])),  # |qvel| itself beyond the float range
+        fb(qpos=np.array([1.7e308, 0.0]), qvel=np.array([1e308, 0.0])),  # |q - q_prev| + |qvel| beyond it
+    ],
+)
+def test_motion_index_beyond_floats_is_invalid_feedback(bad):
+    cfg = FASAConfig(base_steps=10)
+    clean, noisy = FASAController(cfg), FASAController(cfg)
+    trace = [fb(vision=E1, force=E1), fb(vision=E2, force=E1), fb(vision=-E1, force=E2, qvel=np.array([1.0, 0]))]
+    expected = [clean.step(x) for x in trace]
+    got = [noisy.step(trace[0])]
+    d = noisy.step(bad)
+    assert d.fallback and d.steps == cfg.max_steps and math.isnan(d.alpha) and math.isnan(d.motion_index)
+    assert (d.s_min, d.s_max) == (expected[0].s_min, expected[0].s_max)
+    got += [noisy.step(x) for x in trace[1:]]
+    assert got == expected and noisy.t == 3
+
+
+def test_raise_names_what_became_non_finite():
+    ctrl = FASAController(FASAConfig(base_steps=10, on_invalid="raise"))
+    with pytest.raises(ValueError, match="MotionIndex became non-finite"):
+        ctrl.step(fb(qvel=np.array([1.5e308, 1.5e308])))
+    assert ctrl.t == 0 and ctrl.step(fb()).alpha == 1.0  # the raising call changed nothing
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)  # unbounded, subnormals included
+vectors = st.lists(finite, min_size=3, max_size=3).map(np.array)
 feedbacks = st.builds(
     lambda q, v, vis, f: Feedback(qpos=q, qvel=v, vision=vis, force=f),
     vectors,
@@ -173,34 +249,66 @@ feedbacks = st.builds(
     st.one_of(st.none(), vectors),
     st.one_of(st.none(), vectors),
 )
-configs = st.builds(
-    FASAConfig,
-    base_steps=st.integers(1, 200),
-    mode=st.sampled_from(["full", "range_only", "step_only", "baseline"]),
-    ema=st.floats(0, 0.99),
-    contact_threshold=st.one_of(st.none(), st.floats(0, 5)),
-)
 
 
-@settings(max_examples=150, deadline=None)
-@given(configs, st.lists(feedbacks, min_size=1, max_size=12))
+@st.composite
+def configs(draw):
+    base_steps = draw(st.integers(1, 200))
+    max_steps = draw(st.one_of(st.none(), st.integers(1, 400)))  # a static schedule may run above K
+    min_steps = draw(st.integers(1, max_steps) if max_steps else st.one_of(st.none(), st.integers(1, base_steps)))
+    return FASAConfig(
+        base_steps=base_steps,
+        mode=draw(st.sampled_from(["full", "range_only", "step_only", "baseline"])),
+        min_steps=min_steps,
+        max_steps=max_steps,
+        ema=draw(st.floats(0, 0.99)),
+        contact_threshold=draw(st.one_of(st.none(), st.floats(min_value=0, allow_infinity=False))),
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(configs(), st.lists(feedbacks, min_size=1, max_size=12))
 def test_bounds_and_steps_stay_in_range(cfg, trace):
     ctrl = FASAController(cfg)
-    for i, item in enumerate(trace):
-        d = ctrl.step(item)
-        assert cfg.min_steps <= d.s_min <= d.s_max <= cfg.max_steps
-        if cfg.mode == "baseline":
-            assert d.steps == cfg.base_steps
-        else:
-            assert cfg.min_steps <= d.steps <= cfg.max_steps
-        if i == 0:
+    for item in trace:
+        first = ctrl.t == 0
+        d = ctrl.step(item)  # never raises on finite feedback of consistent dimensions
+        assert_sane(cfg, ctrl, d)
+        if cfg.mode == "baseline" or d.fallback:
+            assert d.steps == cfg.max_steps
+        if first and not d.fallback:
             assert d.alpha == 1.0
+        if not d.fallback:
+            assert all(math.isfinite(x) for x in (d.alpha, d.motion_index, d.s_opt))
+            assert all(x is None or -1.0 <= x <= 1.0 for x in (d.delta_vision, d.delta_force))
         if cfg.mode in ("step_only", "baseline"):
             assert (d.s_min, d.s_max) == (cfg.clip(cfg.s_min0), cfg.clip(cfg.s_max0))
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.integers(2, 200), st.floats(0, 20), st.floats(0, 20))
+bad_feedbacks = st.sampled_from(
+    [
+        fb(qpos=np.zeros(3), qvel=np.array([np.nan, 0.0, 0.0])),  # non-finite feedback
+        fb(qpos=np.zeros(3), qvel=np.full(3, 1.5e308)),  # finite feedback, non-finite MotionIndex
+    ]
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(configs(), st.lists(feedbacks, min_size=1, max_size=10), st.data())
+def test_a_fallback_leaves_the_state_untouched(cfg, trace, data):
+    where = data.draw(st.integers(0, len(trace)))
+    clean, noisy = FASAController(cfg), FASAController(cfg)
+    expected = [clean.step(x) for x in trace]
+    got = [noisy.step(x) for x in trace[:where]]
+    bad = noisy.step(data.draw(bad_feedbacks))
+    assert bad.fallback and bad.steps == cfg.max_steps and math.isnan(bad.alpha)
+    got += [noisy.step(x) for x in trace[where:]]
+    assert got == expected
+    assert (noisy.t, noisy.s_min, noisy.s_max) == (clean.t, clean.s_min, clean.s_max)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(2, 200), st.floats(min_value=0, allow_infinity=False), st.floats(min_value=0, allow_infinity=False))
 def test_steps_monotone_in_motion_index(base_steps, a, b):
     cfg = FASAConfig(base_steps=base_steps, mode="step_only")
     low, high = sorted((a, b))

@@ -31,8 +31,9 @@ def test_runtime_wires_encoder_controller_and_sampler():
     assert all(isinstance(r, ActionResult) and r.actions.shape == (8, 2) for r in results)
     # Unchanged scene and force: alpha = 0.5 shrinks the bounds, so steps fall.
     assert policy.generated[0] == 15 and policy.generated[-1] < policy.generated[1] < policy.generated[0]
-    assert set(results[0].timing_ms) == {"encode", "controller", "denoise", "total"}
+    assert set(results[0].timing_ms) == {"encode", "controller", "denoise", "retry", "total"}
     assert results[0].timing_ms["total"] >= results[0].timing_ms["denoise"] >= 0
+    assert all(not r.retried and r.steps == r.decision.steps for r in results)
 
 
 def test_reset_starts_a_new_episode():
@@ -49,6 +50,67 @@ def test_baseline_mode_runs_k_steps():
     for _ in range(3):
         runtime.act(np.zeros(5), force=np.ones(6))
     assert policy.generated == [20, 20, 20]
+
+
+def test_static_schedule_keeps_the_policys_k():
+    # static-N: the policy's K, baseline mode, N = max_steps (below or above K).
+    for n in (7, 30):
+        policy = RecordingPolicy()
+        runtime = FASARuntime(policy, FASAConfig(base_steps=20, mode="baseline", min_steps=1, max_steps=n))
+        for _ in range(3):
+            runtime.act(np.zeros(5), force=np.ones(6))
+        assert policy.generated == [n, n, n]
+
+
+def test_refuses_a_config_with_another_k():
+    with pytest.raises(ValueError, match=r"base_steps=10 .* base_steps=20") as error:
+        FASARuntime(RecordingPolicy(), FASAConfig(base_steps=10, mode="baseline", min_steps=1, max_steps=10))
+    assert "\n" not in str(error.value)
+
+
+class FlakyPolicy:
+    """A real numpy policy whose sampler returns NaN (or inf) at the step counts in ``bad``."""
+
+    base_steps = 10
+
+    def __init__(self, bad=(), value=np.nan):
+        self.bad, self.value, self.generated = set(bad), value, []
+
+    def encode(self, observation):
+        return Encoding(condition=observation, qpos=np.zeros(3), qvel=np.zeros(3), vision=np.ones(4))
+
+    def generate(self, encoding, num_steps, generator=None):
+        self.generated.append(num_steps)
+        noise = generator.normal(size=(4, 2)) if generator is not None else np.zeros((4, 2))
+        return np.full((4, 2), self.value) if num_steps in self.bad else noise + num_steps
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_actions_are_sampled_again_at_max_steps(value):
+    # K = 10: the first request decides 8 steps (s_opt = 7.5).
+    policy = FlakyPolicy(bad={8}, value=value)
+    runtime = FASARuntime(policy)
+    result = runtime.act(np.zeros(5), generator=np.random.default_rng(7))
+    assert result.decision.steps == 8 and policy.generated == [8, 10]
+    assert result.retried and result.steps == 10 and np.isfinite(result.actions).all()
+    # The retry drew the noise the first sampling drew: a request decided at 10 steps gives the same chunk.
+    np.testing.assert_array_equal(result.actions, np.random.default_rng(7).normal(size=(4, 2)) + 10)
+    assert result.timing_ms["retry"] >= 0 and result.timing_ms["total"] >= result.timing_ms["denoise"]
+    assert not runtime.act(np.zeros(5), generator=np.random.default_rng(7)).retried  # the next request: 6 steps
+
+
+def test_actions_non_finite_twice_raise_naming_the_request():
+    policy = FlakyPolicy()
+    runtime = FASARuntime(policy)
+    runtime.act(np.zeros(5))
+    runtime.act(np.zeros(5))
+    policy.bad = set(range(1, 11))
+    with pytest.raises(FloatingPointError, match=r"request 2 .* at \d+ steps .* max_steps=10"):
+        runtime.act(np.zeros(5))
+    runtime.reset()
+    with pytest.raises(FloatingPointError, match="request 0 "):
+        runtime.act(np.zeros(5))
+    assert policy.generated[-2:] == [8, 10]
 
 
 def test_rejects_objects_that_are_not_policies():

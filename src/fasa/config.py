@@ -26,13 +26,15 @@ class FASAConfig:
     """
 
     base_steps: int
-    """K, the policy's fixed number of denoising steps (what the baseline always runs)."""
+    """K, the policy's own fixed number of denoising steps (FASARuntime refuses a K other than its policy's)."""
     mode: str = "full"
-    """``full`` (both adaptors), ``range_only``, ``step_only`` (the paper's ablations) or ``baseline``."""
+    """``full`` (both adaptors), ``range_only``, ``step_only`` (the paper's ablations) or ``baseline``
+    (always max_steps, K by default; with ``min_steps=1, max_steps=N`` a fixed-N schedule)."""
     min_steps: int | None = None
     """Lowest step count FASA may pick; default ``max(1, ceil(0.1 * base_steps))``."""
     max_steps: int | None = None
-    """Highest step count FASA may pick; default ``base_steps``, so FASA is never slower per call."""
+    """Highest step count FASA may pick, and what the baseline and every fallback run; default ``base_steps``,
+    so FASA is never slower per call. It may exceed ``base_steps`` (a fixed schedule above K)."""
     s_min0: float | None = None
     """Initial lower bound of the step range; default ``base_steps / 2``."""
     s_max0: float | None = None
@@ -46,7 +48,8 @@ class FASAConfig:
     ema: float = 0.5
     """lambda: the weight kept from the previous bound, b <- ema * b + (1 - ema) * alpha * b."""
     on_invalid: str = "fallback"
-    """Non-finite feedback: ``fallback`` (run max_steps, keep the state) or ``raise`` (ValueError)."""
+    """Non-finite feedback, or alpha, MotionIndex, s_opt or a bound turning non-finite: ``fallback`` (run
+    max_steps, keep the state) or ``raise`` (ValueError)."""
     contact_threshold: float | None = None
     """Newtons. When set, a force below it counts as 'no contact' in the force cosine (None: plain cosine)."""
     motion_center: float = 0.0

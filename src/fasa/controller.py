@@ -8,7 +8,11 @@ Per control step t (counted in accepted ``step`` calls since ``reset``):
    b of [s_min, s_max] becomes clip(ema * b + (1 - ema) * alpha * b);
 2. step adaptor: MotionIndex_t = |qdot_t| + |q_t - q_t-1| and
    s_opt = s_min + (s_max - s_min) * sigmoid((MotionIndex - center) / scale);
-3. steps = clip(round(s_opt)) (``range_only``: clip(round(s_max)); ``baseline``: K).
+3. steps = clip(round(s_opt)) (``range_only``: clip(round(s_max)); ``baseline``: max_steps, K by default).
+
+Invalid feedback (a NaN or inf in it, or finite feedback whose alpha, MotionIndex, s_opt or
+bounds come out non-finite) changes nothing: the request runs ``max_steps`` and the state
+stays as it was (``on_invalid="raise"`` raises a ValueError instead).
 """
 
 from __future__ import annotations
@@ -47,7 +51,8 @@ def _round_half_up(value: float) -> int:
 
 
 def _sigmoid(x: float) -> float:
-    # Two branches so that neither overflows exp() for large |x|.
+    # Two branches so that neither overflows exp() for large |x|; an infinite x (a huge MotionIndex over a tiny
+    # scale) saturates to 0 or 1, the limit, rather than counting as invalid.
     if x >= 0:
         return 1.0 / (1.0 + math.exp(-x))
     z = math.exp(x)
@@ -113,50 +118,61 @@ class FASAController:
             return 1.0, delta_vision, delta_force
         return weighted / weights + cfg.beta, delta_vision, delta_force
 
+    def _invalid(self, reason: str) -> Decision:
+        if self.config.on_invalid == "raise":
+            raise ValueError(reason)
+        # Leave every piece of state as it was, so the next valid step continues as if
+        # this one never came; the safe choice for this request is the most steps.
+        return Decision(
+            steps=self.config.max_steps,
+            s_min=self.s_min,
+            s_max=self.s_max,
+            alpha=math.nan,
+            motion_index=math.nan,
+            s_opt=float(self.config.max_steps),
+            fallback=True,
+        )
+
     def step(self, feedback: Feedback) -> Decision:
         """Decide the step count of the next request; updates the controller's state."""
         cfg = self.config
         self._check_dims(feedback)
         bad_field = feedback.first_non_finite()
         if bad_field is not None:
-            if cfg.on_invalid == "raise":
-                raise ValueError(f"Feedback.{bad_field} holds a non-finite value (NaN or inf)")
-            # Leave every piece of state as it was, so the next valid step continues as if
-            # this one never came; the safe choice for this request is the most steps.
-            return Decision(
-                steps=cfg.max_steps,
-                s_min=self.s_min,
-                s_max=self.s_max,
-                alpha=math.nan,
-                motion_index=math.nan,
-                s_opt=float(cfg.max_steps),
-                fallback=True,
-            )
+            return self._invalid(f"Feedback.{bad_field} holds a non-finite value (NaN or inf)")
 
+        # Everything below is a candidate until all of it is known to be finite.
         alpha, delta_vision, delta_force = self._alpha(feedback)
+        s_min, s_max = self.s_min, self.s_max
         if cfg.mode in ("full", "range_only"):
             keep = cfg.ema
-            self.s_min = cfg.clip(keep * self.s_min + (1 - keep) * alpha * self.s_min)
-            self.s_max = cfg.clip(keep * self.s_max + (1 - keep) * alpha * self.s_max)
+            s_min = cfg.clip(keep * s_min + (1 - keep) * alpha * s_min)
+            s_max = cfg.clip(keep * s_max + (1 - keep) * alpha * s_max)
 
         previous_qpos = None if self._previous is None else self._previous.qpos
         motion = motion_index(feedback.qpos, feedback.qvel, previous_qpos)
-        s_opt = self.s_min + (self.s_max - self.s_min) * _sigmoid((motion - cfg.motion_center) / cfg.motion_scale)
+        s_opt = s_min + (s_max - s_min) * _sigmoid((motion - cfg.motion_center) / cfg.motion_scale)
+
+        candidate = {"alpha": alpha, "MotionIndex": motion, "s_opt": s_opt, "s_min": s_min, "s_max": s_max}
+        for name, value in candidate.items():
+            if not math.isfinite(value):
+                return self._invalid(f"FASA's {name} became non-finite ({value}) on finite feedback")
 
         if cfg.mode == "baseline":
-            steps = cfg.base_steps
+            steps = cfg.max_steps  # K by default; a fixed-N schedule moves it to N
         elif cfg.mode == "range_only":
-            steps = int(cfg.clip(_round_half_up(self.s_max)))
+            steps = int(cfg.clip(_round_half_up(s_max)))
         else:
             steps = int(cfg.clip(_round_half_up(s_opt)))
 
+        self.s_min, self.s_max = s_min, s_max
         self._remember_dims(feedback)
         self._previous = feedback
         self.t += 1
         return Decision(
             steps=steps,
-            s_min=self.s_min,
-            s_max=self.s_max,
+            s_min=s_min,
+            s_max=s_max,
             alpha=alpha,
             motion_index=motion,
             s_opt=s_opt,

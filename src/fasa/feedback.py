@@ -13,11 +13,41 @@ from dataclasses import dataclass
 import numpy as np
 
 _EPS = 1e-8
+_SQUARES = (2.0**-900, 2.0**900)
+"""A vector whose sum of squares lies in this range needs no rescaling: its dot products neither overflow nor lose
+their leading digits to underflow."""
+
+
+def _pow2(x: float, exp: int) -> float:
+    """x * 2**exp, saturating to +-inf where math.ldexp would raise OverflowError (it underflows quietly)."""
+    try:
+        return math.ldexp(x, exp)
+    except OverflowError:
+        return math.copysign(math.inf, x)
+
+
+def _rescaled(v: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """(u, e, |u|) with v = u * 2**e, so that u's squares neither overflow nor underflow.
+
+    Most vectors come back as they are (e = 0). Others are divided by a power of two near their
+    largest entry, which is exact (save for entries far below the largest), so dot products and
+    norms of u equal those of v times powers of two, bit for bit. A zero vector stays (0, 0, 0).
+    """
+    square = float(np.dot(v, v))
+    # math.sqrt of a dot product: np.linalg.norm costs several microseconds of dispatch per call.
+    if _SQUARES[0] <= square <= _SQUARES[1]:
+        return v, 0, math.sqrt(square)
+    if square == 0.0 and not v.any():  # a zero vector (a tiny nonzero one can square to 0 too)
+        return v, 0, 0.0
+    exp = math.frexp(float(np.max(np.abs(v))))[1]
+    unit = np.ldexp(v, -exp)
+    return unit, exp, math.sqrt(float(np.dot(unit, unit)))
 
 
 def _norm(v: np.ndarray) -> float:
-    # math.sqrt of a dot product: np.linalg.norm costs several microseconds of dispatch per call.
-    return math.sqrt(float(np.dot(v, v)))
+    """|v| (Euclidean) of a finite vector; inf only where |v| itself exceeds the float range."""
+    _, exp, unit_norm = _rescaled(v)
+    return _pow2(unit_norm, exp)
 
 
 def _as_vector(name: str, value) -> np.ndarray | None:
@@ -60,8 +90,18 @@ class Feedback:
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
-    """a.b / (max(|a|, eps) max(|b|, eps)): a zero vector gives 0, as torch's cosine_similarity."""
-    return float(np.dot(a, b)) / (max(_norm(a), _EPS) * max(_norm(b), _EPS))
+    """a.b / (max(|a|, eps) max(|b|, eps)): a zero vector gives 0, as torch's cosine_similarity.
+
+    Finite for any finite a and b (no overflow however large, no NaN however small), and in [-1, 1].
+    """
+    unit_a, exp_a, norm_a = _rescaled(a)
+    unit_b, exp_b, norm_b = _rescaled(b)
+    # With a = u_a 2**e_a: a.b = 2**(e_a + e_b) u_a.u_b and max(|a|, eps) = 2**e_a max(|u_a|, eps 2**-e_a), so the
+    # powers of two cancel. eps 2**-e saturates to inf only for a subnormal |a| (below ~4e-317); the true cosine, at
+    # most |a| / eps, is then a subnormal too, and the 0 this gives differs from it by less than 1e-308.
+    denominator = max(norm_a, _pow2(_EPS, -exp_a)) * max(norm_b, _pow2(_EPS, -exp_b))
+    # Cauchy-Schwarz bounds the ratio by 1; the clamp only removes rounding beyond it.
+    return min(1.0, max(-1.0, float(np.dot(unit_a, unit_b)) / denominator))
 
 
 def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | None) -> float:
@@ -72,6 +112,7 @@ def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | N
     """
     if threshold is None:
         return cosine(force, previous)
+    # _norm neither overflows nor underflows, so the comparison holds for any finite force.
     touching_now = _norm(force) >= threshold
     touching_before = _norm(previous) >= threshold
     if not touching_now and not touching_before:
@@ -82,10 +123,15 @@ def contact_cosine(force: np.ndarray, previous: np.ndarray, threshold: float | N
 
 
 def motion_index(qpos: np.ndarray, qvel: np.ndarray, previous_qpos: np.ndarray | None) -> float:
-    """MotionIndex = |qdot_t| + |q_t - q_t-1| (Euclidean norms; the second term is 0 on the first step)."""
+    """MotionIndex = |qdot_t| + |q_t - q_t-1| (Euclidean norms; the second term is 0 on the first step).
+
+    Finite wherever the true value fits a float; inf (which the controller treats as invalid) only beyond.
+    """
     index = _norm(qvel)
     if previous_qpos is not None:
-        index += _norm(qpos - previous_qpos)
+        # |q_t - q_t-1| = 2 |q_t/2 - q_t-1/2|: the halves' difference cannot overflow, and halving is exact
+        # (save for subnormal entries), so ordinary inputs give the plain difference's norm bit for bit.
+        index += 2.0 * _norm(qpos / 2 - previous_qpos / 2)
     return index
 
 

@@ -5,11 +5,15 @@ One action request flows one way: observation -> the policy's own encoder (one c
 the robot, normalized proprio) -> :class:`~fasa.controller.FASAController` -> the policy's
 sampler at the chosen step count -> actions, returned with the decision and the time spent
 in each part. Pure Python: the policy brings its own tensors.
+
+The runtime never returns a non-finite action: a chunk holding NaN or inf is sampled once
+more at ``max_steps`` from the same noise, and a second bad chunk raises FloatingPointError.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -54,7 +58,40 @@ class ActionResult:
     actions: np.ndarray
     decision: Decision
     timing_ms: dict[str, float] = field(default_factory=dict)
-    """Milliseconds in ``encode``, ``controller``, ``denoise`` and their ``total``."""
+    """Milliseconds in ``encode``, ``controller``, ``denoise`` (the first sampling), ``retry`` (the second
+    sampling, 0 when there was none) and their ``total``."""
+    retried: bool = False
+    """True when the first sampling held a NaN or inf and ``actions`` come from the retry at ``max_steps``."""
+    steps: int | None = None
+    """Denoising steps behind ``actions``: ``decision.steps``, or ``max_steps`` after a retry (None: decision.steps)."""
+
+    def __post_init__(self) -> None:
+        if self.steps is None:
+            self.steps = self.decision.steps
+
+
+def _rewinder(generator: Any) -> Callable[[], None]:
+    """A function that puts ``generator`` back into its present state.
+
+    torch.Generator (get_state/set_state) and numpy.random.Generator (bit_generator.state)
+    are rewound; None, or any other object, is left to run on.
+    """
+    if hasattr(generator, "get_state") and hasattr(generator, "set_state"):
+        state = generator.get_state()
+        return lambda: generator.set_state(state)
+    bit_generator = getattr(generator, "bit_generator", None)
+    if bit_generator is not None:
+        state = bit_generator.state
+
+        def rewind() -> None:
+            bit_generator.state = state
+
+        return rewind
+    return lambda: None
+
+
+def _finite(actions: Any) -> bool:
+    return bool(np.isfinite(np.asarray(actions)).all())
 
 
 class FASARuntime:
@@ -63,17 +100,37 @@ class FASARuntime:
     def __init__(self, policy: FASAPolicy, config: FASAConfig | None = None) -> None:
         if not isinstance(policy, FASAPolicy):
             raise TypeError(f"{type(policy).__name__} does not implement FASAPolicy (base_steps, encode, generate)")
+        config = config if config is not None else FASAConfig(base_steps=policy.base_steps)
+        # K is the policy's own: a config with another K would scale FASA's range from the wrong
+        # baseline. A fixed-N schedule keeps K and sets mode="baseline", min_steps=1, max_steps=N.
+        if config.base_steps != policy.base_steps:
+            raise ValueError(
+                f"FASAConfig.base_steps={config.base_steps} differs from the policy's base_steps={policy.base_steps}"
+            )
         self.policy = policy
-        self.config = config if config is not None else FASAConfig(base_steps=policy.base_steps)
+        self.config = config
         self.controller = FASAController(self.config)
+        self.requests = 0
+        """Action requests since the last reset (the next request's 0-based index)."""
 
     def reset(self) -> None:
         """Call at the start of every episode."""
         self.controller.reset()
+        self.requests = 0
 
     def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None) -> ActionResult:
-        """One action request: encode, decide the step count, denoise."""
+        """One action request: encode, decide the step count, denoise.
+
+        Should the actions hold a NaN or inf, they are sampled once more at ``config.max_steps``
+        with ``generator`` rewound to its state before the first sampling, so the retry draws the
+        noise that a request decided at ``max_steps`` would have drawn (torch and numpy generators
+        are rewound; None or any other generator runs on). ``retried``, ``steps`` and
+        ``timing_ms["retry"]`` record it. Non-finite actions again raise FloatingPointError naming
+        the request (counted from 0 since reset) and the step counts.
+        """
         clock = time.perf_counter
+        request = self.requests
+        self.requests += 1
         start = clock()
         encoding = self.policy.encode(observation)
         encoded = clock()
@@ -81,12 +138,25 @@ class FASARuntime:
             Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
         )
         decided = clock()
+        rewind = _rewinder(generator)
         actions = self.policy.generate(encoding, decision.steps, generator)
+        denoised = clock()
+        steps, retried = decision.steps, not _finite(actions)
+        if retried:
+            rewind()
+            steps = self.config.max_steps
+            actions = self.policy.generate(encoding, steps, generator)
+            if not _finite(actions):
+                raise FloatingPointError(
+                    f"request {request} since reset sampled non-finite actions at {decision.steps} steps "
+                    f"and again at the retry with max_steps={steps}"
+                )
         done = clock()
         timing = {
             "encode": (encoded - start) * 1e3,
             "controller": (decided - encoded) * 1e3,
-            "denoise": (done - decided) * 1e3,
+            "denoise": (denoised - decided) * 1e3,
+            "retry": (done - denoised) * 1e3,
             "total": (done - start) * 1e3,
         }
-        return ActionResult(actions=actions, decision=decision, timing_ms=timing)
+        return ActionResult(actions=actions, decision=decision, timing_ms=timing, retried=retried, steps=steps)
