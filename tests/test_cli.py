@@ -1,3 +1,7 @@
+import json
+import subprocess
+import sys
+
 import pytest
 
 from fasa.cli import main
@@ -8,7 +12,7 @@ def test_help_lists_the_commands(capsys):
         main(["--help"])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
-    for command in ("bench", "data", "train", "eval", "ship", "timing"):
+    for command in ("bench", "data", "train", "eval", "ship", "timing", "report"):
         assert command in out
 
 
@@ -20,11 +24,67 @@ def test_bench_synthetic_prints_a_schedule(capsys):
 
 
 @pytest.mark.parametrize(
-    ("modes", "message"),
-    [(["baseline", "turbo"], "unknown mode 'turbo'"), (["baseline", "static-match:fasa-plus"], "needs fasa-plus")],
+    ("argv", "message"),
+    [
+        (["eval", "--modes", "baseline", "turbo"], "unknown mode 'turbo'"),
+        (["eval", "--modes", "baseline", "static-match:fasa-plus"], "needs fasa-plus"),
+        (["eval", "--task", "Foo-v1"], "unknown task 'Foo-v1'"),
+        (["eval", "--episodes", "0"], "--episodes must be >= 1, got 0"),
+        (["eval", "--policy", "/nonexistent/policy", "--episodes", "1"], "no policy checkpoint"),
+        (["bench", "--task", "Foo-v1"], "unknown task 'Foo-v1'"),
+        (["timing", "--num-steps", "0"], "--num-steps and --repeats must be >= 1"),
+        (["report", "/nonexistent/run"], "not a folder"),
+        (["ship", "--run", "/nonexistent/run"], "no trained policy"),
+        (["ship", "--task", "Foo-v1"], "unknown task"),
+        (["data", "--obs-mode", "depth"], "--obs-mode must be state or rgb"),
+    ],
 )
-def test_eval_rejects_bad_modes_with_a_clear_message(modes, message, capsys):
+def test_user_errors_are_one_line_and_exit_2(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["eval", "--modes", *modes])
+        main(argv)
     assert exit_info.value.code == 2
-    assert message in " ".join(capsys.readouterr().err.split()).replace("│", "")
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fasa: error: ") and message in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_a_foreign_policy_folder_is_named(tmp_path, capsys):
+    (tmp_path / "model.safetensors").write_bytes(b"not weights")
+    (tmp_path / "config.json").write_text(json.dumps({"hello": 1}))
+    with pytest.raises(SystemExit):
+        main(["eval", "--policy", str(tmp_path), "--episodes", "1", "--out", str(tmp_path / "out")])
+    assert "not a fasa policy checkpoint" in capsys.readouterr().err
+
+
+def test_report_on_a_folder_without_runs(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["report", str(tmp_path)])
+    assert exit_info.value.code == 2 and "holds a summary.json" in capsys.readouterr().err
+
+
+def _imports_torch(code: str) -> bool:
+    probe = f"import sys\n{code}\nprint('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.strip().splitlines()[-1] == "True"
+
+
+def test_the_light_commands_load_no_torch(tmp_path):
+    from pathlib import Path
+
+    fixture = Path(__file__).parent / "fixtures" / "eval_small"
+    assert not _imports_torch("import fasa.cli")
+    assert not _imports_torch("from fasa.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    assert not _imports_torch("from fasa.cli import main\nmain(['bench', '--synthetic'])")
+    assert not _imports_torch(f"from fasa.cli import main\nmain(['report', '{fixture}', '--out', '{tmp_path}'])")
+
+
+@pytest.mark.sim
+def test_bench_runs_the_shipped_policy_on_two_workers(maniskill, tmp_path, capsys):
+    """`fasa bench` as the README runs it (two worker processes), on a tiny budget."""
+    out = tmp_path / "bench"
+    main(["bench", "--episodes", "2", "--base-steps", "3", "--out", str(out)])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["workers"] == 2 and summary["sampler"] == "ddpm" and summary["base_steps"] == 3
+    assert set(summary["modes"]) == {"baseline", "fasa"} and summary["modes"]["baseline"]["mean_steps"] == 3.0
+    assert "per-episode traces and summary.json" in capsys.readouterr().out

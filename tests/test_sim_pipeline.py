@@ -6,8 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from fasa.bench.evaluate import EPISODES_FILE, SUMMARY_FILE, EvalArgs, evaluate
 from fasa.data.demos import generate_demos, load_demos
+from fasa.errors import UsageError
+from fasa.eval.evaluate import EvalArgs, evaluate
+from fasa.eval.results import EPISODES_FILE, SUMMARY_FILE
 from fasa.policies.diffusion_policy import DiffusionPolicy
 from fasa.train import STATE_FILE, TrainArgs, train
 
@@ -102,7 +104,7 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
     (out / SUMMARY_FILE).unlink()
     # The run was measured with the traced U-Net: resuming it eagerly would mix latencies.
     assert json.loads((out / "run.json").read_text())["unet"] == summary["unet"] == "traced"
-    with pytest.raises(ValueError, match="mix latencies"):
+    with pytest.raises(UsageError, match="mix latencies"):
         evaluate(dataclasses.replace(args, trace=False))
     again = evaluate(args)
     rerun = [json.loads(x) for x in (out / EPISODES_FILE).read_text().splitlines()]
@@ -113,7 +115,7 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
 
     # A finished folder is returned, never overwritten; a different request is refused.
     assert evaluate(args)["modes"].keys() == again["modes"].keys()
-    with pytest.raises(FileExistsError):
+    with pytest.raises(UsageError, match="different evaluation"):
         evaluate(
             EvalArgs(
                 task=TASK, modes=("baseline",), episodes=2, sampler="ddim", base_steps=3, policy=tiny_policy, out=out
@@ -233,7 +235,7 @@ def test_ship_keeps_an_rgb_policy_apart_from_the_state_one(rgb_policy, tmp_path)
     from fasa.ship import ShipArgs, ship
 
     args = dict(task=TASK, run=rgb_policy.parent, dest=tmp_path / "ck", episodes=1, results=tmp_path / "results")
-    with pytest.raises(ValueError, match="rgb policy"):
+    with pytest.raises(UsageError, match="rgb policy"):
         ship(ShipArgs(**args))  # shipped as a state policy: refused
     target = ship(ShipArgs(obs_mode="rgb", image_size=RGB_SIDE, **args))
     assert target.name == f"{TASK}-rgb{RGB_SIDE}"

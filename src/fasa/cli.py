@@ -1,4 +1,9 @@
-"""The ``fasa`` command line: ``fasa --help`` lists the subcommands, ``fasa CMD --help`` explains each."""
+"""The ``fasa`` command line: ``fasa --help`` lists the subcommands, ``fasa CMD --help`` explains each.
+
+Importing this module loads no torch: each command imports its heavy parts when it runs.
+A user's mistake (an unknown task, a missing policy, a bad option) prints one line naming
+it and exits with status 2.
+"""
 
 from __future__ import annotations
 
@@ -9,21 +14,25 @@ from pathlib import Path
 
 import tyro
 
-from fasa.config import MODES
+from fasa.errors import UsageError
+from fasa.eval.modes import check_modes, mode_config
+
+SYNTHETIC_MODES = ("fasa", "range-only", "step-only", "baseline")
 
 
 @dataclass(frozen=True)
 class BenchArgs:
-    """The main job: the shipped PickCube policy in ManiSkill3, baseline (100 DDPM steps) against FASA.
+    """The main job: the shipped PickCube policy in ManiSkill3, baseline (K DDPM steps) against FASA.
 
-    Without a shipped checkpoint (or with --synthetic) it replays the controller over a
-    synthetic grasp episode instead and prints each mode's step schedule.
+    With --synthetic it replays the controller over a synthetic grasp episode instead (no
+    simulator, no policy) and prints each mode's step schedule.
     """
 
     task: str = "PickCube-v1"
     episodes: int = 20
     """Paired episodes per mode (env seeds 1000, 1001, ...)."""
     modes: tuple[str, ...] = ("baseline", "fasa")
+    """Evaluation modes (as `fasa eval --modes`); --synthetic by default shows fasa, its ablations and baseline."""
     workers: int = 2
     """Episodes at once (one process each)."""
     out: Path | None = None
@@ -31,7 +40,18 @@ class BenchArgs:
     synthetic: bool = False
     """Only replay the controller over a synthetic trace (no simulator, no policy)."""
     base_steps: int = 100
-    """K for the synthetic schedule."""
+    """K, the baseline's DDPM steps (and the K of the synthetic schedule)."""
+
+    def __post_init__(self) -> None:
+        from fasa.envs.maniskill import task_spec
+
+        task_spec(self.task)
+        check_modes(self.modes)
+        if self.episodes < 1 or self.workers < 1 or self.base_steps < 1:
+            raise UsageError(
+                f"--episodes, --workers and --base-steps must be >= 1, got {self.episodes}, {self.workers}, "
+                f"{self.base_steps}"
+            )
 
 
 @dataclass(frozen=True)
@@ -52,6 +72,19 @@ class DataArgs:
     image_size: int = 64
     """Camera width and height of rgb demonstrations."""
 
+    def __post_init__(self) -> None:
+        from fasa.envs.maniskill import task_spec
+
+        for task in self.tasks:
+            task_spec(task)
+        if self.obs_mode not in ("state", "rgb"):
+            raise UsageError(f"--obs-mode must be state or rgb, got {self.obs_mode!r}")
+        if self.num_demos < 1 or self.start_seed < 0 or self.image_size < 16:
+            raise UsageError(
+                f"need --num-demos >= 1, --start-seed >= 0 and --image-size >= 16, got {self.num_demos}, "
+                f"{self.start_seed}, {self.image_size}"
+            )
+
 
 @dataclass(frozen=True)
 class TimingArgs:
@@ -59,39 +92,62 @@ class TimingArgs:
 
     out: Path = Path("results/timing.json")
     num_steps: int = 20
+    """Denoising steps per timed sampler call."""
     repeats: int = 15
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
 
+    def __post_init__(self) -> None:
+        if self.num_steps < 1 or self.repeats < 1:
+            raise UsageError(f"--num-steps and --repeats must be >= 1, got {self.num_steps}, {self.repeats}")
+        if self.threads is not None and self.threads < 1:
+            raise UsageError(f"--threads must be >= 1, got {self.threads}")
+
 
 def bench(args: BenchArgs) -> None:
-    from fasa.bench.evaluate import EvalArgs, default_policy_path, evaluate
-
-    if args.synthetic or not (default_policy_path(args.task) / "model.safetensors").exists():
-        if not args.synthetic:
-            print(f"no shipped policy for {args.task}: showing the controller on a synthetic trace\n")
-        synthetic_schedule(args.base_steps)
+    if args.synthetic:
+        modes = SYNTHETIC_MODES if args.modes == BenchArgs.modes else args.modes
+        synthetic_schedule(args.base_steps, modes)
         return
     import time
 
+    from fasa.eval.evaluate import EvalArgs, evaluate
+    from fasa.paths import find_policy, where_looked
+
+    policy = find_policy(args.task)
+    if policy is None:
+        raise UsageError(
+            f"no shipped policy for {args.task} (looked in {where_looked(args.task)}); "
+            "`fasa bench --synthetic` shows the controller without one"
+        )
     out = args.out or Path("runs/bench") / f"{args.task}-{time.strftime('%Y%m%d-%H%M%S')}"
-    evaluate(EvalArgs(task=args.task, modes=args.modes, episodes=args.episodes, out=out, workers=args.workers))
+    evaluate(
+        EvalArgs(
+            task=args.task,
+            modes=args.modes,
+            episodes=args.episodes,
+            out=out,
+            workers=args.workers,
+            policy=policy,
+            base_steps=args.base_steps,
+        )
+    )
     print(f"\nper-episode traces and summary.json in {out}")
 
 
-def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = MODES) -> None:
+def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = SYNTHETIC_MODES) -> None:
     from fasa.bench.trace import schedules
 
-    rows = schedules(base_steps, modes)
+    rows = schedules({mode: mode_config(mode, base_steps, None) for mode in modes})
     width = max(len(m) for m in modes) + 2
     print(f"FASA step schedule on a synthetic grasp episode (K = {base_steps})\n")
     header = f"{'req':>3} {'phase':<6} {'alpha':>6} {'motion':>6} " + "".join(f"{m:>{width}}" for m in modes)
     print(header)
     print("-" * len(header))
     for row in rows:
-        full = row.decisions[modes[0]]
+        first = row.decisions[modes[0]]
         print(
-            f"{row.request:>3} {row.phase:<6} {full.alpha:>6.2f} {full.motion_index:>6.2f} "
+            f"{row.request:>3} {row.phase:<6} {first.alpha:>6.2f} {first.motion_index:>6.2f} "
             + "".join(f"{row.decisions[m].steps:>{width}}" for m in modes)
         )
     print("-" * len(header))
@@ -103,8 +159,6 @@ def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = MODES) -> None:
 def data(args: DataArgs) -> None:
     from fasa.data.demos import generate_demos, generate_rgb_demos
 
-    if args.obs_mode not in ("state", "rgb"):
-        raise SystemExit(f"--obs-mode must be state or rgb, got {args.obs_mode!r}")
     for task in args.tasks:
         generate_demos(task, args.num_demos, args.root, args.start_seed)
         if args.obs_mode == "rgb":
@@ -112,30 +166,33 @@ def data(args: DataArgs) -> None:
 
 
 def timing(args: TimingArgs) -> None:
-    import os
-    import platform
-
     from fasa.bench.timing import controller_decision_us, sampler_overhead
+    from fasa.io import write_json_atomic
+    from fasa.provenance import cpu_model, machine
 
     result = {
-        "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, {os.cpu_count()} cores",
+        "machine": f"{machine()}, {cpu_model()}",
         "command": "fasa timing " + " ".join(sys.argv[2:]),
         "controller": controller_decision_us(),
         "sampler": sampler_overhead(args.num_steps, args.repeats, args.threads),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json_atomic(args.out, result)
     print(json.dumps(result, indent=2))
 
 
-def main(argv: list[str] | None = None) -> None:
-    from fasa.bench.evaluate import EvalArgs, evaluate
-    from fasa.bench.report import ReportArgs, report
+def _commands() -> dict:
+    from fasa.eval.evaluate import EvalArgs, evaluate
+    from fasa.eval.report import ReportArgs, report
     from fasa.ship import ShipArgs, ship
-    from fasa.train import TrainArgs
-    from fasa.train import main as train
+    from fasa.train import TrainArgs  # TODO torch-free
 
-    commands = {
+    def train(args):
+        from fasa.train import main as run_training
+
+        return run_training(args)
+
+    return {
         "bench": (bench, BenchArgs),
         "data": (data, DataArgs),
         "eval": (evaluate, EvalArgs),
@@ -144,13 +201,21 @@ def main(argv: list[str] | None = None) -> None:
         "ship": (ship, ShipArgs),
         "timing": (timing, TimingArgs),
     }
-    args = tyro.extras.subcommand_cli_from_dict(
-        {name: cls for name, (_, cls) in commands.items()}, args=argv, prog="fasa", description=__doc__
-    )
-    for run, cls in commands.values():
-        if isinstance(args, cls):
-            run(args)
-            return
+
+
+def main(argv: list[str] | None = None) -> None:
+    commands = _commands()
+    try:
+        args = tyro.extras.subcommand_cli_from_dict(
+            {name: cls for name, (_, cls) in commands.items()}, args=argv, prog="fasa", description=__doc__
+        )
+        for run, cls in commands.values():
+            if isinstance(args, cls):
+                run(args)
+                return
+    except UsageError as error:
+        print(f"fasa: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@ import json
 import os
 from pathlib import Path
 
+from fasa.errors import UsageError
+
 
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
@@ -18,7 +20,21 @@ def write_json_atomic(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-class CorruptLinesError(ValueError):
+def read_json_object(path: Path) -> dict:
+    """A JSON file holding one object; a missing, unreadable or other file is a one-line UsageError."""
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: file not found")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise UsageError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+class CorruptLinesError(UsageError):
     """A JSON-lines file holds a bad line that is not the last one (more than a kill can explain)."""
 
 
@@ -67,4 +83,11 @@ def append_json_line(file, record: dict) -> None:
     os.fsync(file.fileno())
 
 
-__all__ = ["CorruptLinesError", "append_json_line", "drop_torn_tail", "read_json_lines", "write_json_atomic"]
+__all__ = [
+    "CorruptLinesError",
+    "append_json_line",
+    "drop_torn_tail",
+    "read_json_lines",
+    "read_json_object",
+    "write_json_atomic",
+]

@@ -12,7 +12,10 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from fasa.policies.checkpoint import CONFIG_FILE, MANIFEST_FILE, WEIGHTS_FILE, read_json, write_json_atomic
+from fasa.errors import UsageError
+from fasa.io import read_json_object, write_json_atomic
+
+WEIGHTS_FILE, CONFIG_FILE, MANIFEST_FILE = "model.safetensors", "config.json", "manifest.json"
 
 MAX_CHECKPOINT_BYTES = 10 * 1024 * 1024
 
@@ -34,6 +37,17 @@ class ShipArgs:
     workers: int = 1
     results: Path = Path("results/baseline")
     """Where the baseline evaluation's episodes.jsonl and summary.json are kept."""
+
+    def __post_init__(self) -> None:
+        from fasa.envs.maniskill import task_spec
+
+        task_spec(self.task)
+        if self.obs_mode not in ("state", "rgb"):
+            raise UsageError(f"--obs-mode must be state or rgb, got {self.obs_mode!r}")
+        if self.image_size < 16:
+            raise UsageError(f"--image-size must be >= 16, got {self.image_size}")
+        if self.episodes < 1 or self.workers < 1:
+            raise UsageError(f"--episodes and --workers must be >= 1, got {self.episodes}, {self.workers}")
 
 
 RGB_TRAIN_FLAGS = ("vision_feature_dim", "random_shift", "privileged_weight")
@@ -81,7 +95,7 @@ def describe_policy(config: dict, training: dict) -> str:
 
 
 def ship(args: ShipArgs) -> Path:
-    from fasa.bench.evaluate import EvalArgs, evaluate
+    from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
 
     trained = TrainArgs(task=args.task, obs_mode=args.obs_mode, image_size=args.image_size)
@@ -90,15 +104,17 @@ def ship(args: ShipArgs) -> Path:
     name = f"{args.task}-rgb{args.image_size}" if rgb else args.task
     mode_flags = f" --obs-mode rgb --image-size {args.image_size}" if rgb else ""
     exported = run / "policy"
-    meta = read_json(exported / CONFIG_FILE)
+    if not (exported / WEIGHTS_FILE).is_file():
+        raise UsageError(f"no trained policy at {exported} (run `fasa train --task {args.task}` first, or pass --run)")
+    meta = read_json_object(exported / CONFIG_FILE)
     training = meta.get("training", {})
     if training.get("task") != args.task:
-        raise ValueError(f"{exported} was trained on {training.get('task')!r}, not {args.task!r}")
+        raise UsageError(f"{exported} was trained on {training.get('task')!r}, not {args.task!r}")
     if training.get("obs_mode", "state") != args.obs_mode:
-        raise ValueError(f"{exported} is a {training.get('obs_mode', 'state')} policy, not {args.obs_mode}")
+        raise UsageError(f"{exported} is a {training.get('obs_mode', 'state')} policy, not {args.obs_mode}")
     size = (exported / WEIGHTS_FILE).stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
-        raise ValueError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")
+        raise UsageError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")
 
     target = Path(args.dest) / name
     target.mkdir(parents=True, exist_ok=True)
@@ -124,7 +140,7 @@ def ship(args: ShipArgs) -> Path:
         )
     )
     baseline = summary["modes"]["baseline"]
-    train_args = read_json(run / "args.json")
+    train_args = read_json_object(run / "args.json")
     demo_meta = training.get("demo_meta", {})
     planning = demo_meta.get("planning", demo_meta)  # an rgb set keeps its state set's planning record
     manifest = {

@@ -47,7 +47,8 @@ class ScheduleRow:
     decisions: dict[str, Decision]
 
 
-def schedules(base_steps: int, modes: tuple[str, ...], seed: int = 0, **overrides) -> list[ScheduleRow]:
+def schedules(configs: dict[str, FASAConfig], seed: int = 0) -> list[ScheduleRow]:
+    """Each named configuration's decisions over the synthetic trace, request by request."""
     trace, labels = synthetic_trace(seed)
-    per_mode = {mode: replay(FASAConfig(base_steps=base_steps, mode=mode, **overrides), trace) for mode in modes}
-    return [ScheduleRow(i, labels[i], {mode: per_mode[mode][i] for mode in modes}) for i in range(len(trace))]
+    per_mode = {name: replay(config, trace) for name, config in configs.items()}
+    return [ScheduleRow(i, labels[i], {name: per_mode[name][i] for name in configs}) for i in range(len(trace))]

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fasa.envs.vulkan import configure_vulkan
+from fasa.errors import UsageError
 
 FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
 
@@ -29,7 +30,7 @@ CONTROL_MODE = "pd_ee_delta_pos"
 
 def task_spec(env_id: str) -> TaskSpec:
     if env_id not in TASKS:
-        raise ValueError(f"unknown task {env_id!r}; supported: {sorted(TASKS)}")
+        raise UsageError(f"unknown task {env_id!r}; supported: {sorted(TASKS)}")
     return TASKS[env_id]
 
 

@@ -8,13 +8,14 @@ a curve) into OUT.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
 
-from fasa.bench.evaluate import DIRECT_MODES, EPISODES_FILE, SUMMARY_FILE
+from fasa.errors import UsageError
+from fasa.eval.modes import is_adaptive, parse_mode
+from fasa.eval.results import SUMMARY_FILE, count_lines, load_run
 
 
 @dataclass(frozen=True)
@@ -29,19 +30,17 @@ class ReportArgs:
     episode: int = 0
     """Episode index the Fig. 3 plot shows."""
     readme: Path | None = None
-    """Also write the tables into this Markdown file, between the lines
-    `<!-- fasa report: begin -->` and `<!-- fasa report: end -->` (the README's results)."""
+    """Also write the headline tables (success and speedup per sampler) into this Markdown
+    file, between the lines `<!-- fasa report: begin -->` and `<!-- fasa report: end -->`."""
+    doc: Path | None = None
+    """Also write the whole report (every run's table, verdicts and plots) between the same
+    markers of this Markdown file (the reproduction document, docs/reproduction.md)."""
 
-
-def load_run(folder: Path) -> tuple[dict, list[dict]]:
-    folder = Path(folder)
-    summary_path = folder / SUMMARY_FILE
-    if not summary_path.exists():
-        raise FileNotFoundError(f"{folder}: no {SUMMARY_FILE} (is the evaluation finished?)")
-    summary = json.loads(summary_path.read_text())
-    episodes_path = folder / EPISODES_FILE
-    lines = [json.loads(x) for x in episodes_path.read_text().splitlines()] if episodes_path.exists() else []
-    return summary, lines
+    def __post_init__(self) -> None:
+        if not self.dirs:
+            raise UsageError("fasa report needs at least one result folder of `fasa eval`")
+        if self.episode < 0:
+            raise UsageError(f"--episode must be >= 0, got {self.episode}")
 
 
 def run_label(summary: dict) -> str:
@@ -107,13 +106,13 @@ def static_verdicts(summary: dict, lines: list[dict]) -> str:
     Success is compared on the same episodes (paired difference with its 95 % interval),
     latency by the two modes' mean per request; the sentence says plainly who wins.
     """
-    from fasa.bench.stats import paired_difference
+    from fasa.eval.stats import paired_difference
 
     out = []
     for mode, m in summary["modes"].items():
-        if not mode.startswith("static-match") or m.get("static_steps") is None:
+        if parse_mode(mode).kind != "static-match" or m.get("static_steps") is None:
             continue
-        target = mode.split(":", 1)[1] if ":" in mode else "fasa"
+        target = parse_mode(mode).target
         if target not in summary["modes"]:
             continue
         adaptive = {x["episode"]: x["success"] for x in lines if x["mode"] == target}
@@ -188,7 +187,7 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
     for mode, m in summary["modes"].items():
         x, y = m["latency_ms"]["mean"], 100 * m["success_rate"]
         lo, hi = (100 * v for v in m["success_ci95"])
-        if mode.startswith("static"):
+        if parse_mode(mode).kind in ("static", "static-match"):
             static.append((x, y, m.get("static_steps") or mode))
             ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="s", color="gray", alpha=0.6, capsize=2)
             continue
@@ -212,54 +211,55 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
 
 
 def report(args: ReportArgs) -> Path:
+    """Write OUT/report.md and the plots; fill the README's headline block and the document's full block."""
+    missing = [str(d) for d in args.dirs if not Path(d).is_dir()]
+    if missing:
+        raise UsageError(f"not a folder: {', '.join(missing)}")
     finished = [Path(d) for d in args.dirs if (Path(d) / SUMMARY_FILE).exists()]
     unfinished = [Path(d) for d in args.dirs if not (Path(d) / SUMMARY_FILE).exists()]
     if not finished:
-        raise FileNotFoundError(f"none of {[str(d) for d in args.dirs]} holds a {SUMMARY_FILE} (finished evaluation)")
+        raise UsageError(f"none of {[str(d) for d in args.dirs]} holds a {SUMMARY_FILE} (finished evaluation)")
     runs = [load_run(d) for d in finished]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summaries = [s for s, _ in runs]
-    parts = ["# FASA evaluation report\n"]
+    headline = []
     if unfinished:
         print(f"skipping unfinished evaluations (no {SUMMARY_FILE}): {', '.join(map(str, unfinished))}")
-        parts.append(
+        headline.append(
             "Not finished yet (resume with `bash scripts/reproduce.sh`): "
-            + ", ".join(f"`{d}` ({_count_lines(d)} episode lines)" for d in unfinished)
+            + ", ".join(f"`{d}` ({count_lines(d)} episode lines)" for d in unfinished)
             + "\n"
         )
     for sampler in dict.fromkeys(s["sampler"] for s in summaries):
         table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
         if table:
-            parts.append(f"## Success and speedup ({sampler})\n\n{table}")
-    parts.append("## Per run\n")
+            headline.append(f"## Success and speedup ({sampler})\n\n{table}")
+    per_run = ["## Per run\n"]
     for (summary, lines), folder in zip(runs, finished, strict=True):
         stem = folder.name  # unique per run: two runs of one task and sampler (e.g. force-free) keep apart
-        parts.append(ablation_table(summary, folder.name))
+        per_run.append(ablation_table(summary, folder.name))
         verdicts = static_verdicts(summary, lines)
         if verdicts:
-            parts.append(verdicts)
-        parts.append(_provenance(summary))
+            per_run.append(verdicts)
+        per_run.append(_provenance(summary))
         plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
-        parts.append(f"![success vs latency]({plane.name})\n")
+        per_run.append(f"![success vs latency]({plane.name})\n")
         # the episode trace of --mode, or of the run's first adaptive mode where it lacks that one
-        adaptive = [m for m in summary["modes"] if m in DIRECT_MODES and m != "baseline"]
+        adaptive = [m for m in summary["modes"] if is_adaptive(m)]
         shown = args.mode if args.mode in summary["modes"] else (adaptive[0] if adaptive else None)
         if any(x["mode"] == shown and x["episode"] == args.episode for x in lines):
             fig = plot_episode(lines, shown, args.episode, out / f"fig3_{stem}.png", f"{run_label(summary)}, {shown}")
-            parts.append(f"![episode trace]({fig.name})\n")
-        parts.append(f"_source: `{folder}`_\n")
+            per_run.append(f"![episode trace]({fig.name})\n")
+        per_run.append(f"_source: `{folder}`_\n")
     path = out / "report.md"
-    path.write_text("\n".join(parts))
+    path.write_text("\n".join(["# FASA evaluation report\n", *headline, *per_run]))
     print(path.read_text())
     if args.readme is not None:
-        write_readme_block(Path(args.readme), "\n".join(parts[1:]), out)
+        write_block(Path(args.readme), "\n".join(headline), out, heading="#### ")
+    if args.doc is not None:
+        write_block(Path(args.doc), "\n".join([*headline, *per_run]), out, heading="### ")
     return path
-
-
-def _count_lines(folder: Path) -> int:
-    path = folder / EPISODES_FILE
-    return len(path.read_text().splitlines()) if path.exists() else 0
 
 
 BEGIN, END = "<!-- fasa report: begin -->", "<!-- fasa report: end -->"
@@ -270,20 +270,27 @@ def _provenance(summary: dict) -> str:
     if summary.get("workers"):
         extras.append(f"{summary['workers']} worker(s)")
     extras.append(f"U-Net {summary.get('unet', 'eager')}")
+    rollout = summary.get("rollout", 1)
+    extras.append(f"rollout {rollout}" + (" (history-dependent: env reused across episodes)" if rollout == 1 else ""))
     return "_" + ", ".join(extras) + "_\n"
 
 
-def write_readme_block(readme: Path, body: str, out: Path) -> None:
-    """Replace the text between the report markers of ``readme``; image links follow the move."""
+def write_block(document: Path, body: str, out: Path, heading: str = "#### ") -> None:
+    """Replace the text between the report markers of ``document``; image links follow the move.
+
+    The report's ``## `` headings become ``heading``, so the block nests under the document's own.
+    """
     import os
 
-    text = readme.read_text()
+    if not document.is_file():
+        raise UsageError(f"{document}: file not found (it needs a '{BEGIN}' ... '{END}' block to fill)")
+    text = document.read_text()
     if BEGIN not in text or END not in text:
-        raise ValueError(f"{readme} has no '{BEGIN}' ... '{END}' block to fill")
-    prefix = Path(os.path.relpath(out, readme.parent)).as_posix()
+        raise UsageError(f"{document} has no '{BEGIN}' ... '{END}' block to fill")
+    prefix = Path(os.path.relpath(out, document.parent)).as_posix()
     for name in sorted({p.name for p in out.glob("*.png")}):
         body = body.replace(f"]({name})", f"]({prefix}/{name})")
-    body = body.replace("## ", "#### ")  # nested under the README's results heading
+    body = body.replace("## ", heading)
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    readme.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")
+    document.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")

@@ -65,6 +65,8 @@ class EpisodeRecord:
     delta_force: list[float | None] = field(default_factory=list)
     force_norm: list[float] = field(default_factory=list)
     fallbacks: int = 0
+    retries: int = 0
+    """Requests whose first sample was not finite and were sampled again at max_steps."""
 
 
 def run_episode(
@@ -87,7 +89,7 @@ def run_episode(
         generator = torch.Generator().manual_seed(request_seed(seed, request))
         result = runtime.act(_stack(frames, uses_images), force=force if use_force else None, generator=generator)
         d = result.decision
-        record.steps.append(d.steps)
+        record.steps.append(result.steps)  # the steps behind the actions (max_steps after a retry)
         record.latency_ms.append(result.timing_ms["total"])
         record.controller_us.append(result.timing_ms["controller"] * 1e3)
         record.encode_ms.append(result.timing_ms["encode"])
@@ -98,6 +100,7 @@ def run_episode(
         record.delta_force.append(d.delta_force)
         record.force_norm.append(float(np.linalg.norm(force)))
         record.fallbacks += int(d.fallback)
+        record.retries += int(result.retried)
         request += 1
         for action in result.actions:
             obs, _, terminated, truncated, info = env.step(action)

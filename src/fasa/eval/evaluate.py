@@ -1,0 +1,219 @@
+"""`fasa eval`: FASA against the fixed-step baseline, its ablations and static schedules.
+
+Paired design: episode i runs on env seed ``seed + i`` in every mode, with the same sampler
+noise per (episode, request), and modes are interleaved episode by episode so that drift of
+a shared machine hits them alike. Every episode rebuilds its scene at reset, so it does not
+depend on which episodes its worker ran before. ``static-match:MODE`` runs once MODE is
+done, at MODE's measured mean steps. Every finished episode is appended to
+``episodes.jsonl`` at once; a killed run started again resumes from it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fasa.errors import UsageError
+from fasa.eval.modes import check_modes, mode_config, parse_mode
+from fasa.eval.results import RunFolder, open_run
+from fasa.eval.summary import format_summary, summarize
+
+SAMPLERS = ("ddpm", "ddim", "dpm")
+
+
+def default_base_steps(sampler: str) -> int:
+    """K when none is given: the policy's trained 100 steps for DDPM, 16 for the fast samplers."""
+    return 100 if sampler == "ddpm" else 16
+
+
+@dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes).
+
+    Modes: baseline, fasa, fasa-plus, fasa-force-free, range-only, step-only, static-N,
+    static-match[:MODE] (`fasa eval --help` lists what each means under --modes).
+    """
+
+    task: str = "PickCube-v1"
+    """ManiSkill3 env id (PickCube-v1, PushCube-v1, StackCube-v1)."""
+    modes: tuple[str, ...] = ("baseline", "fasa")
+    """Evaluation modes (see the list above); static-match:MODE runs after MODE at its mean steps."""
+    episodes: int = 100
+    seed: int = 1000
+    """Episode i uses env seed SEED + i (training demonstrations use seeds below 1000)."""
+    out: Path | None = None
+    """Result folder; default runs/eval/TASK-SAMPLER-K."""
+    sampler: str = "ddpm"
+    """ddpm, ddim or dpm (DPM-Solver++)."""
+    base_steps: int | None = None
+    """K of the baseline; default 100 (the policy's own) for ddpm, 16 for ddim and dpm."""
+    policy: Path | None = None
+    """Policy checkpoint folder; default the shipped checkpoints/TASK."""
+    workers: int = 1
+    """Episodes run at once, one process each (no more than the machine's cores)."""
+    threads: int = 1
+    """torch threads per worker."""
+    trace: bool | None = None
+    """Sample through a traced, frozen U-Net (same actions, faster), or eagerly (False).
+    Default: traced for a new run; a resumed run keeps what its run.json records, so the
+    latencies inside one run are never mixed."""
+
+    def __post_init__(self) -> None:
+        from fasa.envs.maniskill import task_spec
+
+        task_spec(self.task)
+        if self.episodes < 1:
+            raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.sampler not in SAMPLERS:
+            raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if self.base_steps is None:
+            object.__setattr__(self, "base_steps", default_base_steps(self.sampler))
+        if self.base_steps < 1:
+            raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
+        if self.workers < 1 or self.threads < 1:
+            raise UsageError(f"--workers and --threads must be >= 1, got {self.workers}, {self.threads}")
+        check_modes(self.modes)
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out is not None:
+            return Path(self.out)
+        return Path("runs/eval") / f"{self.task}-{self.sampler}-{self.base_steps}"
+
+    @property
+    def policy_dir(self) -> Path:
+        from fasa.paths import default_policy_dir
+
+        return Path(self.policy) if self.policy is not None else default_policy_dir(self.task)
+
+    def request(self) -> dict:
+        """What run.json records of the request; a resumed run must repeat it."""
+        return {
+            "task": self.task,
+            "policy": str(self.policy_dir),
+            "sampler": self.sampler,
+            "base_steps": self.base_steps,
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "modes": list(self.modes),
+        }
+
+
+def _load_policy_meta(args: EvalArgs) -> dict:
+    from fasa.io import read_json_object
+    from fasa.paths import where_looked
+
+    folder = args.policy_dir
+    if not (folder / "model.safetensors").is_file() or not (folder / "config.json").is_file():
+        looked = str(folder) if args.policy is not None else where_looked(args.task)
+        raise UsageError(f"no policy checkpoint (model.safetensors + config.json) at {looked}")
+    meta = read_json_object(folder / "config.json")
+    if "policy" not in meta or "config" not in meta:
+        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
+    return meta
+
+
+def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, matched: dict[str, int]) -> list[dict]:
+    """The episodes still to run, interleaved: episode 0 of every mode, then episode 1, ..."""
+    jobs = []
+    for i in range(args.episodes):
+        for mode in modes:
+            if (mode, i) in done:
+                continue
+            config = mode_config(mode, args.base_steps, stats, matched.get(mode))
+            jobs.append(
+                {
+                    "mode": mode,
+                    "episode": i,
+                    "seed": args.seed + i,
+                    "config": config.to_dict(),
+                    "static_steps": matched.get(mode) if mode in matched else parse_mode(mode).steps,
+                }
+            )
+    return jobs
+
+
+def matched_steps(lines: list[dict], target: str) -> int:
+    """The N of static-match:TARGET: TARGET's mean steps per request, rounded (at least 1)."""
+    steps = [x for line in lines if line["mode"] == target for x in line["steps"]]
+    return max(1, int(round(float(np.mean(steps)))))
+
+
+def evaluate(args: EvalArgs) -> dict:
+    """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
+    from tqdm import tqdm
+
+    from fasa.eval.runner import EpisodePool, WorkerSetup
+    from fasa.io import append_json_line
+
+    meta = _load_policy_meta(args)
+    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)
+    if folder.finished:
+        import json
+
+        print(f"{folder.path} is already finished; its summary is {folder.path / 'summary.json'}")
+        return json.loads((folder.path / "summary.json").read_text())
+    lines = folder.lines
+    done = {(line["mode"], line["episode"]) for line in lines}
+    stats = meta.get("fasa_stats")
+    for mode in args.modes:
+        mode_config(mode, args.base_steps, stats, 1)  # a mode the policy cannot run fails now, not in a worker
+
+    setup = WorkerSetup(
+        policy=str(args.policy_dir),
+        sampler=args.sampler,
+        base_steps=args.base_steps,
+        task=args.task,
+        threads=args.threads,
+        trace=folder.run.get("unet", "eager") == "traced",
+    )
+    direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
+    later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
+    bar = tqdm(total=args.episodes * len(args.modes), initial=len(done), desc=f"eval {args.task}", unit="ep")
+
+    def run_phase(pool: EpisodePool, jobs: list[dict]) -> None:
+        with folder.episodes_path.open("a") as file:
+            for line in pool.run(jobs):
+                append_json_line(file, line)
+                lines.append(line)
+                bar.update(1)
+                rates = {}
+                for mode in args.modes:
+                    finished = [x["success"] for x in lines if x["mode"] == mode]
+                    if finished:
+                        rates[mode] = f"{100 * sum(finished) / len(finished):.0f}%"
+                bar.set_postfix(rates)
+
+    started = time.time()
+    try:
+        with EpisodePool(setup, args.workers) as pool:
+            run_phase(pool, _jobs(args, direct, done, stats, {}))
+            if later:
+                matched = {mode: matched_steps(lines, parse_mode(mode).target) for mode in later}
+                run_phase(pool, _jobs(args, later, done, stats, matched))
+    finally:
+        bar.close()
+
+    summary = summarize(lines, folder.run)
+    summary["wall_time_s"] = round(time.time() - started, 1)
+    summary["workers"] = args.workers  # wall time depends on it; kept out of run.json so resuming with more works
+    image_size = meta.get("config", {}).get("image_size")
+    summary["observation"] = f"rgb{image_size}" if image_size else "state"
+    # latencies depend on it; lines written before the option existed ran eagerly
+    traced = {bool(line.get("traced", False)) for line in lines}
+    summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
+    summary["rollout"] = folder.run.get("rollout", 1)
+    summary["mode_configs"] = {
+        mode: mode_config(mode, args.base_steps, stats, summary["modes"].get(mode, {}).get("static_steps")).to_dict()
+        for mode in args.modes
+        if mode in summary["modes"]
+    }
+    folder.write_summary(summary)
+    print("\n" + format_summary(summary))
+    return summary
+
+
+__all__ = ["SAMPLERS", "EvalArgs", "default_base_steps", "evaluate", "matched_steps"]

@@ -1,0 +1,97 @@
+"""A run folder's files: ``run.json`` (what was asked, with what code, on what machine),
+``episodes.jsonl`` (one line per finished episode, appended as it finishes) and
+``summary.json`` (written once the run is complete). JSON files are written atomically."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from fasa.errors import UsageError
+from fasa.eval.rollout import ROLLOUT_VERSION
+from fasa.io import drop_torn_tail, read_json_lines, write_json_atomic
+from fasa.provenance import provenance
+
+EPISODES_FILE = "episodes.jsonl"
+SUMMARY_FILE = "summary.json"
+RUN_FILE = "run.json"
+
+REQUEST_KEYS = ("task", "policy", "sampler", "base_steps", "episodes", "seed", "modes")
+"""The run.json fields a resumed run must repeat exactly."""
+
+
+@dataclass
+class RunFolder:
+    path: Path
+    run: dict
+    """run.json as written (the request, the U-Net form, the rollout version, provenance)."""
+    lines: list[dict]
+    """The episodes finished so far."""
+
+    @property
+    def episodes_path(self) -> Path:
+        return self.path / EPISODES_FILE
+
+    @property
+    def finished(self) -> bool:
+        return (self.path / SUMMARY_FILE).exists()
+
+    def write_summary(self, summary: dict) -> None:
+        write_json_atomic(self.path / SUMMARY_FILE, summary)
+
+
+def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
+    """Start a run folder, or reopen one for the same request to resume it.
+
+    A folder holding another request, another rollout version or (when ``trace`` is given)
+    the other U-Net form is refused: resuming it would mix episodes that are not comparable.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    run_path = path / RUN_FILE
+    if run_path.exists():
+        run = json.loads(run_path.read_text())
+        changed = [key for key in REQUEST_KEYS if run.get(key) != request[key]]
+        if changed:
+            details = ", ".join(f"{key} {run.get(key)!r} there, {request[key]!r} now" for key in changed)
+            raise UsageError(f"{path} holds a different evaluation ({details}); choose another --out")
+        if not (path / SUMMARY_FILE).exists():
+            rollout = run.get("rollout", 1)  # runs from before the field used the history-dependent rollout
+            if rollout != ROLLOUT_VERSION:
+                raise UsageError(
+                    f"{path} was made with rollout {rollout}; this fasa rolls out with version {ROLLOUT_VERSION} "
+                    "and resuming would mix the two (choose another --out)"
+                )
+            unet = run.get("unet", "eager")  # runs from before the option ran eagerly
+            if trace is not None and trace != (unet == "traced"):
+                raise UsageError(
+                    f"{path} was measured with the U-Net {unet}; resuming it "
+                    f"{'traced' if trace else 'eager'} would mix latencies (leave --trace out to resume)"
+                )
+    else:
+        run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION, **provenance()}
+        write_json_atomic(run_path, run)
+    lines, torn = read_json_lines(path / EPISODES_FILE)
+    if torn:
+        drop_torn_tail(path / EPISODES_FILE, lines)
+    return RunFolder(path, run, lines)
+
+
+def load_run(folder: Path) -> tuple[dict, list[dict]]:
+    """A finished run's summary and episodes (for the report and the tests)."""
+    folder = Path(folder)
+    summary_path = folder / SUMMARY_FILE
+    if not summary_path.exists():
+        raise UsageError(f"{folder}: no {SUMMARY_FILE} (is the evaluation finished?)")
+    lines, torn = read_json_lines(folder / EPISODES_FILE)
+    if torn:
+        raise UsageError(f"{folder / EPISODES_FILE}: the last line is torn, but the run has a summary")
+    return json.loads(summary_path.read_text()), lines
+
+
+def count_lines(folder: Path) -> int:
+    return len(read_json_lines(Path(folder) / EPISODES_FILE)[0])
+
+
+__all__ = ["EPISODES_FILE", "RUN_FILE", "SUMMARY_FILE", "RunFolder", "count_lines", "load_run", "open_run"]

@@ -1,0 +1,104 @@
+"""Running episodes: one policy and one env per worker process, jobs handed out in order.
+
+A job is one (mode, episode) pair; its result is one line of episodes.jsonl. With one
+worker the jobs run in this process; with more, in a pool of spawned processes, each
+loading the policy and building its env once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+
+from fasa.config import FASAConfig
+
+ROUNDED_KEYS = (
+    "latency_ms",
+    "controller_us",
+    "encode_ms",
+    "s_min",
+    "s_max",
+    "motion_index",
+    "delta_vision",
+    "delta_force",
+    "force_norm",
+)
+"""Per-request float lists stored with 4 decimals (NaN as null): the files stay small and readable."""
+
+
+@dataclass(frozen=True)
+class WorkerSetup:
+    policy: str
+    sampler: str
+    base_steps: int
+    task: str
+    threads: int
+    trace: bool
+
+
+_WORKER: dict = {}
+
+
+def init_worker(setup: WorkerSetup) -> None:
+    import torch
+
+    from fasa.envs.maniskill import make_env
+    from fasa.policies.diffusion_policy import DiffusionPolicy
+
+    torch.set_num_threads(setup.threads)
+    policy = DiffusionPolicy.load(setup.policy)
+    policy.use_sampler(setup.sampler, setup.base_steps)
+    if setup.trace:
+        policy.trace_for_inference()
+    c = policy.config
+    env = make_env(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size)
+    _WORKER.update(policy=policy, env=env)
+
+
+def _round_floats(values: list, digits: int = 4) -> list:
+    return [None if v is None or (isinstance(v, float) and math.isnan(v)) else round(v, digits) for v in values]
+
+
+def run_job(job: dict) -> dict:
+    """One episode of one mode: ``job`` has mode, episode, seed, config (a FASAConfig dict), static_steps."""
+    from fasa.eval.rollout import run_episode
+    from fasa.runtime import FASARuntime
+
+    policy = _WORKER["policy"]
+    config = FASAConfig.from_dict(job["config"])
+    record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
+    line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
+    line["static_steps"] = job.get("static_steps")
+    line["traced"] = policy.traced
+    for key in ROUNDED_KEYS:
+        line[key] = _round_floats(line[key])
+    return line
+
+
+class EpisodePool:
+    """Runs jobs in order on ``workers`` processes (or in this one); use as a context manager."""
+
+    def __init__(self, setup: WorkerSetup, workers: int) -> None:
+        self.setup, self.workers, self._pool = setup, workers, None
+
+    def __enter__(self) -> EpisodePool:
+        if self.workers > 1:
+            import multiprocessing as mp
+
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=init_worker, initargs=(self.setup,))
+        else:
+            init_worker(self.setup)
+        return self
+
+    def run(self, jobs: list[dict]) -> Iterator[dict]:
+        """The episode lines, in the order of ``jobs``."""
+        return self._pool.imap(run_job, jobs) if self._pool is not None else map(run_job, jobs)
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+
+
+__all__ = ["EpisodePool", "WorkerSetup", "init_worker", "run_job"]

@@ -1,0 +1,47 @@
+"""Where the shipped policies are found, from an editable checkout or an installed package alike.
+
+A policy named by task is looked up, in order, under ``$FASA_CHECKPOINTS``, under
+``./checkpoints`` (the working directory: a clone of this repository), and under the
+``checkpoints/`` folder of the source checkout this package was imported from (an editable
+install). The first folder holding the policy's ``model.safetensors`` wins.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+WEIGHTS = "model.safetensors"
+
+
+def checkpoint_roots() -> list[Path]:
+    roots = []
+    if os.environ.get("FASA_CHECKPOINTS"):
+        roots.append(Path(os.environ["FASA_CHECKPOINTS"]))
+    roots.append(Path("checkpoints"))
+    source = Path(__file__).resolve().parent
+    # src/fasa/paths.py of a checkout: the repository root is two folders above the package
+    if source.parent.name == "src" and (source.parent.parent / "pyproject.toml").exists():
+        roots.append(source.parent.parent / "checkpoints")
+    return roots
+
+
+def find_policy(name: str) -> Path | None:
+    """The folder of the shipped policy ``name`` (a task, or a task with a suffix such as -rgb64), or None."""
+    for root in checkpoint_roots():
+        if (root / name / WEIGHTS).is_file():
+            return root / name
+    return None
+
+
+def default_policy_dir(name: str) -> Path:
+    """:func:`find_policy`, or a path whose absence the caller reports (naming where it looked)."""
+    found = find_policy(name)
+    return found if found is not None else Path("checkpoints") / name
+
+
+def where_looked(name: str) -> str:
+    return ", ".join(str(root / name) for root in checkpoint_roots())
+
+
+__all__ = ["checkpoint_roots", "default_policy_dir", "find_policy", "where_looked"]

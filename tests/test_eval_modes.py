@@ -1,0 +1,88 @@
+"""The registry of evaluation modes: every name parses in one place and builds the right config."""
+
+import pytest
+
+from fasa.errors import UsageError
+from fasa.eval.modes import REGISTRY, check_modes, help_text, is_adaptive, mode_config, parse_mode
+
+STATS = {"motion_median": 2.0, "motion_std": 0.5}
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_every_registered_mode_keeps_the_policys_k(name):
+    config = mode_config(name, 16, STATS)
+    assert config.base_steps == 16
+    assert config.max_steps == 16  # no registered mode is slower per request than the baseline
+
+
+def test_modes_build_the_papers_settings():
+    assert mode_config("baseline", 100, None).mode == "baseline"
+    assert mode_config("fasa", 100, None) == mode_config("fasa", 100, STATS)  # fasa ignores the statistics
+    assert mode_config("fasa-force-free", 100, None).w_force == 0.0
+    assert mode_config("range-only", 100, None).mode == "range_only"
+    assert mode_config("step-only", 100, None).mode == "step_only"
+    plus = mode_config("fasa-plus", 100, STATS)
+    assert (plus.contact_threshold, plus.motion_center, plus.motion_scale) == (0.5, 2.0, 0.5)
+    assert mode_config("fasa-plus", 100, {"motion_median": 0.0, "motion_std": 0.0}).motion_scale == 1e-3
+    with pytest.raises(UsageError, match="fasa_stats"):
+        mode_config("fasa-plus", 100, None)
+
+
+def test_static_schedules_run_n_steps_under_the_policys_k():
+    config = mode_config("static-7", 16, None)
+    assert (config.base_steps, config.mode, config.min_steps, config.max_steps) == (16, "baseline", 1, 7)
+    matched = mode_config("static-match:fasa-plus", 100, None, matched_steps=23)
+    assert (matched.base_steps, matched.max_steps) == (100, 23)
+    with pytest.raises(ValueError, match="measured mean steps"):
+        mode_config("static-match", 100, None)
+
+
+def test_names_parse_in_one_place():
+    assert parse_mode("fasa").kind == "fixed"
+    assert parse_mode("static-12").steps == 12
+    assert parse_mode("static-match").target == "fasa"
+    assert parse_mode("static-match:fasa-force-free").target == "fasa-force-free"
+    assert is_adaptive("fasa") and not is_adaptive("baseline") and not is_adaptive("static-4")
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("turbo", "unknown mode 'turbo'"),
+        ("static-0", "N >= 1"),
+        ("static-x", "N >= 1"),
+        ("static-match:baseline", "MODE must be one of"),
+        ("static-match:turbo", "MODE must be one of"),
+    ],
+)
+def test_bad_names_are_usage_errors(name, message):
+    with pytest.raises(UsageError, match=message):
+        parse_mode(name)
+
+
+def test_check_modes_needs_targets_and_no_repeats():
+    check_modes(("baseline", "fasa-plus", "static-match:fasa-plus"))
+    with pytest.raises(UsageError, match="needs fasa-plus"):
+        check_modes(("baseline", "static-match:fasa-plus"))
+    with pytest.raises(UsageError, match="twice"):
+        check_modes(("fasa", "fasa"))
+    with pytest.raises(UsageError, match="at least one"):
+        check_modes(())
+
+
+def test_help_lists_every_entry():
+    text = help_text()
+    assert all(name in text for name in REGISTRY) and "static-N" in text and "static-match" in text
+
+
+def test_a_static_schedule_decides_n_steps_on_every_request():
+    import numpy as np
+
+    from fasa import FASAController, Feedback
+
+    controller = FASAController(mode_config("static-7", 16, None))
+    rng = np.random.default_rng(0)
+    steps = {controller.step(Feedback(qpos=rng.normal(size=9), qvel=rng.normal(size=9))).steps for _ in range(5)}
+    assert steps == {7}
+    bad = controller.step(Feedback(qpos=np.full(9, np.nan), qvel=np.zeros(9)))
+    assert bad.fallback and bad.steps == 7  # a fallback runs the schedule's ceiling, N
