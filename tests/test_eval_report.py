@@ -1,11 +1,15 @@
 """`fasa report` from a small fixture run (2 real PickCube episodes of a tiny policy, 3 modes)."""
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 
-from fasa.bench.report import BEGIN, END, ReportArgs, ablation_table, load_run, main_table, report, static_verdicts
+from fasa.errors import UsageError
+from fasa.eval.report import BEGIN, END, ReportArgs, ablation_table, main_table, report, static_verdicts
+from fasa.eval.results import load_run
+from fasa.eval.summary import summarize
 
 FIXTURE = Path(__file__).parent / "fixtures" / "eval_small"
 
@@ -32,9 +36,9 @@ def test_report_writes_markdown_and_plots(tmp_path):
 
 
 def test_missing_summary_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="summary.json"):
+    with pytest.raises(UsageError, match="summary.json"):
         load_run(tmp_path)
-    with pytest.raises(FileNotFoundError, match="summary.json"):
+    with pytest.raises(UsageError, match="summary.json"):
         report(ReportArgs(dirs=(tmp_path,), out=tmp_path / "r"))
 
 
@@ -57,19 +61,32 @@ def test_static_verdict_compares_fasa_with_its_equal_budget_schedule():
         assert "does not beat the static schedule" in text
 
 
-def test_report_fills_the_readme_block_and_keeps_the_rest(tmp_path):
+def test_report_fills_the_readme_and_doc_blocks_and_keeps_the_rest(tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text(f"# title\n\nbefore\n{BEGIN}\nold numbers\n{END}\nafter\n")
-    report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme))
+    doc = tmp_path / "docs" / "reproduction.md"
+    doc.parent.mkdir()
+    for document in (readme, doc):
+        document.write_text(f"# title\n\nbefore\n{BEGIN}\nold numbers\n{END}\nafter\n")
+    args = ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme, doc=doc)
+    report(args)
+    for document in (readme, doc):
+        text = document.read_text()
+        assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{END}\nafter\n")
+        assert "old numbers" not in text
+    # the README gets the headline table only, its headings nested under the README's own
     text = readme.read_text()
-    assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{END}\nafter\n")
-    assert "old numbers" not in text and "static-match (N=" in text
-    assert "](results/report/success_latency_eval_small.png)" in text
-    again = readme.read_text()
-    report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "results" / "report", readme=readme))
-    assert readme.read_text() == again  # regenerating changes nothing
+    assert "#### Success and speedup (ddim)" in text and "| fasa | 0.0 |" in text
+    assert "static-match (N=" not in text and "Per run" not in text
+    # the document gets the whole report; its image links follow the move to docs/
+    text = doc.read_text()
+    assert "### Success and speedup (ddim)" in text and "### Per run" in text and "static-match (N=" in text
+    assert "](../results/report/success_latency_eval_small.png)" in text
+    assert "](../results/report/fig3_eval_small.png)" in text
+    again = readme.read_text(), doc.read_text()
+    report(args)
+    assert (readme.read_text(), doc.read_text()) == again  # regenerating changes nothing
     readme.write_text("no markers")
-    with pytest.raises(ValueError, match="block"):
+    with pytest.raises(UsageError, match="block"):
         report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme))
 
 
@@ -89,3 +106,103 @@ def test_two_runs_of_one_task_and_sampler_keep_their_plots_apart(tmp_path):
         assert f"(success_latency_{stem}.png)" in text and (tmp_path / "r" / f"success_latency_{stem}.png").exists()
     # its episode trace shows its own adaptive mode
     assert "(fig3_eval_small-force-free.png)" in text and "(`eval_small-force-free`)" in text
+
+
+# static_verdicts on runs with successes: 30 paired episodes, an adaptive mode and its static-match schedule
+
+
+def _verdict_run(target, static_mode, adaptive_wins, static_wins, adaptive_latency, static_latency, n=30):
+    """A summary and its lines: episode i succeeds where i is in the mode's wins; latencies per request."""
+
+    def episode(mode, i, success, latency, static_steps=None):
+        requests = len(latency)
+        return {
+            "mode": mode,
+            "episode": i,
+            "seed": 1000 + i,
+            "success": success,
+            "env_steps": 10 * requests,
+            "steps": [6] * requests if static_steps is None else [static_steps] * requests,
+            "latency_ms": latency,
+            "controller_us": [100.0] * requests,
+            "s_min": [2.0] * requests,
+            "s_max": [8.0] * requests,
+            "motion_index": [1.0] * requests,
+            "delta_vision": [None] * requests,
+            "delta_force": [None] * requests,
+            "force_norm": [0.0] * requests,
+            "fallbacks": 0,
+            "static_steps": static_steps,
+            "traced": False,
+        }
+
+    lines = [episode(target, i, i in adaptive_wins, adaptive_latency) for i in range(n)]
+    lines += [episode(static_mode, i, i in static_wins, static_latency, static_steps=6) for i in range(n)]
+    run = {
+        "task": "PickCube-v1",
+        "policy": "p",
+        "sampler": "ddim",
+        "base_steps": 16,
+        "episodes": n,
+        "seed": 1000,
+        "modes": [target, static_mode],
+    }
+    return summarize(lines, run), lines
+
+
+def _by_hand(adaptive_wins, static_wins, n=30):
+    """Paired difference in %: mean and mean -/+ z * sample std (ddof 1) / sqrt(n)."""
+    d = [(i in adaptive_wins) - (i in static_wins) for i in range(n)]
+    mean = sum(d) / n
+    std = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1))
+    half = 1.959963984540054 * std / math.sqrt(n)
+    return 100 * mean, 100 * (mean - half), 100 * (mean + half)
+
+
+def test_verdict_beats_when_the_adaptive_mode_wins_clearly_more_pairs():
+    adaptive, static = set(range(25)), set(range(5))  # 25/30 vs 5/30, static's wins a subset of the adaptive's
+    summary, lines = _verdict_run("fasa", "static-match", adaptive, static, [10.0, 30.0], [25.0])
+    t, lo, hi = _by_hand(adaptive, static)
+    assert (f"{t:+.1f}", f"{lo:+.1f}", f"{hi:+.1f}") == ("+66.7", "+49.5", "+83.8")
+    assert static_verdicts(summary, lines) == (
+        "- fasa vs static-6 (its mean budget): success 83.3 vs 16.7 %, paired difference +66.7 (+49.5, +83.8) "
+        "over 30 episodes, latency fasa / static 0.80: **fasa beats the static schedule**.\n"
+    )
+
+
+def test_verdict_loses_when_the_static_schedule_wins_clearly_more_pairs():
+    adaptive, static = set(range(5)), set(range(25))
+    # three requests per adaptive episode against one: the ratio is of means per request, 20 / 16
+    summary, lines = _verdict_run("fasa-plus", "static-match:fasa-plus", adaptive, static, [12.0, 18.0, 30.0], [16.0])
+    t, lo, hi = _by_hand(adaptive, static)
+    assert (f"{t:+.1f}", f"{lo:+.1f}", f"{hi:+.1f}") == ("-66.7", "-83.8", "-49.5")
+    assert static_verdicts(summary, lines) == (
+        "- fasa-plus vs static-6 (its mean budget): success 16.7 vs 83.3 %, paired difference -66.7 (-83.8, -49.5) "
+        "over 30 episodes, latency fasa-plus / static 1.25: **fasa-plus loses to the static schedule**.\n"
+    )
+
+
+def test_verdict_does_not_beat_when_the_pairs_are_about_even():
+    adaptive, static = set(range(16)), set(range(2, 17))  # 16/30 vs 15/30: +1 on episodes 0 and 1, -1 on 16
+    summary, lines = _verdict_run("fasa", "static-match", adaptive, static, [10.0, 30.0], [25.0])
+    t, lo, hi = _by_hand(adaptive, static)
+    assert (f"{t:+.1f}", f"{lo:+.1f}", f"{hi:+.1f}") == ("+3.3", "-8.1", "+14.8")
+    assert static_verdicts(summary, lines) == (
+        "- fasa vs static-6 (its mean budget): success 53.3 vs 50.0 %, paired difference +3.3 (-8.1, +14.8) "
+        "over 30 episodes, latency fasa / static 0.80: "
+        "**fasa does not beat the static schedule (no difference this run can resolve)**.\n"
+    )
+
+
+def test_verdicts_pair_only_common_episodes_and_skip_static_modes_without_a_target():
+    adaptive, static = set(range(25)), set(range(5))
+    summary, lines = _verdict_run("fasa", "static-match", adaptive, static, [10.0, 30.0], [25.0])
+    # the static schedule's last two episodes are missing: 28 pairs, the difference over those
+    lines = [x for x in lines if not (x["mode"] == "static-match" and x["episode"] >= 28)]
+    text = static_verdicts(summary, lines)
+    t, lo, hi = _by_hand(adaptive, static, n=28)
+    assert f"paired difference {t:+.1f} ({lo:+.1f}, {hi:+.1f}) over 28 episodes" in text
+    assert "**fasa beats the static schedule**" in text
+    # a static-match whose adaptive target is not in the summary says nothing
+    without_target = dict(summary, modes={"static-match": summary["modes"]["static-match"]})
+    assert static_verdicts(without_target, lines) == ""

@@ -21,11 +21,19 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float,
 
 
 def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> dict:
-    """Mean of a_i - b_i over paired episodes with a normal 95 % interval of that mean."""
+    """Mean of a_i - b_i over paired episodes with a normal 95 % interval of that mean.
+
+    A difference of two successes lies in [-1, 1], so the interval is clipped to it; with a
+    single pair there is no spread to estimate and the interval is all of [-1, 1] (never
+    an infinity, which strict JSON readers refuse).
+    """
     if len(a) != len(b):
         raise ValueError(f"paired samples must have equal length, got {len(a)} and {len(b)}")
     if not a:
         return {"mean": 0.0, "ci95": [0.0, 0.0], "pairs": 0}
     d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    half = z * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else float("inf")
-    return {"mean": float(d.mean()), "ci95": [float(d.mean() - half), float(d.mean() + half)], "pairs": len(d)}
+    mean = float(d.mean())
+    if len(d) == 1:
+        return {"mean": mean, "ci95": [-1.0, 1.0], "pairs": 1}
+    half = z * d.std(ddof=1) / math.sqrt(len(d))
+    return {"mean": mean, "ci95": [max(-1.0, mean - half), min(1.0, mean + half)], "pairs": len(d)}

@@ -1,0 +1,137 @@
+"""The committed results agree with themselves and with the shipped checkpoints.
+
+Every finished run folder under results/ (one with a summary.json and its episodes.jsonl beside
+it) recomputes from its episodes with today's `summarize()`; each checkpoint's manifest quotes
+the baseline numbers of the summary it names.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fasa.eval.results import EPISODES_FILE, RUN_FILE, SUMMARY_FILE, load_run
+from fasa.eval.summary import summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUEST = ("task", "policy", "sampler", "base_steps", "episodes", "seed")
+
+MODE_KEYS = (
+    "success_rate",
+    "success_ci95",
+    "episodes",
+    "mean_steps",
+    "median_steps",
+    "latency_ms",
+    "controller_us",
+    "encode_ms",
+    "speedup",
+    "step_ratio",
+    "requests",
+    "success_diff_vs_baseline",
+    "static_steps",
+)
+NEWER_KEYS = {"encode_ms"}
+"""Keys a summary written before they were recorded lacks (compared only where present)."""
+
+
+def _finished_runs() -> list[Path]:
+    """Run folders with a summary, its episodes, and the request (in run.json or the summary)."""
+    folders = []
+    for path in sorted((ROOT / "results").rglob(SUMMARY_FILE)):
+        folder = path.parent
+        if not (folder / EPISODES_FILE).exists():
+            continue
+        summary = json.loads(path.read_text())
+        if (folder / RUN_FILE).exists() or all(key in summary for key in REQUEST):
+            folders.append(folder)
+    return folders
+
+
+def _manifests() -> list[Path]:
+    return sorted((ROOT / "checkpoints").glob("*/manifest.json"))
+
+
+RUNS = _finished_runs()
+MANIFESTS = _manifests()
+
+
+def _rel(path: Path) -> str:
+    return path.relative_to(ROOT).as_posix()
+
+
+def _assert_close(stored, recomputed, where: str) -> None:
+    """Numbers equal to rel 1e-9, everything else exactly, recursing into dicts and lists."""
+    if isinstance(stored, dict):
+        assert isinstance(recomputed, dict) and set(recomputed) == set(stored), where
+        for key in stored:
+            _assert_close(stored[key], recomputed[key], f"{where}.{key}")
+    elif isinstance(stored, list):
+        assert isinstance(recomputed, list) and len(recomputed) == len(stored), where
+        for i, (a, b) in enumerate(zip(stored, recomputed, strict=True)):
+            _assert_close(a, b, f"{where}[{i}]")
+    elif isinstance(stored, (int, float)) and not isinstance(stored, bool):
+        assert recomputed == pytest.approx(stored, rel=1e-9, abs=1e-12), where
+    else:
+        assert recomputed == stored, where
+
+
+def test_the_results_tree_has_finished_runs_and_the_checkpoints_manifests():
+    assert RUNS, f"no {SUMMARY_FILE} with an {EPISODES_FILE} beside it under {ROOT / 'results'}"
+    assert MANIFESTS, f"no checkpoints/*/manifest.json under {ROOT}"
+
+
+@pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
+def test_summary_recomputes_from_its_episodes(folder):
+    summary, lines = load_run(folder)
+    run = {key: summary[key] for key in REQUEST}
+    run["machine"] = summary.get("machine")
+    run["modes"] = list(summary["modes"])
+    recomputed = summarize(lines, run)
+    assert list(recomputed["modes"]) == list(summary["modes"])  # every summarized mode has its episodes
+    for key in (*REQUEST, "machine"):
+        assert recomputed[key] == summary.get(key)
+    for mode, stored in summary["modes"].items():
+        for key in MODE_KEYS:
+            if key in NEWER_KEYS and key not in stored:
+                continue
+            # static_steps and the paired difference must be present in both or in neither
+            assert (key in stored) == (key in recomputed["modes"][mode]), f"{mode}.{key}"
+            if key in stored:
+                _assert_close(stored[key], recomputed["modes"][mode][key], f"{mode}.{key}")
+
+
+@pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
+def test_finished_run_holds_every_paired_episode_once(folder):
+    """Each mode ran episodes 0..N-1 on env seeds seed + episode; run.json asked for what the summary says."""
+    summary, lines = load_run(folder)
+    n = summary["episodes"]
+    for mode in summary["modes"]:
+        own = sorted((x["episode"], x["seed"]) for x in lines if x["mode"] == mode)
+        assert own == [(i, summary["seed"] + i) for i in range(n)], mode
+    assert {x["mode"] for x in lines} == set(summary["modes"])
+    if (folder / RUN_FILE).exists():
+        run = json.loads((folder / RUN_FILE).read_text())
+        assert {key: run.get(key) for key in REQUEST} == {key: summary[key] for key in REQUEST}
+        assert run["modes"] == list(summary["modes"])
+
+
+@pytest.mark.parametrize("manifest_path", MANIFESTS, ids=[_rel(p) for p in MANIFESTS])
+def test_manifest_quotes_its_baseline_summary(manifest_path):
+    manifest = json.loads(manifest_path.read_text())
+    quoted = manifest["baseline"]
+    results = Path(quoted["results"])
+    assert not results.is_absolute() and results.parts[:2] == ("results", "baseline"), quoted["results"]
+    path = ROOT / results
+    assert path.is_file(), quoted["results"]
+    assert path.resolve().is_relative_to((ROOT / "results" / "baseline").resolve())
+    summary = json.loads(path.read_text())
+    baseline = summary["modes"]["baseline"]
+    assert quoted["success_once"] == baseline["success_rate"]
+    assert quoted["success_ci95"] == baseline["success_ci95"]
+    assert quoted["episodes"] == baseline["episodes"] == summary["episodes"]
+    assert quoted["env_seeds"] == [summary["seed"], summary["seed"] + summary["episodes"] - 1]
+    assert (quoted["sampler"], quoted["steps"]) == (summary["sampler"], summary["base_steps"])
+    # measured on this very checkpoint, for its task
+    assert summary["policy"] == _rel(manifest_path.parent)
+    assert summary["task"] == manifest["task"]
