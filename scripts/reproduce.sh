@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The ManiSkill3 reproduction (the evaluation issue): every run resumes from its
-# episodes.jsonl, so this script can be killed and started again at any point.
+# The ManiSkill3 reproduction: every run resumes from its episodes.jsonl, so this script
+# can be killed and started again at any point. Episodes use rollout 2 (a rebuilt scene at
+# every reset); a folder made with an older rollout is refused, not resumed.
 #   bash scripts/reproduce.sh [TASK ...]     (default: the three tasks)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,4 +33,5 @@ if [ -f checkpoints/PickCube-v1-rgb64/model.safetensors ]; then
   done
 fi
 
-$FASA report results/eval/*/ --out results/report --readme README.md
+# 5. The tables and plots: the README's headline block, the whole report in docs/reproduction.md.
+$FASA report results/eval/*/ --out results/report --readme README.md --doc docs/reproduction.md

@@ -100,12 +100,31 @@ def ablation_table(summary: dict, folder: str | None = None) -> str:
     return out
 
 
-def static_verdicts(summary: dict, lines: list[dict]) -> str:
-    """For each static-match:MODE, MODE against the static schedule of its own mean budget.
+@dataclass(frozen=True)
+class StaticComparison:
+    """An adaptive mode against the static schedule of its own mean budget, on the same episodes."""
 
-    Success is compared on the same episodes (paired difference with its 95 % interval),
-    latency by the two modes' mean per request; the sentence says plainly who wins.
-    """
+    target: str
+    static_steps: int
+    target_success: float
+    static_success: float
+    diff: dict
+    """paired_difference of target - static successes."""
+    latency_ratio: float
+    """target mean latency / static mean latency per request."""
+
+    @property
+    def verdict(self) -> str:
+        lo, hi = self.diff["ci95"]
+        if lo > 0:
+            return f"{self.target} beats the static schedule"
+        if hi < 0:
+            return f"{self.target} loses to the static schedule"
+        return f"{self.target} does not beat the static schedule (no difference this run can resolve)"
+
+
+def static_comparisons(summary: dict, lines: list[dict]) -> list[StaticComparison]:
+    """One comparison for each static-match:MODE whose MODE ran too."""
     from fasa.eval.stats import paired_difference
 
     out = []
@@ -118,22 +137,58 @@ def static_verdicts(summary: dict, lines: list[dict]) -> str:
         adaptive = {x["episode"]: x["success"] for x in lines if x["mode"] == target}
         static = {x["episode"]: x["success"] for x in lines if x["mode"] == mode}
         common = sorted(set(adaptive) & set(static))
-        diff = paired_difference([adaptive[i] for i in common], [static[i] for i in common])
-        t, lo, hi = (100 * v for v in (diff["mean"], *diff["ci95"]))
-        latency = summary["modes"][target]["latency_ms"]["mean"] / m["latency_ms"]["mean"]
-        if lo > 0:
-            verdict = f"{target} beats the static schedule"
-        elif hi < 0:
-            verdict = f"{target} loses to the static schedule"
-        else:
-            verdict = f"{target} does not beat the static schedule (no difference this run can resolve)"
         out.append(
-            f"- {target} vs static-{m['static_steps']} (its mean budget): success "
-            f"{_pct(summary['modes'][target]['success_rate'])} vs {_pct(m['success_rate'])} %, paired difference "
-            f"{t:+.1f} ({lo:+.1f}, {hi:+.1f}) over {diff['pairs']} episodes, "
-            f"latency {target} / static {latency:.2f}: **{verdict}**."
+            StaticComparison(
+                target=target,
+                static_steps=m["static_steps"],
+                target_success=summary["modes"][target]["success_rate"],
+                static_success=m["success_rate"],
+                diff=paired_difference([adaptive[i] for i in common], [static[i] for i in common]),
+                latency_ratio=summary["modes"][target]["latency_ms"]["mean"] / m["latency_ms"]["mean"],
+            )
+        )
+    return out
+
+
+def static_verdicts(summary: dict, lines: list[dict]) -> str:
+    """For each static-match:MODE, MODE against the static schedule of its own mean budget.
+
+    Success is compared on the same episodes (paired difference with its 95 % interval),
+    latency by the two modes' mean per request; the sentence says plainly who wins.
+    """
+    out = []
+    for c in static_comparisons(summary, lines):
+        t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
+        out.append(
+            f"- {c.target} vs static-{c.static_steps} (its mean budget): success "
+            f"{_pct(c.target_success)} vs {_pct(c.static_success)} %, paired difference "
+            f"{t:+.1f} ({lo:+.1f}, {hi:+.1f}) over {c.diff['pairs']} episodes, "
+            f"latency {c.target} / static {c.latency_ratio:.2f}: **{c.verdict}**."
         )
     return "\n".join(out) + "\n" if out else ""
+
+
+def static_table(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> str:
+    """Every run's adaptive modes against their equal-budget static schedules, one row each."""
+    rows = []
+    for (summary, lines), folder in zip(runs, folders, strict=True):
+        rollout = summary.get("rollout", 1)
+        for c in static_comparisons(summary, lines):
+            t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
+            verdict = "beats" if lo > 0 else "loses" if hi < 0 else "no resolvable difference"
+            rows.append(
+                f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{folder.name}`) | "
+                f"{c.target} | {c.static_steps} | {_pct(c.target_success)} | {_pct(c.static_success)} | "
+                f"{t:+.1f} ({lo:+.1f}, {hi:+.1f}) | {c.latency_ratio:.2f} | {verdict} | {rollout} |"
+            )
+    if not rows:
+        return ""
+    head = (
+        "| run | adaptive mode | its mean steps N | adaptive success % | static-N success % "
+        "| paired Δ (95 % CI) | latency adaptive / static | verdict | rollout |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
+    return head + "\n".join(rows) + "\n"
 
 
 def plot_episode(lines: list[dict], mode: str, episode: int, path: Path, title: str) -> Path:
@@ -235,6 +290,20 @@ def report(args: ReportArgs) -> Path:
         table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
         if table:
             headline.append(f"## Success and speedup ({sampler})\n\n{table}")
+    against_static = static_table(runs, finished)
+    if against_static:
+        headline.append(f"## Against the static schedule of the same mean budget\n\n{against_static}")
+    old = [
+        f"`{folder.name}`"
+        for (summary, _), folder in zip(runs, finished, strict=True)
+        if summary.get("rollout", 1) == 1
+    ]
+    if old:
+        headline.append(
+            "Made with rollout 1 (one env reused across episodes, whose physics carried state between them): "
+            + ", ".join(old)
+            + ".\n"
+        )
     per_run = ["## Per run\n"]
     for (summary, lines), folder in zip(runs, finished, strict=True):
         stem = folder.name  # unique per run: two runs of one task and sampler (e.g. force-free) keep apart
