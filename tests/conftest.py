@@ -14,3 +14,17 @@ def maniskill():
             pytest.fail(f"FASA_REQUIRE_SIM is set but {problem}")
         pytest.skip(problem)
     return True
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """One torch thread per test process: two threads fight any other job for this machine's two cores."""
+    try:
+        import torch
+    except ImportError:  # the numpy-only parts are tested without torch too
+        yield
+        return
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

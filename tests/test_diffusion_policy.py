@@ -11,6 +11,15 @@ from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfi
 OBS_DIM, ACT_DIM = 30, 4
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # batch-1 forwards of small nets: a second thread only waits for the first (and fights other jobs for the cores)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def small_policy(seed=0):
     torch.manual_seed(seed)
     config = DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, down_dims=(16, 32, 64), num_inference_steps=10)
@@ -30,7 +39,7 @@ def test_encode_splits_proprio_and_world_from_one_forward():
     policy = small_policy()
     obs = observation()
     encoding = policy.encode(obs)
-    normalized = (obs - policy.obs_mean.numpy()) / policy.obs_std.numpy()
+    normalized = (obs - policy.normalizer.mean.numpy()) / policy.normalizer.std.numpy()
     assert encoding.condition.shape == (1, 2 * OBS_DIM)
     np.testing.assert_allclose(encoding.qpos, normalized[-1, :9], rtol=1e-6)
     np.testing.assert_allclose(encoding.qvel, normalized[-1, 9:18], rtol=1e-6)
@@ -126,3 +135,44 @@ def test_config_validation_messages():
         DiffusionPolicyConfig(obs_dim=10, act_dim=ACT_DIM)
     with pytest.raises(ValueError, match="num_inference_steps"):
         DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, num_inference_steps=101)
+    with pytest.raises(ValueError, match=r"self.kernel_size=4"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, kernel_size=4)
+    with pytest.raises(ValueError, match=r"self.delta_action_dims=5"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, delta_action_dims=5)
+    with pytest.raises(ValueError, match=r"self.beta_schedule='cosine'"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, beta_schedule="cosine")
+
+
+def test_checkpoints_keep_the_shipped_tensor_names():
+    keys = set(small_policy().state_dict())
+    assert {"obs_mean", "obs_std"} <= keys and all(k.startswith("unet.") for k in keys - {"obs_mean", "obs_std"})
+
+
+def test_a_new_denoiser_is_a_registry_entry(monkeypatch):
+    from fasa.policies.diffusion_policy import registry
+
+    class Zero(torch.nn.Module):  # a denoiser that always predicts no noise
+        def __init__(self, config):
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.zeros(()))
+
+        def forward(self, sample, timestep, condition):
+            return sample * self.scale
+
+    monkeypatch.setitem(registry.DENOISERS, "zero", Zero)
+    config = DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, denoiser="zero", num_inference_steps=5)
+    policy = DiffusionPolicy(config).eval()
+    assert isinstance(policy.denoiser, Zero) and set(policy.state_dict()) == {"unet.scale", "obs_mean", "obs_std"}
+    assert policy.generate(policy.encode(observation()), 5, torch.Generator().manual_seed(0)).shape == (8, ACT_DIM)
+    with pytest.raises(ValueError, match=r"unknown denoiser 'transformer'; choose one of \['unet1d', 'zero'\]"):
+        DiffusionPolicy(DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, denoiser="transformer"))
+
+
+def test_an_unknown_objective_in_a_checkpoint_is_a_clear_error(tmp_path):
+    small_policy().save(tmp_path / "ck")
+    config = tmp_path / "ck" / "config.json"
+    meta = json.loads(config.read_text())
+    meta["config"]["objective"] = "flow"
+    config.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="unknown objective 'flow'"):
+        DiffusionPolicy.load(tmp_path / "ck")

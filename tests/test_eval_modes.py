@@ -86,3 +86,37 @@ def test_a_static_schedule_decides_n_steps_on_every_request():
     assert steps == {7}
     bad = controller.step(Feedback(qpos=np.full(9, np.nan), qvel=np.zeros(9)))
     assert bad.fallback and bad.steps == 7  # a fallback runs the schedule's ceiling, N
+
+
+def test_an_adaptive_name_carries_its_options():
+    config = mode_config("fasa-plus[min=3,s0=4]", 16, STATS)
+    assert (config.min_steps, config.s_min0, config.s_max0) == (3, 4.0, 8.0)  # s1 follows s0 unless given
+    assert config.contact_threshold == 0.5  # the family's own settings stay
+    config = mode_config("fasa[min=2,s0=3,s1=5,max=12,beta=1.2]", 16, None)
+    assert (config.min_steps, config.max_steps, config.s_min0, config.s_max0, config.beta) == (2, 12, 3.0, 5.0, 1.2)
+    assert is_adaptive("fasa[min=2]") and parse_mode("fasa[min=2]").family == "fasa"
+    assert parse_mode("static-match:fasa-plus[min=3]").target == "fasa-plus[min=3]"
+    check_modes(("fasa-plus[min=3]", "static-match:fasa-plus[min=3]"))
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("fasa[min=3", "FAMILY"),
+        ("turbo[min=3]", "FAMILY"),
+        ("baseline[min=3]", "only adaptive modes"),
+        ("fasa[floor=3]", "bad option 'floor=3'"),
+        ("fasa[min]", "bad option 'min'"),
+        ("fasa[min=x]", "min needs an integer"),
+        ("fasa[s0=a]", "s0 needs a number"),
+        ("fasa[min=3,min=4]", "sets min twice"),
+    ],
+)
+def test_bad_options_are_usage_errors(name, message):
+    with pytest.raises(UsageError, match=message):
+        parse_mode(name)
+
+
+def test_options_the_config_refuses_name_the_mode():
+    with pytest.raises(UsageError, match=r"fasa\[min=20\].*min_steps must be <= max_steps"):
+        mode_config("fasa[min=20]", 16, None)

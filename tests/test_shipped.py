@@ -1,16 +1,62 @@
-"""The checkpoints shipped in checkpoints/: small, documented, and working in the simulator."""
+"""The checkpoints shipped in checkpoints/: small, documented, sampling the recorded actions, and
+working in the simulator."""
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from fasa import FASAConfig, FASARuntime
 from fasa.policies.diffusion_policy import DiffusionPolicy
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 SHIPPED = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "model.safetensors").exists())
+GOLDEN = Path(__file__).parent / "fixtures" / "shipped_actions.npz"
+"""Each shipped policy's encoding of a fixed observation and its actions from it (written by
+``python tests/test_shipped.py --write-golden``: only for a change meant to alter the numbers)."""
+SAMPLERS = (("ddpm", 100), ("ddim", 16), ("ddim", 4))
+
+
+def golden_observation(policy: DiffusionPolicy) -> np.ndarray | dict:
+    c = policy.config
+    rng = np.random.default_rng(1234)
+    state = rng.normal(size=(c.obs_horizon, c.obs_dim)).astype(np.float32)
+    if not c.uses_images:
+        return state
+    return {"state": state, "rgb": rng.integers(0, 256, (c.obs_horizon, c.image_size, c.image_size, 3), np.uint8)}
+
+
+def golden_arrays(folder: Path) -> dict[str, np.ndarray]:
+    """Encoding and actions of the policy in ``folder``, eager and traced, on one CPU thread."""
+    arrays = {}
+    for mode in ("eager", "traced"):
+        policy = DiffusionPolicy.load(folder)
+        if mode == "traced":
+            policy.trace_for_inference()
+        encoding = policy.encode(golden_observation(policy))
+        arrays |= {f"{mode}/{name}": getattr(encoding, name) for name in ("qpos", "qvel", "vision")}
+        arrays[f"{mode}/condition"] = encoding.condition.numpy()
+        for name, steps in SAMPLERS:
+            policy.use_sampler(name, steps)
+            arrays[f"{mode}/{name}{steps}"] = policy.generate(encoding, steps, torch.Generator().manual_seed(0))
+    return arrays
+
+
+def numerics_environment() -> str:
+    """What else decides the bits: float kernels differ between torch versions and CPU instruction sets."""
+    return json.dumps({"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()})
+
+
+@pytest.fixture
+def one_thread():
+    # a reduction split over threads rounds differently: the golden numbers are single-threaded
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def test_pickcube_is_shipped():
@@ -31,10 +77,26 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
     assert policy.extra["fasa_stats"]["motion_std"] > 0
 
 
+@pytest.mark.parametrize("task", SHIPPED)
+def test_shipped_policies_sample_the_recorded_actions(task, one_thread):
+    """Same observation, step count and seed: the same actions, bit for bit, eager and traced."""
+    golden = np.load(GOLDEN)
+    arrays = golden_arrays(CHECKPOINTS / task)
+    assert {key for key in golden.files if key.startswith(f"{task}/")} == {f"{task}/{key}" for key in arrays}
+    exact = str(golden["environment"]) == numerics_environment()
+    for key, value in arrays.items():
+        expected = golden[f"{task}/{key}"]
+        assert value.dtype == expected.dtype and value.shape == expected.shape, key
+        if exact:
+            np.testing.assert_array_equal(value, expected, err_msg=f"{task} {key} changed")
+        else:  # another torch or CPU: the bits may differ, the actions may not
+            np.testing.assert_allclose(value, expected, atol=1e-3, err_msg=f"{task} {key} changed")
+
+
 @pytest.mark.sim
 def test_shipped_pickcube_policy_rolls_in_the_simulator(maniskill):
-    from fasa.bench.rollout import run_episode
     from fasa.envs.maniskill import make_env
+    from fasa.eval.rollout import run_episode
 
     policy = DiffusionPolicy.load(CHECKPOINTS / "PickCube-v1")
     policy.use_sampler("ddim", 8)  # a short episode at few steps keeps the suite fast
@@ -47,3 +109,10 @@ def test_shipped_pickcube_policy_rolls_in_the_simulator(maniskill):
     end = np.asarray(env.unwrapped.agent.tcp.pose.p).reshape(-1)
     assert np.linalg.norm(end - start) > 0.01
     env.close()
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--write-golden"]:
+    torch.set_num_threads(1)
+    arrays = {f"{task}/{key}": value for task in SHIPPED for key, value in golden_arrays(CHECKPOINTS / task).items()}
+    np.savez_compressed(GOLDEN, environment=np.array(numerics_environment()), **arrays)
+    print(f"wrote {len(arrays)} arrays to {GOLDEN}")

@@ -45,7 +45,7 @@ def test_demos_are_generated_converted_and_reused(demos, capsys):
         assert np.all(np.abs(act) <= 1.0 + 1e-6)
     generate_demos(TASK, num_demos=2, root=demos)
     assert "reusing" in capsys.readouterr().out
-    with pytest.raises(FileExistsError):
+    with pytest.raises(UsageError, match="holds demonstrations made with"):
         generate_demos(TASK, num_demos=3, root=demos)
     assert not any(p.name.endswith(".partial") for p in demos.iterdir())
 
@@ -279,19 +279,17 @@ def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy
     states, _, _, _ = load_rgb_demos(rgb_demo_dir(demos, TASK, RGB_SIDE))
     full = torch.from_numpy(np.concatenate(load_privileged_states(rgb_demo_dir(demos, TASK, RGB_SIDE), demos / TASK)))
     rgb = torch.from_numpy(np.concatenate(states))
-    target = (full - policy.completed_mean) / policy.completed_std
+    parts = policy.completion
+    target = parts.target(full)
     derived = (
-        torch.cat([(rgb - policy.obs_mean) / policy.obs_std, target[:, policy._estimated_at]], dim=-1)
-        @ policy.derived_weight.T
-        + policy.derived_bias
+        torch.cat([policy.normalizer(rgb), target[:, parts.estimated_at]], dim=-1) @ parts.derived_weight.T
+        + parts.derived_bias
     )
-    torch.testing.assert_close(derived, target[:, policy._derived_at], atol=2e-3, rtol=0)
-    copied = (rgb[:, policy._copy_from] - policy.completed_mean[policy._copied_at]) / policy.completed_std[
-        policy._copied_at
-    ]
-    torch.testing.assert_close(copied, target[:, policy._copied_at])
-    for name, tensor in state_policy.unet.state_dict().items():
-        torch.testing.assert_close(policy.unet.state_dict()[name], tensor)  # the denoiser stayed frozen
+    torch.testing.assert_close(derived, target[:, parts.derived_at], atol=2e-3, rtol=0)
+    copied = parts.target(rgb[:, parts.copy_from], parts.copied_at)
+    torch.testing.assert_close(copied, target[:, parts.copied_at])
+    for name, tensor in state_policy.denoiser.state_dict().items():
+        torch.testing.assert_close(policy.denoiser.state_dict()[name], tensor)  # the denoiser stayed frozen
     assert policy.extra["training"]["state_policy"] == str(tiny_policy)
     out = tmp_path / "eval"
     summary = evaluate(
@@ -300,6 +298,6 @@ def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy
     line = json.loads((out / EPISODES_FILE).read_text().splitlines()[0])
     assert summary["modes"]["fasa"]["requests"] == len(line["steps"]) > 1
     assert len(set(line["delta_vision"][1:])) > 1
-    with pytest.raises(ValueError, match="not a state policy"):
+    with pytest.raises(UsageError, match="not a state policy"):
         rgb_args = TrainArgs(task=TASK, demos=demos, obs_mode="rgb", image_size=RGB_SIDE, out=tmp_path / "bad")
         train(dataclasses.replace(rgb_args, from_state_policy=exported))

@@ -1,11 +1,18 @@
-"""Training's bookkeeping that needs no simulator: resuming only what can be resumed."""
+"""Training without a simulator: resuming only what can be resumed, and bit for bit."""
 
 import json
 from pathlib import Path
 
+import h5py
+import numpy as np
 import pytest
+import torch
+from safetensors.torch import load_file
 
-from fasa.train import TrainArgs, _check_resumable
+from fasa.errors import UsageError
+from fasa.policies.checkpoint import WEIGHTS_FILE
+from fasa.policies.diffusion_policy import DiffusionPolicy
+from fasa.train import STATE_FILE, TrainArgs, _check_resumable, train
 
 
 def write_args(run: Path, args: TrainArgs, drop: tuple[str, ...] = ()) -> None:
@@ -20,7 +27,7 @@ def test_a_run_resumes_longer_but_not_with_other_settings(tmp_path):
     _check_resumable(tmp_path, TrainArgs(obs_mode="rgb", vision_feature_dim=64, iterations=500, threads=2))
     other = TrainArgs(obs_mode="rgb", vision_feature_dim=64, encoder_keypoints=32, from_state_policy=Path("ck/P"))
     with pytest.raises(
-        ValueError, match=r"other settings \(encoder_keypoints 0 -> 32; from_state_policy None -> 'ck/P'\)"
+        UsageError, match=r"other settings \(encoder_keypoints 0 -> 32; from_state_policy None -> 'ck/P'\)"
     ):
         _check_resumable(tmp_path, other)
 
@@ -28,5 +35,125 @@ def test_a_run_resumes_longer_but_not_with_other_settings(tmp_path):
 def test_settings_older_runs_lacked_count_as_their_defaults(tmp_path):
     write_args(tmp_path, TrainArgs(obs_mode="rgb"), drop=("encoder_keypoints", "from_state_policy"))
     _check_resumable(tmp_path, TrainArgs(obs_mode="rgb"))
-    with pytest.raises(ValueError, match="encoder_keypoints 0 -> 8"):
+    with pytest.raises(UsageError, match="encoder_keypoints 0 -> 8"):
         _check_resumable(tmp_path, TrainArgs(obs_mode="rgb", encoder_keypoints=8))
+
+
+# -- training on synthetic demonstrations (no simulator) ----------------------------------------
+TASK, SIDE = "Fake-v1", 16
+
+
+def write_demos(root: Path, episodes: int = 3, length: int = 20, seed: int = 0) -> Path:
+    """Demonstrations in the layout `fasa data` writes: a state set (the flat simulator state)
+    and its rgb16 set (proprio, tool pose and goal, camera frames) of the same episodes."""
+    rng = np.random.default_rng(seed)
+
+    def walk(width: int) -> np.ndarray:
+        return rng.normal(size=width) + np.cumsum(rng.normal(scale=0.1, size=(length + 1, width)), axis=0)
+
+    data = []
+    for _ in range(episodes):
+        qpos, qvel, tcp, cube, goal = walk(9), rng.normal(size=(length + 1, 9)), walk(3), walk(3), walk(2)
+        data.append(
+            {
+                "state": np.concatenate([qpos, qvel, tcp, cube, goal, cube - tcp], axis=1).astype(np.float32),
+                "obs/agent/qpos": qpos.astype(np.float32),
+                "obs/agent/qvel": qvel.astype(np.float32),
+                "obs/extra/goal_pos": goal.astype(np.float32),
+                "obs/extra/tcp_pose": tcp.astype(np.float32),
+                "obs/sensor_data/base_camera/rgb": rng.integers(0, 256, (length + 1, SIDE, SIDE, 3), dtype=np.uint8),
+                "actions": np.clip(rng.normal(scale=0.5, size=(length, 4)), -1, 1).astype(np.float32),
+            }
+        )
+    for folder, keys in ((root / TASK, ("state",)), (root / TASK / f"rgb{SIDE}", ("obs/",))):
+        folder.mkdir(parents=True, exist_ok=True)
+        with h5py.File(folder / "demos.h5", "w") as file:
+            for index, episode in enumerate(data):
+                group = file.create_group(f"traj_{index}")
+                group["actions"] = episode["actions"]
+                for key, value in episode.items():
+                    if key.startswith(keys):
+                        group["obs" if key == "state" else key] = value
+        episodes_json = {"episodes": [{"episode_id": i, "success": True} for i in range(len(data))]}
+        (folder / "demos.json").write_text(json.dumps(episodes_json))
+        (folder / "meta.json").write_text(json.dumps({"file": "demos.h5", "converted": len(data)}))
+    return root
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny models: a second thread only waits for the first (and fights other jobs for the cores)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_demos(tmp_path_factory.mktemp("demos"))
+
+
+def tiny(demos: Path, out: Path, **overrides) -> TrainArgs:
+    settings = dict(task=TASK, demos=demos, out=out, batch_size=6, down_dims=(8, 16, 32), warmup=2, iterations=6)
+    return TrainArgs(**settings | overrides)
+
+
+RGB = dict(obs_mode="rgb", image_size=SIDE, vision_feature_dim=8, random_shift=2)
+
+
+def saved_tensors(run: Path) -> dict:
+    return load_file(str(run / STATE_FILE)) | {
+        f"policy.{k}": v for k, v in load_file(str(run / "policy" / WEIGHTS_FILE)).items()
+    }
+
+
+@pytest.mark.parametrize("variant", [{}, RGB], ids=["state", "rgb"])
+@pytest.mark.parametrize("stop", ["killed", "shorter run"])
+def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(demos, tmp_path, variant, stop):
+    # a run of its own length: a shorter run's cosine would differ, unless the warm-up covers all steps
+    settings = {**variant, "checkpoint_every": 2} | ({"warmup": 6} if stop == "shorter run" else {})
+    whole = train(tiny(demos, tmp_path / "whole", **settings))
+    if stop == "killed":
+        assert train(tiny(demos, tmp_path / "resumed", **settings), stop_after=3) is None
+    else:
+        train(tiny(demos, tmp_path / "resumed", **settings | {"iterations": 3}))
+    assert not (tmp_path / "resumed" / "policy").exists() or stop == "shorter run"
+    resumed = train(tiny(demos, tmp_path / "resumed", **settings))
+    assert whole is not None and resumed is not None
+    expected, got = saved_tensors(whole.parent), saved_tensors(resumed.parent)
+    assert expected.keys() == got.keys() and any(k.startswith("opt.") for k in got) and "numpy_rng" in got
+    differ = [key for key in expected if not torch.equal(expected[key], got[key])]
+    assert not differ, f"{len(differ)} of {len(expected)} tensors differ, e.g. {differ[:3]}"
+
+
+def test_every_variant_trains_and_exports(demos, tmp_path):
+    state = DiffusionPolicy.load(train(tiny(demos, tmp_path / "state", iterations=2)))
+    assert state.extra["training"]["obs_mode"] == "state" and state.config.obs_dim == 29
+    plain = DiffusionPolicy.load(train(tiny(demos, tmp_path / "plain", iterations=2, privileged_weight=0.0, **RGB)))
+    assert plain.config.privileged_dim == 0 and plain.extra["training"]["privileged_weight"] == 0.0
+    head = DiffusionPolicy.load(train(tiny(demos, tmp_path / "head", iterations=2, encoder_keypoints=4, **RGB)))
+    assert head.config.privileged_dim == 29 - 18 and head.config.encoder_keypoints == 4
+    exported = train(
+        tiny(demos, tmp_path / "complete", iterations=2, from_state_policy=tmp_path / "state/policy", **RGB)
+    )
+    completing = DiffusionPolicy.load(exported)
+    # the cube (3 dims) comes from the camera, the tool-to-cube vector (3 dims) follows from it
+    assert completing.config.estimated_dims == 3 and completing.config.derived_dims == 3
+    for name, tensor in state.denoiser.state_dict().items():
+        torch.testing.assert_close(completing.denoiser.state_dict()[name], tensor)  # frozen
+    assert completing.extra["training"]["state_policy"] == str(tmp_path / "state/policy")
+    rgb = {"state": np.zeros((2, 23), np.float32), "rgb": np.zeros((2, SIDE, SIDE, 3), np.uint8)}
+    for policy in (plain, head, completing):
+        assert policy.generate(policy.encode(rgb), 2).shape == (8, 4)
+
+
+def test_train_args_name_the_bad_value():
+    with pytest.raises(UsageError, match=r"self.iterations=0"):
+        TrainArgs(iterations=0)
+    with pytest.raises(UsageError, match=r"self.warmup=-1"):
+        TrainArgs(warmup=-1)
+    with pytest.raises(UsageError, match=r"self.obs_mode='depth'"):
+        TrainArgs(obs_mode="depth")
+    with pytest.raises(UsageError, match=r"self.threads=0"):
+        TrainArgs(threads=0)

@@ -11,6 +11,15 @@ from fasa.policies.diffusion_policy.vision import random_shift
 STATE_DIM, ACT_DIM, SIDE = 29, 4, 32
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # batch-1 forwards of small nets: a second thread only waits for the first (and fights other jobs for the cores)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def rgb_policy(seed=0):
     torch.manual_seed(seed)
     config = DiffusionPolicyConfig(
@@ -85,11 +94,11 @@ def test_the_encoder_trains_with_the_denoiser():
     obs = observation()
     frames = torch.from_numpy(obs["rgb"])[None].repeat(3, 1, 1, 1, 1)
     state = torch.from_numpy(obs["state"])[None].repeat(3, 1, 1)
-    loss = policy.compute_loss(state, torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler(), frames)
+    loss = policy.compute_loss(state, torch.zeros(3, 16, ACT_DIM), frames)
     loss.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
     with pytest.raises(ValueError, match="camera frames"):
-        policy.compute_loss(state, torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler())
+        policy.compute_loss(state, torch.zeros(3, 16, ACT_DIM))
 
 
 def test_save_load_and_trace_keep_the_actions(tmp_path):
@@ -143,9 +152,9 @@ def test_the_privileged_head_teaches_the_encoder_and_is_checked():
     obs = observation()
     frames = torch.from_numpy(obs["rgb"])[None].repeat(3, 1, 1, 1, 1)
     state = torch.from_numpy(obs["state"])[None].repeat(3, 1, 1)
-    actions, scheduler = torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler()
+    actions = torch.zeros(3, 16, ACT_DIM)
     target = torch.randn(3, 2, 5)
-    parts = policy.losses(state, actions, scheduler, frames, target)
+    parts = policy.losses(state, actions, frames, target)
     # the auxiliary term is the head's regression error on each frame's feature
     with torch.no_grad():
         features = policy.encoder(frames.reshape(6, SIDE, SIDE, 3)).reshape(3, 2, 24)
@@ -154,9 +163,9 @@ def test_the_privileged_head_teaches_the_encoder_and_is_checked():
     # its gradient alone reaches the encoder
     parts["privileged"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
-    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.unet.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.denoiser.parameters())
     with pytest.raises(ValueError, match="privileged states of shape"):
-        policy.compute_loss(state, actions, scheduler, frames)
+        policy.compute_loss(state, actions, frames)
     with pytest.raises(ValueError, match="privileged_dim"):
         DiffusionPolicyConfig(obs_dim=STATE_DIM, act_dim=ACT_DIM, privileged_dim=5)  # a state policy has no head
 
@@ -173,7 +182,8 @@ def completing_policy(seed=0):
     policy = DiffusionPolicy.completing(
         state_policy, completion, SIDE, 24, obs_mean=np.zeros(21), obs_std=np.ones(21), derived_map=no_map
     )
-    policy.derived_weight[0, 3], policy.derived_weight[0, 21], policy.derived_bias[0] = 2.0, -1.0, 0.5
+    completion = policy.completion
+    completion.derived_weight[0, 3], completion.derived_weight[0, 21], completion.derived_bias[0] = 2.0, -1.0, 0.5
     return state_policy, policy.eval()
 
 
@@ -181,8 +191,8 @@ def test_a_completing_policy_feeds_the_state_policys_denoiser_the_estimated_stat
     state_policy, policy = completing_policy()
     c = policy.config
     assert (c.estimated_dims, c.derived_dims, c.global_cond_dim) == (2, 1, state_policy.config.global_cond_dim)
-    for name, tensor in state_policy.unet.state_dict().items():
-        torch.testing.assert_close(policy.unet.state_dict()[name], tensor)
+    for name, tensor in state_policy.denoiser.state_dict().items():
+        torch.testing.assert_close(policy.denoiser.state_dict()[name], tensor)
     rng = np.random.default_rng(3)
     obs = {
         "state": rng.normal(size=(2, 21)).astype(np.float32),
@@ -193,10 +203,10 @@ def test_a_completing_policy_feeds_the_state_policys_denoiser_the_estimated_stat
     state = torch.from_numpy(obs["state"])
     with torch.inference_mode():
         features = policy.encoder(torch.from_numpy(obs["rgb"]))
-        estimate = policy.state_head(torch.cat([features, state], dim=-1))
+        estimate = policy.completion.head(torch.cat([features, state], dim=-1))
     # copied dims are the rgb state's, normalized as the state policy normalizes them
     for target, source in [*((i, i) for i in range(18)), (20, 20)]:
-        expected = (state[:, source] - state_policy.obs_mean[target]) / state_policy.obs_std[target]
+        expected = (state[:, source] - state_policy.normalizer.mean[target]) / state_policy.normalizer.std[target]
         torch.testing.assert_close(completed[:, target], expected)
     # the camera-only dims are the head's estimate, in order, and the derived one follows from
     # them and the rgb state: 2 x rgb state dim 3 - the first estimate + 0.5 (normalized units)
@@ -211,22 +221,24 @@ def test_a_completing_policy_trains_its_encoder_and_head_only(tmp_path):
     _, policy = completing_policy()
     policy.train()
     frames = torch.randint(0, 256, (3, 2, SIDE, SIDE, 3), dtype=torch.uint8)
-    state, actions, scheduler = torch.randn(3, 2, 21), torch.zeros(3, 16, ACT_DIM), policy.noise_scheduler()
+    state, actions = torch.randn(3, 2, 21), torch.zeros(3, 16, ACT_DIM)
     target = torch.randn(3, 2, 2)
-    parts = policy.losses(state, actions, scheduler, frames, target, denoise=False)
+    parts = policy.losses(state, actions, frames, target, denoise=False)
     assert set(parts) == {"estimate", "loss"}
     parts["loss"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
-    assert all(p.grad is not None for p in policy.state_head.parameters())
-    assert not any(p.requires_grad for p in policy.unet.parameters())
+    assert all(p.grad is not None for p in policy.completion.head.parameters())
+    assert not any(p.requires_grad for p in policy.denoiser.parameters())
     with pytest.raises(ValueError, match="estimated dims' normalized targets of shape"):
-        policy.losses(state, actions, scheduler, frames, target[..., :1])
-    # the completion and the state normalization survive a save and load
+        policy.losses(state, actions, frames, target[..., :1])
+    # the completion and the state normalization survive a save and load, under the shipped names
+    stored = {"state_head.weight", "state_head.bias", "completed_mean", "completed_std", "derived_weight"}
+    assert stored <= set(policy.state_dict())
     policy.eval().save(tmp_path / "p")
     loaded = DiffusionPolicy.load(tmp_path / "p")
     assert loaded.config.state_completion == policy.config.state_completion
-    torch.testing.assert_close(loaded.completed_std, policy.completed_std.half().float())
-    torch.testing.assert_close(loaded.derived_weight, policy.derived_weight)
+    torch.testing.assert_close(loaded.completion.target.std, policy.completion.target.std.half().float())
+    torch.testing.assert_close(loaded.completion.derived_weight, policy.completion.derived_weight)
 
 
 def test_state_completion_is_validated():
@@ -258,25 +270,3 @@ def test_spatial_softmax_reads_where_a_spot_is():
     assert encoder.project[1].in_features == 12
     with pytest.raises(ValueError, match="encoder_keypoints"):
         DiffusionPolicyConfig(obs_dim=29, act_dim=4, image_size=64, encoder_keypoints=-1)
-
-
-def test_derived_dims_are_found_by_exact_linear_fits():
-    from fasa.data.demos import find_derived_dims, match_state_dims
-
-    rng = np.random.default_rng(0)
-    rgb = [rng.normal(size=(30, 4)) for _ in range(3)]  # the rgb state: 4 dims
-    cube = [rng.normal(size=(30, 2)) for _ in range(3)]  # what only the camera shows
-    # the full state: rgb dims 2 and 0, the cube, then rgb dim 1 - cube x (a derived vector)
-    full = [np.column_stack([r[:, 2], r[:, 0], c, r[:, 1] - c[:, 0]]) for r, c in zip(rgb, cube, strict=True)]
-    matched = match_state_dims(rgb, full)
-    assert matched == [2, 0, -1, -1, -1]
-    completion, weight, bias = find_derived_dims(rgb, full, matched)
-    assert completion == [2, 0, -1, -1, -2]
-    # derived = A @ [rgb state, estimated dims] + k: rgb dim 1 minus the first estimated dim
-    np.testing.assert_allclose(weight, [[0, 1, 0, 0, -1, 0]], atol=1e-9)
-    np.testing.assert_allclose(bias, [0], atol=1e-9)
-    # too few frames fit any column exactly: the fit must also hold on the episodes it did not see
-    few_rgb = [rng.normal(size=(2, 4)) for _ in range(2)]
-    few_full = [np.column_stack([r[:, 0], rng.normal(size=2)]) for r in few_rgb]
-    assert find_derived_dims(few_rgb, few_full, [0, -1])[0] == [0, -1]
-    assert find_derived_dims(rgb[:1], full[:1], matched)[0] == matched  # one episode derives nothing

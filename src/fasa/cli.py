@@ -185,7 +185,7 @@ def _commands() -> dict:
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.report import ReportArgs, report
     from fasa.ship import ShipArgs, ship
-    from fasa.train import TrainArgs  # TODO torch-free
+    from fasa.train import TrainArgs
 
     def train(args):
         from fasa.train import main as run_training

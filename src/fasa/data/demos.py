@@ -22,6 +22,7 @@ import numpy as np
 
 from fasa.envs.maniskill import CONTROL_MODE, render_kwargs, split_rgb_obs, task_spec
 from fasa.envs.vulkan import configure_vulkan
+from fasa.errors import UsageError
 
 META_FILE = "meta.json"
 RAW_NAME = "motionplanning"
@@ -39,7 +40,7 @@ def _solver(env_id: str):
     from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
     if env_id not in MP_SOLUTIONS:
-        raise ValueError(f"ManiSkill3 has no Panda motion-planning solution for {env_id}")
+        raise UsageError(f"ManiSkill3 has no Panda motion-planning solution for {env_id}")
     return MP_SOLUTIONS[env_id]
 
 
@@ -115,7 +116,7 @@ def _reusable(target: Path, request: dict) -> bool:
         return False
     meta = json.loads(meta_path.read_text())
     if meta.get("request") != request:
-        raise FileExistsError(
+        raise UsageError(
             f"{target} holds demonstrations made with {meta.get('request')}; "
             f"remove it or choose another --root for {request}"
         )
@@ -144,7 +145,7 @@ def generate_demos(
     """Make (or reuse) ``num_demos`` motion-planned demonstrations of ``env_id``; returns their folder."""
     task_spec(env_id)
     if num_demos < 1:
-        raise ValueError(f"num_demos must be >= 1, got {num_demos=}")
+        raise UsageError(f"num_demos must be >= 1, got {num_demos=}")
     configure_vulkan()
     target = demo_dir(root, env_id)
     request = {"env_id": env_id, "num_demos": num_demos, "start_seed": start_seed, "obs_mode": obs_mode}
@@ -183,7 +184,7 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
     source = demo_dir(root, env_id)
     source_meta = source / META_FILE
     if not source_meta.exists():
-        raise FileNotFoundError(f"{source}: no finished state demonstrations; run `fasa data --tasks {env_id}` first")
+        raise UsageError(f"{source}: no finished state demonstrations; run `fasa data --tasks {env_id}` first")
     configure_vulkan()
     target = rgb_demo_dir(root, env_id, image_size)
     request = {"env_id": env_id, "obs_mode": "rgb", "image_size": image_size, "plans": str(source / f"{RAW_NAME}.h5")}
@@ -216,7 +217,7 @@ def load_rgb_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], li
     folder = Path(folder)
     meta_path = folder / META_FILE
     if not meta_path.exists():
-        raise FileNotFoundError(
+        raise UsageError(
             f"{folder}: no finished rgb demonstrations ({META_FILE} missing); run `fasa data --obs-mode rgb`"
         )
     meta = json.loads(meta_path.read_text())
@@ -246,7 +247,7 @@ def load_privileged_states(rgb_folder: Path, state_folder: Path) -> list[np.ndar
     metas = []
     for folder in (Path(rgb_folder), Path(state_folder)):
         if not (folder / META_FILE).exists():
-            raise FileNotFoundError(f"{folder}: no finished demonstrations ({META_FILE} missing)")
+            raise UsageError(f"{folder}: no finished demonstrations ({META_FILE} missing)")
         metas.append(json.loads((folder / META_FILE).read_text()))
     episodes = json.loads((Path(rgb_folder) / metas[0]["file"]).with_suffix(".json").read_text())["episodes"]
     states = []
@@ -266,65 +267,6 @@ def load_privileged_states(rgb_folder: Path, state_folder: Path) -> list[np.ndar
     return states
 
 
-def match_state_dims(rgb_states: list[np.ndarray], full_states: list[np.ndarray], atol: float = 1e-5) -> list[int]:
-    """For each dim of the flat state observations, the rgb state dim that equals it in every
-    frame (-1 where none does: what only the camera shows, such as the object's pose).
-
-    Both lists hold the same episodes step for step (``load_privileged_states``). Matching by
-    value keeps the layouts' key orders out of the code: the rgb state is sorted by key, the
-    flat state is in the task's own order.
-    """
-    rgb, full = np.concatenate(rgb_states), np.concatenate(full_states)
-    if len(rgb) != len(full):
-        raise ValueError(f"the two state sets differ in length ({len(rgb)} vs {len(full)} frames)")
-    matches = []
-    for column in full.T:
-        error = np.abs(rgb - column[:, None]).max(axis=0)
-        best = int(error.argmin())
-        matches.append(best if error[best] <= atol else -1)
-    return matches
-
-
-def find_derived_dims(
-    rgb_states: list[np.ndarray], full_states: list[np.ndarray], completion: list[int], atol: float = 1e-4
-) -> tuple[list[int], np.ndarray, np.ndarray]:
-    """Which camera-only dims (-1 in ``completion``) are exact linear functions of the rgb
-    state and the camera-only dims before them: PickCube's tool-to-cube and cube-to-goal
-    vectors follow from the cube's position, the tool pose and the goal.
-
-    Returns the completion with those dims marked -2, and the affine map in raw units that
-    gives them, in completion order: ``derived = A @ [rgb state, estimated dims] + k`` (A has a
-    column per rgb state dim, then one per remaining -1 dim, in order). A head that estimates
-    only the rest cannot contradict itself, as separately learned dims can.
-
-    The fit uses every other episode and must hold on all of them: on a few episodes an
-    object that barely moves fits some linear map exactly by chance. Fewer than two
-    episodes derive nothing.
-    """
-    rgb, full = np.concatenate(rgb_states).astype(np.float64), np.concatenate(full_states).astype(np.float64)
-    fitted = np.concatenate([np.full(len(episode), index % 2 == 0) for index, episode in enumerate(rgb_states)])
-    ones = np.ones((len(rgb), 1))
-    completion = list(completion)
-    base: list[int] = []
-    maps: list[tuple[int, np.ndarray]] = []
-    for dim, source in enumerate(completion):
-        if source != -1:
-            continue
-        inputs = np.concatenate([rgb, full[:, base], ones], axis=1)
-        coefficients, *_ = np.linalg.lstsq(inputs[fitted], full[fitted, dim], rcond=None)
-        if len(rgb_states) > 1 and np.abs(inputs @ coefficients - full[:, dim]).max() <= atol:
-            completion[dim] = -2
-            maps.append((len(base), coefficients))
-        else:
-            base.append(dim)
-    weight = np.zeros((len(maps), rgb.shape[1] + len(base)))
-    bias = np.zeros(len(maps))
-    for row, (known, coefficients) in enumerate(maps):
-        weight[row, : rgb.shape[1] + known] = coefficients[:-1]
-        bias[row] = coefficients[-1]
-    return completion, weight, bias
-
-
 def _read_group(group) -> dict:
     import h5py
 
@@ -338,7 +280,7 @@ def load_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], dict]:
     folder = Path(folder)
     meta_path = folder / META_FILE
     if not meta_path.exists():
-        raise FileNotFoundError(f"{folder}: no finished demonstrations ({META_FILE} missing); run `fasa data` first")
+        raise UsageError(f"{folder}: no finished demonstrations ({META_FILE} missing); run `fasa data` first")
     meta = json.loads(meta_path.read_text())
     episodes = json.loads((folder / meta["file"]).with_suffix(".json").read_text())["episodes"]
     observations, actions = [], []

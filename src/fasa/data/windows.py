@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+import torch
 
 
 def window_indices(
@@ -62,3 +65,60 @@ def make_windows(
     )
     chunks = action_chunks(actions, action_index, past_end, delta_action_dims)
     return np.concatenate(observations)[frame_index].astype(np.float32), chunks
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A batch of training windows (B = batch size, T = obs_horizon, H = pred_horizon)."""
+
+    obs: torch.Tensor
+    """Observed states (B, T, obs_dim)."""
+    actions: torch.Tensor
+    """Action chunks (B, H, act_dim)."""
+    frames: torch.Tensor | None = None
+    """uint8 camera frames (B, T, height, width, 3) of a visuomotor policy."""
+    targets: torch.Tensor | None = None
+    """Per observed frame, what an auxiliary head regresses (B, T, k)."""
+
+
+class WindowBatches:
+    """Every training window of a set of episodes, and random batches of them.
+
+    ``observations``: per episode (L+1, obs_dim); ``actions``: per episode (L, act_dim);
+    ``frames``: per episode uint8 (L+1, height, width, 3); ``targets``: per frame of all episodes
+    laid end to end (sum(L+1), k). States and actions of the windows are small and materialized;
+    frames are gathered per batch, so an image set is held once.
+    """
+
+    def __init__(
+        self,
+        observations: list[np.ndarray],
+        actions: list[np.ndarray],
+        obs_horizon: int,
+        pred_horizon: int,
+        act_horizon: int,
+        delta_action_dims: int,
+        frames: list[np.ndarray] | None = None,
+        targets: np.ndarray | None = None,
+    ) -> None:
+        frame_index, action_index, past_end = window_indices(
+            [len(a) for a in actions], obs_horizon, pred_horizon, act_horizon
+        )
+        self.obs = torch.from_numpy(np.concatenate(observations)[frame_index])
+        self.actions = torch.from_numpy(action_chunks(actions, action_index, past_end, delta_action_dims))
+        self.frames = torch.from_numpy(np.concatenate(frames)) if frames is not None else None
+        self.targets = torch.from_numpy(targets[frame_index]) if targets is not None else None
+        self.frame_index = torch.from_numpy(frame_index)
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        """``batch_size`` windows drawn uniformly with replacement (from torch's global generator by default)."""
+        index = torch.randint(0, len(self.obs), (batch_size,), generator=generator)
+        return Batch(
+            obs=self.obs[index],
+            actions=self.actions[index],
+            frames=self.frames[self.frame_index[index]] if self.frames is not None else None,
+            targets=self.targets[index] if self.targets is not None else None,
+        )

@@ -8,6 +8,10 @@ mode is one new entry. Three kinds of names:
 - ``static-N``: every request at N steps (a fixed schedule below or above K);
 - ``static-match`` / ``static-match:MODE``: a fixed schedule at MODE's measured mean step
   count (default MODE: fasa), run once MODE's episodes are done.
+
+An adaptive name may carry options in brackets, so that one family traces a curve rather
+than a point: ``fasa-plus[min=3,s0=4]``. The options (``OPTIONS``) set fields of the
+family's ``FASAConfig``; the full name, options included, is the mode's name everywhere.
 """
 
 from __future__ import annotations
@@ -25,10 +29,11 @@ class Mode:
 
     name: str
     description: str
-    build: Callable[[int, dict | None], FASAConfig]
-    """(K, the policy's fasa_stats or None) -> the controller configuration."""
+    build: Callable[[dict | None], dict]
+    """The policy's fasa_stats (or None) -> the FASAConfig fields this mode sets besides K."""
     adaptive: bool = True
-    """Whether the step count follows feedback (a static-match target must be adaptive)."""
+    """Whether the step count follows feedback (a static-match target must be adaptive, and only
+    adaptive names take options)."""
 
 
 def _needs_stats(name: str, stats: dict | None) -> dict:
@@ -37,14 +42,23 @@ def _needs_stats(name: str, stats: dict | None) -> dict:
     return stats
 
 
-def _fasa_plus(k: int, stats: dict | None) -> FASAConfig:
+def _fasa_plus(stats: dict | None) -> dict:
     stats = _needs_stats("fasa-plus", stats)
-    return FASAConfig(
-        base_steps=k,
-        contact_threshold=0.5,
-        motion_center=stats["motion_median"],
-        motion_scale=max(stats["motion_std"], 1e-3),
-    )
+    return {
+        "contact_threshold": 0.5,
+        "motion_center": stats["motion_median"],
+        "motion_scale": max(stats["motion_std"], 1e-3),
+    }
+
+
+OPTIONS: dict[str, tuple[str, type, str]] = {
+    "min": ("min_steps", int, "the step floor (default ceil(0.1 K))"),
+    "max": ("max_steps", int, "the step ceiling (default K)"),
+    "s0": ("s_min0", float, "the initial lower bound of the range (default K/2)"),
+    "s1": ("s_max0", float, "the initial upper bound (default 2 s0)"),
+    "beta": ("beta", float, "the offset of the range scale alpha (default 1.5)"),
+}
+"""Options an adaptive name takes in brackets: option -> (FASAConfig field, type, meaning)."""
 
 
 def static_config(k: int, steps: int) -> FASAConfig:
@@ -55,13 +69,8 @@ def static_config(k: int, steps: int) -> FASAConfig:
 REGISTRY: dict[str, Mode] = {
     mode.name: mode
     for mode in (
-        Mode(
-            "baseline",
-            "the policy's fixed K steps on every request",
-            lambda k, s: FASAConfig(k, mode="baseline"),
-            adaptive=False,
-        ),
-        Mode("fasa", "the paper's formulas, literally (both adaptors)", lambda k, s: FASAConfig(k)),
+        Mode("baseline", "the policy's fixed K steps on every request", lambda s: {"mode": "baseline"}, adaptive=False),
+        Mode("fasa", "the paper's formulas, literally (both adaptors)", lambda s: {}),
         Mode(
             "fasa-plus",
             "fasa with a contact-aware force cosine (0.5 N) and the MotionIndex centred and scaled "
@@ -71,17 +80,17 @@ REGISTRY: dict[str, Mode] = {
         Mode(
             "fasa-force-free",
             "fasa without the force signal (w_force = 0, the paper's LIBERO setting)",
-            lambda k, s: FASAConfig(k, w_force=0.0),
+            lambda s: {"w_force": 0.0},
         ),
         Mode(
             "range-only",
             "the range adaptor alone; samples at s_max (the paper's ablation)",
-            lambda k, s: FASAConfig(k, mode="range_only"),
+            lambda s: {"mode": "range_only"},
         ),
         Mode(
             "step-only",
             "the step adaptor alone; the bounds stay at their initial values",
-            lambda k, s: FASAConfig(k, mode="step_only"),
+            lambda s: {"mode": "step_only"},
         ),
     )
 }
@@ -95,24 +104,55 @@ class ModeName:
 
     name: str
     kind: str
-    """``fixed`` (a registry entry), ``static`` or ``static-match``."""
+    """``fixed`` (a registry entry, maybe with options), ``static`` or ``static-match``."""
     steps: int | None = None
     """N of static-N."""
     target: str | None = None
-    """MODE of static-match:MODE."""
+    """MODE of static-match:MODE (its full name, options included)."""
+    family: str | None = None
+    """The registry entry of a fixed name."""
+    options: tuple[tuple[str, float | int], ...] = ()
+    """(FASAConfig field, value) pairs from the name's brackets."""
+
+
+def _parse_options(name: str, family: str, text: str) -> tuple[tuple[str, float | int], ...]:
+    options = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or key not in OPTIONS:
+            raise UsageError(f"bad option {item!r} in {name!r}; options are {', '.join(f'{k}=' for k in OPTIONS)}")
+        field, kind, _ = OPTIONS[key]
+        if field in options:
+            raise UsageError(f"{name!r} sets {key} twice")
+        try:
+            options[field] = kind(value)
+        except ValueError:
+            raise UsageError(
+                f"{name!r}: {key} needs {'an integer' if kind is int else 'a number'}, got {value!r}"
+            ) from None
+    return tuple(options.items())
 
 
 def parse_mode(name: str) -> ModeName:
     """Validate a mode name (the only place mode names are parsed); a bad one is a UsageError."""
     if name in REGISTRY:
-        return ModeName(name, "fixed")
+        return ModeName(name, "fixed", family=name)
     if name == "static-match" or name.startswith("static-match:"):
         target = name.split(":", 1)[1] if ":" in name else "fasa"
-        entry = REGISTRY.get(target)
-        if entry is None or not entry.adaptive:
+        if not is_adaptive(target):
             adaptive = [m for m, e in REGISTRY.items() if e.adaptive]
-            raise UsageError(f"{name}: MODE must be one of {adaptive}, got {target!r}")
+            raise UsageError(f"{name}: MODE must be one of {adaptive} (options allowed), got {target!r}")
         return ModeName(name, "static-match", target=target)
+    if "[" in name:
+        family, _, rest = name.partition("[")
+        if not rest.endswith("]") or family not in REGISTRY:
+            raise UsageError(
+                f"bad mode {name!r}: write FAMILY[option=value,...] with FAMILY one of {', '.join(REGISTRY)}"
+            )
+        if not REGISTRY[family].adaptive:
+            raise UsageError(f"{name!r}: only adaptive modes take options, not {family}")
+        return ModeName(name, "fixed", family=family, options=_parse_options(name, family, rest[:-1]))
     if name.startswith("static-"):
         steps = name.removeprefix("static-")
         if not steps.isdigit() or int(steps) < 1:
@@ -125,7 +165,11 @@ def mode_config(name: str, base_steps: int, stats: dict | None, matched_steps: i
     """The controller configuration of a mode; ``matched_steps`` is the N a static-match mode measured."""
     mode = parse_mode(name)
     if mode.kind == "fixed":
-        return REGISTRY[name].build(base_steps, stats)
+        fields = {**REGISTRY[mode.family].build(stats), **dict(mode.options)}
+        try:
+            return FASAConfig(base_steps=base_steps, **fields)
+        except ValueError as error:
+            raise UsageError(f"{name}: {error}") from None
     if mode.kind == "static":
         return static_config(base_steps, mode.steps)
     if matched_steps is None:
@@ -147,13 +191,29 @@ def check_modes(names: tuple[str, ...] | list[str]) -> None:
 
 def is_adaptive(name: str) -> bool:
     """Whether a mode's step count follows feedback (False for baseline and the static schedules)."""
-    return name in REGISTRY and REGISTRY[name].adaptive
+    try:
+        mode = parse_mode(name) if name in REGISTRY or "[" in name else None
+    except UsageError:
+        return False
+    return mode is not None and REGISTRY[mode.family].adaptive
 
 
 def help_text() -> str:
-    """The modes, one per line, for --help."""
+    """The modes and the options of adaptive ones, for --help."""
     lines = [f"{mode.name}: {mode.description}" for mode in REGISTRY.values()]
-    return "; ".join([*lines, STATIC, STATIC_MATCH])
+    options = ", ".join(f"{key}= {meaning}" for key, (_, _, meaning) in OPTIONS.items())
+    grammar = f"an adaptive MODE[option=value,...] sets its options ({options}), e.g. fasa-plus[min=3,s0=4]"
+    return "; ".join([*lines, STATIC, STATIC_MATCH, grammar])
 
 
-__all__ = ["REGISTRY", "Mode", "ModeName", "check_modes", "help_text", "is_adaptive", "mode_config", "parse_mode"]
+__all__ = [
+    "OPTIONS",
+    "REGISTRY",
+    "Mode",
+    "ModeName",
+    "check_modes",
+    "help_text",
+    "is_adaptive",
+    "mode_config",
+    "parse_mode",
+]

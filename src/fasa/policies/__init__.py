@@ -1,1 +1,7 @@
-"""Policies FASA can drive. Each implements :class:`fasa.runtime.FASAPolicy`."""
+"""Policies FASA can drive (each implements :class:`fasa.runtime.FASAPolicy`), and their shared parts.
+
+* :mod:`~fasa.policies.diffusion_policy`: the reference Diffusion Policy;
+* :mod:`~fasa.policies.normalization`: the one normalization of a policy's inputs;
+* :mod:`~fasa.policies.completion`: filling the state dims only the camera shows;
+* :mod:`~fasa.policies.checkpoint`: checkpoint files (safetensors and JSON, never pickle).
+"""

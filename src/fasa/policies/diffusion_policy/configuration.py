@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+"""Noise schedules the diffusers schedulers share."""
+
 
 @dataclass
 class DiffusionPolicyConfig:
@@ -23,10 +26,15 @@ class DiffusionPolicyConfig:
     act_horizon: int = 8
     num_joints: int = 9
     """Joint positions ``obs[:num_joints]`` and velocities ``obs[num_joints:2*num_joints]``."""
+    denoiser: str = "unet1d"
+    """The network, by its name in :data:`fasa.policies.diffusion_policy.registry.DENOISERS`."""
     down_dims: tuple[int, ...] = (64, 128, 256)
     diffusion_step_embed_dim: int = 64
     kernel_size: int = 5
     n_groups: int = 8
+    objective: str = "ddpm"
+    """What the network learns and how it is sampled, by its name in
+    :data:`fasa.policies.diffusion_policy.registry.OBJECTIVES`."""
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
@@ -62,6 +70,26 @@ class DiffusionPolicyConfig:
     def __post_init__(self) -> None:
         self.down_dims = tuple(int(d) for d in self.down_dims)
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
+        for name in ("denoiser", "objective"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ValueError(f"{name} must be a registry name, got {getattr(self, name)!r}")
+        if self.num_joints < 1:
+            raise ValueError(f"num_joints must be >= 1, got {self.num_joints=}")
+        if not self.down_dims or min(self.down_dims) < 1:
+            raise ValueError(f"down_dims must be positive channel widths, got {self.down_dims=}")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            # an odd kernel with padding kernel_size // 2 keeps the horizon's length
+            raise ValueError(f"kernel_size must be odd and >= 1, got {self.kernel_size=}")
+        if self.diffusion_step_embed_dim < 4 or self.diffusion_step_embed_dim % 2:
+            raise ValueError(f"diffusion_step_embed_dim must be even and >= 4, got {self.diffusion_step_embed_dim=}")
+        if self.num_train_timesteps < 1:
+            raise ValueError(f"num_train_timesteps must be >= 1, got {self.num_train_timesteps=}")
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule=}")
+        if not 0 <= self.delta_action_dims <= self.act_dim:
+            raise ValueError(f"need 0 <= delta_action_dims <= act_dim, got {self.delta_action_dims=}, {self.act_dim=}")
+        if not self.encoder_channels or min(self.encoder_channels) < 1:
+            raise ValueError(f"encoder_channels must be positive channel widths, got {self.encoder_channels=}")
         if self.image_size is not None:
             stages = len(self.encoder_channels)
             if self.image_size < 2**stages or self.image_size % 2**stages:

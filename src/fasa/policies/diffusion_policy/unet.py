@@ -9,10 +9,12 @@ blocks per level) follows Diffusion Policy and ManiSkill3's baseline.
 from __future__ import annotations
 
 import math
-import warnings
 
 import torch
 from torch import nn
+
+from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
+from fasa.policies.diffusion_policy.tracing import denoiser_example, freeze_module
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -117,16 +119,18 @@ class ConditionalUnet1D(nn.Module):
 def freeze_unet(unet: ConditionalUnet1D, horizon: int, action_dim: int, cond_dim: int) -> torch.jit.ScriptModule | None:
     """A traced, frozen copy of ``unet`` for inference, or None where TorchScript fails.
 
-    Freezing folds the weights into the graph and skips Python dispatch, which dominates
-    these small batch-1 convolutions on a CPU. The trace takes a (B,) timestep tensor.
+    The trace takes a (B,) timestep tensor (see :mod:`fasa.policies.diffusion_policy.tracing`).
     """
-    example = (torch.zeros(1, horizon, action_dim), torch.zeros(1, dtype=torch.long), torch.zeros(1, cond_dim))
-    # torch marks TorchScript deprecated (its suggested torch.compile needs a C++ compiler
-    # and a minute of compiling); the tracer's own warnings concern shapes fixed by design
-    with torch.inference_mode(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            return torch.jit.freeze(torch.jit.trace(unet.eval(), example, check_trace=False))
-        except Exception as error:  # a torch without TorchScript: stay eager, say so
-            warnings.warn(f"could not trace the U-Net ({error}); it runs eagerly", stacklevel=2)
-            return None
+    return freeze_module(unet, denoiser_example((horizon, action_dim), cond_dim, torch.long))
+
+
+def build_unet(config: DiffusionPolicyConfig) -> ConditionalUnet1D:
+    """The U-Net of a policy's config: actions in and out, conditioned on its observed frames."""
+    return ConditionalUnet1D(
+        input_dim=config.act_dim,
+        global_cond_dim=config.global_cond_dim,
+        diffusion_step_embed_dim=config.diffusion_step_embed_dim,
+        down_dims=config.down_dims,
+        kernel_size=config.kernel_size,
+        n_groups=config.n_groups,
+    )
