@@ -206,3 +206,81 @@ def test_verdicts_pair_only_common_episodes_and_skip_static_modes_without_a_targ
     # a static-match whose adaptive target is not in the summary says nothing
     without_target = dict(summary, modes={"static-match": summary["modes"]["static-match"]})
     assert static_verdicts(without_target, lines) == ""
+
+
+def _knee_run(tmp_path):
+    """40 paired episodes: static-2 fails often, static-4 and the adaptive mode keep the baseline's success."""
+    from fasa.eval.summary import summarize
+
+    def line(mode, episode, success, steps):
+        n = len(steps)
+        return {
+            "mode": mode,
+            "episode": episode,
+            "seed": 1000 + episode,
+            "success": success,
+            "env_steps": 10,
+            "steps": steps,
+            "latency_ms": [float(s) for s in steps],
+            "controller_us": [1.0] * n,
+            "encode_ms": [0.1] * n,
+            "static_steps": None,
+        }
+
+    lines = []
+    for i in range(40):
+        good = i % 4 != 0  # 30 of 40
+        lines.append(line("baseline", i, good, [16, 16]))
+        lines.append(line("static-2", i, good and i % 2 == 0, [2, 2]))
+        lines.append(line("static-4", i, good, [4, 4]))
+        lines.append(line("fasa-plus[min=3]", i, good, [4, 5]))
+    for x in lines:
+        if x["mode"].startswith("static-"):
+            x["static_steps"] = int(x["mode"].removeprefix("static-"))
+    run = {
+        "task": "PickCube-v1",
+        "policy": "p",
+        "sampler": "ddim",
+        "base_steps": 16,
+        "episodes": 40,
+        "seed": 1000,
+        "modes": ["baseline", "static-2", "static-4", "fasa-plus[min=3]"],
+    }
+    return summarize(lines, run), lines
+
+
+def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
+    from fasa.eval.report import fastest_kept, knee_headline, knee_table, plot_knee
+
+    summary, lines = _knee_run(tmp_path)
+    assert fastest_kept(summary) == {"static": "static-4", "adaptive": "fasa-plus[min=3]"}
+    table = knee_table(summary, lines, "knee")
+    assert "| static | static-4 | 4.0 | 75.0 | +0.0 (+0.0, +0.0) | 4.00x |" in table
+    # the adaptive mode (4.5 steps) against the static schedule just below its budget (static-4), paired
+    assert (
+        "| fasa-plus[min=3] | 4.50 | 75.0 | static-4 | 75.0 | +0.0 (+0.0, +0.0) | no resolvable difference |" in table
+    )
+    headline = knee_headline([(summary, lines)], [Path("knee")])
+    assert "static-4: 4.0 steps" in headline and "fasa-plus[min=3]: 4.5 steps" in headline
+    png = plot_knee(summary, tmp_path / "knee.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_schedule_that_keeps_success_is_said(tmp_path):
+    from fasa.eval.report import fastest_kept, knee_table
+
+    summary, lines = _knee_run(tmp_path)
+    for x in lines:
+        if x["mode"] in ("static-4", "fasa-plus[min=3]"):
+            x["success"] = x["success"] and x["episode"] % 2 == 0
+    from fasa.eval.summary import summarize
+
+    summary = summarize(
+        lines,
+        {
+            **{k: summary[k] for k in ("task", "policy", "sampler", "base_steps", "episodes", "seed")},
+            "modes": list(summary["modes"]),
+        },
+    )
+    assert fastest_kept(summary) == {"static": None, "adaptive": None}
+    assert "| static | none |" in knee_table(summary, lines) and "| adaptive | none |" in knee_table(summary, lines)

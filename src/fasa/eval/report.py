@@ -265,6 +265,158 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
     return path
 
 
+KEPT_SUCCESS_FLOOR = -0.05
+"""A schedule keeps the baseline's success when the lower 95 % bound of its paired difference
+to the baseline is at least this (-5 points)."""
+
+
+def schedule_steps(summary: dict, mode: str) -> float:
+    """Mean denoiser calls per request of a mode (static-N: N; the baseline: K)."""
+    return summary["modes"][mode]["mean_steps"]
+
+
+def kept_success(summary: dict, mode: str) -> bool:
+    if mode == "baseline":
+        return True
+    diff = summary["modes"][mode].get("success_diff_vs_baseline")
+    return diff is not None and diff["ci95"][0] >= KEPT_SUCCESS_FLOOR
+
+
+def fastest_kept(summary: dict) -> dict[str, str | None]:
+    """The fewest-steps static and adaptive modes that keep the baseline's success (None: none does)."""
+    found: dict[str, str | None] = {"static": None, "adaptive": None}
+    for mode in summary["modes"]:
+        kind = "adaptive" if is_adaptive(mode) else "static" if parse_mode(mode).kind != "fixed" else None
+        if kind is None or not kept_success(summary, mode):
+            continue
+        best = found[kind]
+        if best is None or schedule_steps(summary, mode) < schedule_steps(summary, best):
+            found[kind] = mode
+    return found
+
+
+def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> str:
+    """Success against mean steps: every static schedule and adaptive mode, the fastest that keep success,
+    and each adaptive mode against the static schedule nearest below its mean budget (paired)."""
+    from fasa.eval.stats import paired_difference
+
+    statics = [m for m in summary["modes"] if parse_mode(m).kind == "static"]
+    if len(statics) < 2:
+        return ""
+    fastest = fastest_kept(summary)
+    out = [
+        f"**{run_label(summary)}**{f' (`{folder}`)' if folder else ''}, {summary['sampler']} "
+        f"K={summary['base_steps']}, {summary['episodes']} paired episodes: the fastest schedule whose paired "
+        f"success difference to the baseline has a lower 95 % bound of at least {100 * KEPT_SUCCESS_FLOOR:+.0f} "
+        "points\n",
+        "| kind | fastest that keeps success | mean steps | success % | Δ vs baseline (95 % CI) | speedup |",
+        "|---|---|---|---|---|---|",
+    ]
+    for kind in ("static", "adaptive"):
+        mode = fastest[kind]
+        if mode is None:
+            out.append(f"| {kind} | none | - | - | - | - |")
+            continue
+        m = summary["modes"][mode]
+        d = m["success_diff_vs_baseline"]
+        out.append(
+            f"| {kind} | {mode} | {m['mean_steps']:.1f} | {_pct(m['success_rate'])} | "
+            f"{100 * d['mean']:+.1f} ({100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}) | {_x(m['speedup'])} |"
+        )
+    by_episode = {}
+    for x in lines:
+        by_episode.setdefault(x["mode"], {})[x["episode"]] = x["success"]
+    rows = []
+    for mode in (m for m in summary["modes"] if is_adaptive(m)):
+        steps = schedule_steps(summary, mode)
+        below = [s for s in statics if schedule_steps(summary, s) <= steps]
+        if not below:
+            continue
+        static = max(below, key=lambda s: schedule_steps(summary, s))
+        common = sorted(set(by_episode[mode]) & set(by_episode[static]))
+        d = paired_difference([by_episode[mode][i] for i in common], [by_episode[static][i] for i in common])
+        lo, hi = d["ci95"]
+        verdict = "beats it" if lo > 0 else "loses to it" if hi < 0 else "no resolvable difference"
+        rows.append(
+            f"| {mode} | {steps:.2f} | {_pct(summary['modes'][mode]['success_rate'])} | {static} | "
+            f"{_pct(summary['modes'][static]['success_rate'])} | {100 * d['mean']:+.1f} ({100 * lo:+.1f}, "
+            f"{100 * hi:+.1f}) | {verdict} |"
+        )
+    if rows:
+        out += [
+            "",
+            "Each adaptive mode against the static schedule with the most steps that is still no more than its mean "
+            "(the adaptive mode spends at least as much):\n",
+            "| adaptive mode | mean steps | success % | static | success % | paired Δ (95 % CI) | verdict |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+        ]
+    return "\n".join(out) + "\n"
+
+
+def knee_headline(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> str:
+    """One row per run with a static curve: the fastest static and adaptive schedules that keep success."""
+    rows = []
+    for (summary, _), folder in zip(runs, folders, strict=True):
+        if sum(parse_mode(m).kind == "static" for m in summary["modes"]) < 2:
+            continue
+        cells = []
+        for kind, mode in fastest_kept(summary).items():
+            if mode is None:
+                cells.append(f"none of the {kind} ones")
+                continue
+            m = summary["modes"][mode]
+            lo = 100 * m["success_diff_vs_baseline"]["ci95"][0]
+            cells.append(
+                f"{mode}: {m['mean_steps']:.1f} steps, {_pct(m['success_rate'])} % (Δ ≥ {lo:+.1f}), {_x(m['speedup'])}"
+            )
+        base = summary["modes"]["baseline"]
+        rows.append(
+            f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{folder.name}`) | "
+            f"{summary['episodes']} | {_pct(base['success_rate'])} | {cells[0]} | {cells[1]} |"
+        )
+    if not rows:
+        return ""
+    return (
+        "| run | paired episodes | baseline success % | fastest static that keeps success | "
+        "fastest adaptive that keeps success |\n|---|---|---|---|---|\n" + "\n".join(rows) + "\n"
+    )
+
+
+def plot_knee(summary: dict, path: Path) -> Path:
+    """Success against mean denoiser calls per request: the static curve and the adaptive points, 95 % intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    static = []
+    for mode, m in summary["modes"].items():
+        x, y = m["mean_steps"], 100 * m["success_rate"]
+        lo, hi = (100 * v for v in m["success_ci95"])
+        if is_adaptive(mode):
+            ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="o", capsize=3, label=mode)
+        else:
+            static.append((x, y, lo, hi))
+    static.sort()
+    if static:
+        xs, ys = [s[0] for s in static], [s[1] for s in static]
+        ax.fill_between(xs, [s[2] for s in static], [s[3] for s in static], color="gray", alpha=0.2)
+        ax.plot(xs, ys, "s--", color="gray", label="static N (and the baseline K)")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("mean denoiser calls per request")
+    ax.set_ylabel("success %")
+    ax.set_title(
+        f"{run_label(summary)}, {summary['sampler']} K={summary['base_steps']}, {summary['episodes']} episodes"
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def report(args: ReportArgs) -> Path:
     """Write OUT/report.md and the plots; fill the README's headline block and the document's full block."""
     missing = [str(d) for d in args.dirs if not Path(d).is_dir()]
@@ -290,6 +442,13 @@ def report(args: ReportArgs) -> Path:
         table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
         if table:
             headline.append(f"## Success and speedup ({sampler})\n\n{table}")
+    knee = knee_headline(runs, finished)
+    if knee:
+        headline.append(
+            "## Below the knee: the fastest schedule that keeps the baseline's success\n\n"
+            f"Kept: the lower 95 % bound of the paired success difference to the baseline is at least "
+            f"{100 * KEPT_SUCCESS_FLOOR:+.0f} points.\n\n{knee}"
+        )
     against_static = static_table(runs, finished)
     if against_static:
         headline.append(f"## Against the static schedule of the same mean budget\n\n{against_static}")
@@ -311,6 +470,10 @@ def report(args: ReportArgs) -> Path:
         verdicts = static_verdicts(summary, lines)
         if verdicts:
             per_run.append(verdicts)
+        knee = knee_table(summary, lines, folder.name)
+        if knee:
+            per_run.append(knee)
+            per_run.append(f"![success vs steps]({plot_knee(summary, out / f'knee_{stem}.png').name})\n")
         per_run.append(_provenance(summary))
         plane = plot_success_latency(summary, out / f"success_latency_{stem}.png")
         per_run.append(f"![success vs latency]({plane.name})\n")
