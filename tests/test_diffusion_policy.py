@@ -11,15 +11,6 @@ from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfi
 OBS_DIM, ACT_DIM = 30, 4
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # batch-1 forwards of small nets: a second thread only waits for the first (and fights other jobs for the cores)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def small_policy(seed=0):
     torch.manual_seed(seed)
     config = DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, down_dims=(16, 32, 64), num_inference_steps=10)

@@ -50,15 +50,6 @@ def numerics_environment() -> str:
     return json.dumps({"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()})
 
 
-@pytest.fixture
-def one_thread():
-    # a reduction split over threads rounds differently: the golden numbers are single-threaded
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_pickcube_is_shipped():
     assert "PickCube-v1" in SHIPPED
 
@@ -78,7 +69,9 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
 
 
 @pytest.mark.parametrize("task", SHIPPED)
-def test_shipped_policies_sample_the_recorded_actions(task, one_thread):
+def test_shipped_policies_sample_the_recorded_actions(task):
+    # single-threaded, as conftest sets it: a reduction split over threads rounds differently
+    assert torch.get_num_threads() == 1
     """Same observation, step count and seed: the same actions, bit for bit, eager and traced."""
     golden = np.load(GOLDEN)
     arrays = golden_arrays(CHECKPOINTS / task)

@@ -80,15 +80,6 @@ def write_demos(root: Path, episodes: int = 3, length: int = 20, seed: int = 0) 
     return root
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # tiny models: a second thread only waits for the first (and fights other jobs for the cores)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     return write_demos(tmp_path_factory.mktemp("demos"))

@@ -11,15 +11,6 @@ from fasa.policies.diffusion_policy.vision import random_shift
 STATE_DIM, ACT_DIM, SIDE = 29, 4, 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # batch-1 forwards of small nets: a second thread only waits for the first (and fights other jobs for the cores)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def rgb_policy(seed=0):
     torch.manual_seed(seed)
     config = DiffusionPolicyConfig(
