@@ -85,6 +85,47 @@ def test_bench_runs_the_shipped_policy_on_two_workers(maniskill, tmp_path, capsy
     out = tmp_path / "bench"
     main(["bench", "--episodes", "2", "--base-steps", "3", "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["workers"] == 2 and summary["sampler"] == "ddpm" and summary["base_steps"] == 3
+    assert summary["workers"] == 2 and summary["sampler"] == "ddim" and summary["base_steps"] == 3
     assert set(summary["modes"]) == {"baseline", "fasa"} and summary["modes"]["baseline"]["mean_steps"] == 3.0
     assert "per-episode traces and summary.json" in capsys.readouterr().out
+
+
+def test_bench_adds_the_sweeps_fastest_kept_schedules(tmp_path, monkeypatch):
+    from fasa.cli import bench_modes
+    from fasa.eval.summary import summarize
+
+    # a committed sweep under ./results/knee: static-4 and fasa-plus[min=3] keep the baseline's 3/4
+    def line(mode, episode, success):
+        steps = {"baseline": [16], "static-4": [4], "static-2": [2], "fasa-plus[min=3]": [5]}[mode]
+        return {
+            "mode": mode,
+            "episode": episode,
+            "seed": 1000 + episode,
+            "success": success,
+            "env_steps": 1,
+            "steps": steps,
+            "latency_ms": [1.0],
+            "controller_us": [1.0],
+            "static_steps": None,
+        }
+
+    modes = ["baseline", "static-2", "static-4", "fasa-plus[min=3]"]
+    lines = [line(m, i, i != 0 and not (m == "static-2" and i % 2)) for m in modes for i in range(40)]
+    run = {
+        "task": "PickCube-v1",
+        "policy": "p",
+        "sampler": "ddim",
+        "base_steps": 16,
+        "episodes": 40,
+        "seed": 1000,
+        "modes": modes,
+    }
+    sweep = tmp_path / "results" / "knee" / "PickCube-v1-ddim-16"
+    sweep.mkdir(parents=True)
+    (sweep / "summary.json").write_text(json.dumps(summarize(lines, run)))
+    (sweep / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    monkeypatch.chdir(tmp_path)
+    chosen, source = bench_modes("PickCube-v1", "ddim", 16)
+    assert chosen == ("baseline", "fasa", "static-4", "fasa-plus[min=3]")
+    assert source is not None
+    assert bench_modes("PickCube-v1", "ddim", 8)[0] == ("baseline", "fasa")  # no sweep at that K

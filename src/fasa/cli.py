@@ -22,7 +22,10 @@ SYNTHETIC_MODES = ("fasa", "range-only", "step-only", "baseline")
 
 @dataclass(frozen=True)
 class BenchArgs:
-    """The main job: the shipped PickCube policy in ManiSkill3, baseline (K DDPM steps) against FASA.
+    """The main job: the shipped PickCube policy in ManiSkill3 on DDIM with K = 16, the fixed-K
+    baseline against FASA and against the fastest static and adaptive schedules that kept the
+    baseline's success in the committed below-the-knee sweep (results/knee/TASK-ddim-16), side
+    by side on the same paired episodes.
 
     With --synthetic it replays the controller over a synthetic grasp episode instead (no
     simulator, no policy) and prints each mode's step schedule.
@@ -31,22 +34,29 @@ class BenchArgs:
     task: str = "PickCube-v1"
     episodes: int = 20
     """Paired episodes per mode (env seeds 1000, 1001, ...)."""
-    modes: tuple[str, ...] = ("baseline", "fasa")
-    """Evaluation modes (as `fasa eval --modes`); --synthetic by default shows fasa, its ablations and baseline."""
+    modes: tuple[str, ...] | None = None
+    """Evaluation modes (as `fasa eval --modes`). Default: baseline, fasa, and the sweep's fastest
+    kept-success static and adaptive schedules; with --synthetic, fasa, its ablations and baseline."""
     workers: int = 2
     """Episodes at once (one process each)."""
     out: Path | None = None
     """Result folder; default runs/bench/TASK-<time>."""
     synthetic: bool = False
     """Only replay the controller over a synthetic trace (no simulator, no policy)."""
-    base_steps: int = 100
-    """K, the baseline's DDPM steps (and the K of the synthetic schedule)."""
+    sampler: str = "ddim"
+    """ddim, ddpm or dpm."""
+    base_steps: int = 16
+    """K, the baseline's steps (and the K of the synthetic schedule)."""
 
     def __post_init__(self) -> None:
         from fasa.envs.maniskill import task_spec
+        from fasa.eval.evaluate import SAMPLERS
 
         task_spec(self.task)
-        check_modes(self.modes)
+        if self.modes is not None:
+            check_modes(self.modes)
+        if self.sampler not in SAMPLERS:
+            raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.episodes < 1 or self.workers < 1 or self.base_steps < 1:
             raise UsageError(
                 f"--episodes, --workers and --base-steps must be >= 1, got {self.episodes}, {self.workers}, "
@@ -104,10 +114,26 @@ class TimingArgs:
             raise UsageError(f"--threads must be >= 1, got {self.threads}")
 
 
+def bench_modes(task: str, sampler: str, base_steps: int) -> tuple[tuple[str, ...], str | None]:
+    """baseline and fasa, plus the fastest kept-success schedules of the committed sweep (and where they came from)."""
+    from fasa.eval.report import fastest_kept
+    from fasa.eval.results import load_run
+    from fasa.paths import find_result
+
+    modes = ["baseline", "fasa"]
+    sweep = find_result(f"knee/{task}-{sampler}-{base_steps}")
+    if sweep is None:
+        return tuple(modes), None
+    summary, _ = load_run(sweep)
+    for mode in fastest_kept(summary).values():
+        if mode is not None and mode not in modes:
+            modes.append(mode)
+    return tuple(modes), str(sweep)
+
+
 def bench(args: BenchArgs) -> None:
     if args.synthetic:
-        modes = SYNTHETIC_MODES if args.modes == BenchArgs.modes else args.modes
-        synthetic_schedule(args.base_steps, modes)
+        synthetic_schedule(args.base_steps, args.modes or SYNTHETIC_MODES)
         return
     import time
 
@@ -120,15 +146,19 @@ def bench(args: BenchArgs) -> None:
             f"no shipped policy for {args.task} (looked in {where_looked(args.task)}); "
             "`fasa bench --synthetic` shows the controller without one"
         )
+    modes, sweep = (args.modes, None) if args.modes else bench_modes(args.task, args.sampler, args.base_steps)
+    if sweep:
+        print(f"the fastest schedules that kept the baseline's success in {sweep}: {', '.join(modes[2:]) or 'none'}")
     out = args.out or Path("runs/bench") / f"{args.task}-{time.strftime('%Y%m%d-%H%M%S')}"
     evaluate(
         EvalArgs(
             task=args.task,
-            modes=args.modes,
+            modes=modes,
             episodes=args.episodes,
             out=out,
             workers=args.workers,
             policy=policy,
+            sampler=args.sampler,
             base_steps=args.base_steps,
         )
     )

@@ -14,15 +14,22 @@ from pathlib import Path
 WEIGHTS = "model.safetensors"
 
 
+def checkout_root() -> Path | None:
+    """The repository this package was imported from (an editable install), or None (an installed copy)."""
+    source = Path(__file__).resolve().parent
+    # src/fasa/paths.py of a checkout: the repository root is two folders above the package
+    if source.parent.name == "src" and (source.parent.parent / "pyproject.toml").exists():
+        return source.parent.parent
+    return None
+
+
 def checkpoint_roots() -> list[Path]:
     roots = []
     if os.environ.get("FASA_CHECKPOINTS"):
         roots.append(Path(os.environ["FASA_CHECKPOINTS"]))
     roots.append(Path("checkpoints"))
-    source = Path(__file__).resolve().parent
-    # src/fasa/paths.py of a checkout: the repository root is two folders above the package
-    if source.parent.name == "src" and (source.parent.parent / "pyproject.toml").exists():
-        roots.append(source.parent.parent / "checkpoints")
+    if checkout_root() is not None:
+        roots.append(checkout_root() / "checkpoints")
     return roots
 
 
@@ -40,8 +47,17 @@ def default_policy_dir(name: str) -> Path:
     return found if found is not None else Path("checkpoints") / name
 
 
+def find_result(relative: str) -> Path | None:
+    """A committed result folder (``results/RELATIVE`` holding a summary.json) under ./results or the checkout's."""
+    roots = [Path("results")] + ([checkout_root() / "results"] if checkout_root() is not None else [])
+    for root in roots:
+        if (root / relative / "summary.json").is_file():
+            return root / relative
+    return None
+
+
 def where_looked(name: str) -> str:
     return ", ".join(str(root / name) for root in checkpoint_roots())
 
 
-__all__ = ["checkpoint_roots", "default_policy_dir", "find_policy", "where_looked"]
+__all__ = ["checkout_root", "checkpoint_roots", "default_policy_dir", "find_policy", "find_result", "where_looked"]
