@@ -212,6 +212,7 @@ def timing(args: TimingArgs) -> None:
 
 
 def _commands() -> dict:
+    from fasa.eval.calibrate import CalibrateArgs, calibrate
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.report import ReportArgs, report
     from fasa.ship import ShipArgs, ship
@@ -224,6 +225,7 @@ def _commands() -> dict:
 
     return {
         "bench": (bench, BenchArgs),
+        "calibrate": (calibrate, CalibrateArgs),
         "data": (data, DataArgs),
         "eval": (evaluate, EvalArgs),
         "train": (train, TrainArgs),
