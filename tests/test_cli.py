@@ -129,3 +129,37 @@ def test_bench_adds_the_sweeps_fastest_kept_schedules(tmp_path, monkeypatch):
     assert chosen == ("baseline", "fasa", "static-4", "fasa-plus[min=3]")
     assert source is not None
     assert bench_modes("PickCube-v1", "ddim", 8)[0] == ("baseline", "fasa")  # no sweep at that K
+
+
+def test_a_policy_for_another_task_is_refused_before_anything_runs(tmp_path, capsys):
+    from pathlib import Path
+
+    policy = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", "--task", "PushCube-v1", "--policy", str(policy), "--episodes", "1", "--out", str(out)])
+    assert exit_info.value.code == 2 and "is a policy for PickCube-v1, not PushCube-v1" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("mode", "message"), [("fasa-plus[min=0]", "min_steps must be an int >= 1"), ("static-200", "train timesteps")]
+)
+def test_a_mode_the_policy_cannot_run_leaves_no_run_folder(mode, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit):
+        main(["eval", "--modes", "baseline", mode, "--episodes", "1", "--out", str(out)])
+    assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_report_refuses_an_unknown_mode_and_a_document_without_markers(tmp_path, capsys):
+    from pathlib import Path
+
+    fixture = Path(__file__).parent / "fixtures" / "eval_small"
+    with pytest.raises(SystemExit):
+        main(["report", str(fixture), "--out", str(tmp_path), "--mode", "turbo"])
+    assert "unknown mode 'turbo'" in capsys.readouterr().err
+    (tmp_path / "doc.md").write_text("no markers\n")
+    with pytest.raises(SystemExit):
+        main(["report", str(fixture), "--out", str(tmp_path / "r"), "--doc", str(tmp_path / "doc.md")])
+    assert "block to fill" in capsys.readouterr().err and not (tmp_path / "r").exists()

@@ -61,3 +61,11 @@ def test_json_object_errors_name_the_file(tmp_path):
     (tmp_path / "config.json").write_text("{")
     with pytest.raises(UsageError, match="not valid JSON"):
         read_json_object(tmp_path / "config.json")
+
+
+def test_an_unterminated_last_line_is_torn_even_when_it_parses(tmp_path):
+    # a kill can cut a record right after a closing brace of a nested value: valid JSON, no newline
+    path = tmp_path / "episodes.jsonl"
+    path.write_text('{"episode": 0}\n{"episode": 1}')
+    records, torn = read_json_lines(path)
+    assert records == [{"episode": 0}] and torn

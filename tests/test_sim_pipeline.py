@@ -107,6 +107,8 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
     with pytest.raises(UsageError, match="mix latencies"):
         evaluate(dataclasses.replace(args, trace=False))
     again = evaluate(args)
+    resumes = json.loads((out / "run.json").read_text())["resumes"]
+    assert len(resumes) == 1 and {"git_commit", "fasa_version", "machine"} <= set(resumes[0])
     rerun = [json.loads(x) for x in (out / EPISODES_FILE).read_text().splitlines()]
     assert len(rerun) == 6 and rerun[:3] == [json.loads(x) for x in kept]
     assert again["modes"]["baseline"]["success_rate"] == summary["modes"]["baseline"]["success_rate"]

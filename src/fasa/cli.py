@@ -15,7 +15,7 @@ from pathlib import Path
 import tyro
 
 from fasa.errors import UsageError
-from fasa.eval.modes import check_modes, mode_config
+from fasa.eval.modes import check_modes, mode_config, parse_mode
 
 SYNTHETIC_MODES = ("fasa", "range-only", "step-only", "baseline")
 
@@ -55,6 +55,8 @@ class BenchArgs:
         task_spec(self.task)
         if self.modes is not None:
             check_modes(self.modes)
+            if self.synthetic and any(parse_mode(m).kind == "static-match" for m in self.modes):
+                raise UsageError("--synthetic replays fixed configurations; static-match needs a measured run")
         if self.sampler not in SAMPLERS:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.episodes < 1 or self.workers < 1 or self.base_steps < 1:

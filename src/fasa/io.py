@@ -52,6 +52,13 @@ def read_json_lines(path: Path) -> tuple[list[dict], bool]:
     rows = raw.split("\n")
     if rows and rows[-1] == "":
         rows.pop()  # the newline that ends the last complete record
+    if rows and not raw.endswith("\n"):
+        # a last line without its newline was cut by a kill, even where the cut left valid JSON
+        # (the next append would glue onto it): it is torn
+        *rows, _ = rows
+        torn = True
+    else:
+        torn = False
     records = []
     for number, row in enumerate(rows, start=1):
         try:
@@ -59,13 +66,10 @@ def read_json_lines(path: Path) -> tuple[list[dict], bool]:
             if not isinstance(record, dict):
                 raise ValueError(f"expected a JSON object, got {type(record).__name__}")
         except ValueError as error:
-            last_and_unterminated = number == len(rows) and not raw.endswith("\n")
-            if last_and_unterminated:
-                return records, True
             message = f"{path}, line {number}: not a JSON record ({error}); the file was left as it is"
             raise CorruptLinesError(message) from None
         records.append(record)
-    return records, False
+    return records, torn
 
 
 def drop_torn_tail(path: Path, records: list[dict]) -> None:

@@ -105,7 +105,8 @@ def ship(args: ShipArgs) -> Path:
     mode_flags = f" --obs-mode rgb --image-size {args.image_size}" if rgb else ""
     exported = run / "policy"
     if not (exported / WEIGHTS_FILE).is_file():
-        raise UsageError(f"no trained policy at {exported} (run `fasa train --task {args.task}` first, or pass --run)")
+        hint = "check --run" if args.run is not None else f"run `fasa train --task {args.task}` first, or pass --run"
+        raise UsageError(f"no trained policy at {exported} ({hint})")
     meta = read_json_object(exported / CONFIG_FILE)
     training = meta.get("training", {})
     if training.get("task") != args.task:

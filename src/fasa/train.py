@@ -81,6 +81,9 @@ class TrainArgs:
     """torch CPU threads (default: torch's choice)."""
 
     def __post_init__(self) -> None:
+        from fasa.envs.maniskill import task_spec
+
+        task_spec(self.task)
         if self.iterations < 1:
             raise UsageError(f"TrainArgs.iterations must be >= 1, got {self.iterations=}")
         if self.batch_size < 1:

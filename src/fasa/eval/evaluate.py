@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.modes import check_modes, mode_config, parse_mode
+from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode
 from fasa.eval.results import RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
 
@@ -33,8 +33,7 @@ def default_base_steps(sampler: str) -> int:
 class EvalArgs:
     """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes).
 
-    Modes: baseline, fasa, fasa-plus, fasa-force-free, range-only, step-only, static-N,
-    static-match[:MODE] (`fasa eval --help` lists what each means under --modes).
+    The evaluation modes (--modes) are listed below the options.
     """
 
     task: str = "PickCube-v1"
@@ -102,6 +101,9 @@ class EvalArgs:
         }
 
 
+EvalArgs.__doc__ += "\n\nModes: " + help_text() + "."
+
+
 def _load_policy_meta(args: EvalArgs) -> dict:
     from fasa.io import read_json_object
     from fasa.paths import where_looked
@@ -113,7 +115,11 @@ def _load_policy_meta(args: EvalArgs) -> dict:
     meta = read_json_object(folder / "config.json")
     if "policy" not in meta or "config" not in meta:
         raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
-    return meta
+    trained_on = meta.get("training", {}).get("task")
+    if trained_on is not None and trained_on != args.task:
+        raise UsageError(f"{folder} is a policy for {trained_on}, not {args.task} (pass its own --task)")
+    timesteps = meta["config"].get("num_train_timesteps")
+    return meta, timesteps
 
 
 def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, matched: dict[str, int]) -> list[dict]:
@@ -149,7 +155,14 @@ def evaluate(args: EvalArgs) -> dict:
     from fasa.eval.runner import EpisodePool, WorkerSetup
     from fasa.io import append_json_line
 
-    meta = _load_policy_meta(args)
+    meta, timesteps = _load_policy_meta(args)
+    stats = meta.get("fasa_stats")
+    for mode in args.modes:  # a mode the policy cannot run fails now, before a run folder exists
+        config = mode_config(mode, args.base_steps, stats, 1)
+        if timesteps is not None and config.max_steps > timesteps:
+            raise UsageError(f"{mode} runs up to {config.max_steps} steps; the policy has {timesteps} train timesteps")
+    if timesteps is not None and args.base_steps > timesteps:
+        raise UsageError(f"--base-steps {args.base_steps} exceeds the policy's {timesteps} train timesteps")
     folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)
     if folder.finished:
         import json
@@ -158,9 +171,6 @@ def evaluate(args: EvalArgs) -> dict:
         return json.loads((folder.path / "summary.json").read_text())
     lines = folder.lines
     done = {(line["mode"], line["episode"]) for line in lines}
-    stats = meta.get("fasa_stats")
-    for mode in args.modes:
-        mode_config(mode, args.base_steps, stats, 1)  # a mode the policy cannot run fails now, not in a worker
 
     setup = WorkerSetup(
         policy=str(args.policy_dir),

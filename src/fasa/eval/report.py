@@ -41,6 +41,10 @@ class ReportArgs:
             raise UsageError("fasa report needs at least one result folder of `fasa eval`")
         if self.episode < 0:
             raise UsageError(f"--episode must be >= 0, got {self.episode}")
+        parse_mode(self.mode)
+        for document in (self.readme, self.doc):
+            if document is not None:
+                check_block(Path(document))
 
 
 def run_label(summary: dict) -> str:
@@ -514,15 +518,23 @@ def write_block(document: Path, body: str, out: Path, heading: str = "#### ") ->
     """
     import os
 
-    if not document.is_file():
-        raise UsageError(f"{document}: file not found (it needs a '{BEGIN}' ... '{END}' block to fill)")
-    text = document.read_text()
-    if BEGIN not in text or END not in text:
-        raise UsageError(f"{document} has no '{BEGIN}' ... '{END}' block to fill")
+    text = check_block(document)
     prefix = Path(os.path.relpath(out, document.parent)).as_posix()
     for name in sorted({p.name for p in out.glob("*.png")}):
         body = body.replace(f"]({name})", f"]({prefix}/{name})")
     body = body.replace("## ", heading)
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    document.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")
+    tmp = document.with_name(document.name + ".tmp")
+    tmp.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")
+    os.replace(tmp, document)  # a kill mid-write never leaves the README half-written
+
+
+def check_block(document: Path) -> str:
+    """The text of ``document``, which must hold the report markers (checked before any run is read)."""
+    if not document.is_file():
+        raise UsageError(f"{document}: file not found (it needs a '{BEGIN}' ... '{END}' block to fill)")
+    text = document.read_text()
+    if BEGIN not in text or END not in text:
+        raise UsageError(f"{document} has no '{BEGIN}' ... '{END}' block to fill")
+    return text

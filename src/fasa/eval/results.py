@@ -69,6 +69,9 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
                     f"{path} was measured with the U-Net {unet}; resuming it "
                     f"{'traced' if trace else 'eager'} would mix latencies (leave --trace out to resume)"
                 )
+            # the code and machine of every resume, beside those the run was started with
+            run = {**run, "resumes": [*run.get("resumes", []), provenance()]}
+            write_json_atomic(run_path, run)
     else:
         run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION, **provenance()}
         write_json_atomic(run_path, run)
