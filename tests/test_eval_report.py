@@ -260,6 +260,11 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
     assert (
         "| fasa-plus[min=3] | 4.50 | 75.0 | static-4 | 75.0 | +0.0 (+0.0, +0.0) | no resolvable difference |" in table
     )
+    from fasa.eval.report import static_curve_at
+
+    s2, s4 = (summary["modes"][m]["success_rate"] for m in ("static-2", "static-4"))
+    assert static_curve_at(summary, ["static-2", "static-4"], 3.0) == pytest.approx((s2 + s4) / 2)
+    assert static_curve_at(summary, ["static-2", "static-4"], 1.0) is None  # below the curve: no reference
     headline = knee_headline([(summary, lines)], [Path("knee")])
     assert "static-4: 4.0 steps" in headline and "fasa-plus[min=3]: 4.5 steps" in headline
     png = plot_knee(summary, tmp_path / "knee.png")

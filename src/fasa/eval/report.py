@@ -341,21 +341,35 @@ def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> s
         d = paired_difference([by_episode[mode][i] for i in common], [by_episode[static][i] for i in common])
         lo, hi = d["ci95"]
         verdict = "beats it" if lo > 0 else "loses to it" if hi < 0 else "no resolvable difference"
+        curve = static_curve_at(summary, statics, steps)
         rows.append(
             f"| {mode} | {steps:.2f} | {_pct(summary['modes'][mode]['success_rate'])} | {static} | "
             f"{_pct(summary['modes'][static]['success_rate'])} | {100 * d['mean']:+.1f} ({100 * lo:+.1f}, "
-            f"{100 * hi:+.1f}) | {verdict} |"
+            f"{100 * hi:+.1f}) | {verdict} | {'-' if curve is None else _pct(curve)} |"
         )
     if rows:
         out += [
             "",
             "Each adaptive mode against the static schedule with the most steps that is still no more than its mean "
-            "(the adaptive mode spends at least as much):\n",
-            "| adaptive mode | mean steps | success % | static | success % | paired Δ (95 % CI) | verdict |",
-            "|---|---|---|---|---|---|---|",
+            "(the adaptive mode spends at least as much, so this comparison leans its way), and the static curve "
+            "interpolated linearly to the adaptive mode's own mean steps (a reference, not a paired figure):\n",
+            "| adaptive mode | mean steps | success % | static | success % | paired Δ (95 % CI) | verdict "
+            "| static curve at its mean steps, % |",
+            "|---|---|---|---|---|---|---|---|",
             *rows,
         ]
     return "\n".join(out) + "\n"
+
+
+def static_curve_at(summary: dict, statics: list[str], steps: float) -> float | None:
+    """The static schedules' success, interpolated linearly in steps to ``steps`` (None outside the curve)."""
+    points = sorted((schedule_steps(summary, m), summary["modes"][m]["success_rate"]) for m in statics)
+    if "baseline" in summary["modes"]:
+        points = sorted({*points, (schedule_steps(summary, "baseline"), summary["modes"]["baseline"]["success_rate"])})
+    for (x0, y0), (x1, y1) in zip(points, points[1:], strict=False):
+        if x0 <= steps <= x1:
+            return y0 if x1 == x0 else y0 + (y1 - y0) * (steps - x0) / (x1 - x0)
+    return None
 
 
 def knee_headline(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> str:
