@@ -90,7 +90,7 @@ def ablation_table(summary: dict, folder: str | None = None) -> str:
         "| speedup | step ratio |\n|---|---|---|---|---|---|---|---|\n"
     )
     for mode, m in summary["modes"].items():
-        label = mode + (f" (N={m['static_steps']})" if "static_steps" in m else "")
+        label = mode + (f" (N={m['static_steps']})" if "static_steps" in m and mode.startswith("static-match") else "")
         diff = m.get("success_diff_vs_baseline")
         diff_text = (
             f"{100 * diff['mean']:+.1f} ({100 * diff['ci95'][0]:+.1f}, {100 * diff['ci95'][1]:+.1f})" if diff else "-"
