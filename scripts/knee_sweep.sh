@@ -18,4 +18,9 @@ for task in ${TASKS[@]}; do
   $FASA eval --task "$task" --policy "checkpoints/$task" --sampler ddim --base-steps 16 --episodes "$episodes" \
     --workers "$WORKERS" --modes "${MODES[@]}" --out "$OUT/$task-ddim-16"
 done
-$FASA report "$OUT"/*/ --out "$OUT/report"
+# The static curve of DPM-Solver++ (the sampler RDT uses), 100 paired episodes.
+for task in ${TASKS[@]}; do
+  $FASA eval --task "$task" --policy "checkpoints/$task" --sampler dpm --base-steps 16 --episodes "${DPM_EPISODES:-100}" \
+    --workers "$WORKERS" --modes baseline static-1 static-2 static-3 static-5 static-8 --out "$OUT/$task-dpm-16"
+done
+$FASA report results/eval/*/ "$OUT"/*/ --out results/report --readme README.md --doc docs/reproduction.md
