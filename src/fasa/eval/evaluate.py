@@ -33,7 +33,6 @@ def default_base_steps(sampler: str) -> int:
 class EvalArgs:
     """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes).
 
-    The evaluation modes (--modes) are listed below the options.
     """
 
     task: str = "PickCube-v1"
@@ -101,7 +100,7 @@ class EvalArgs:
         }
 
 
-EvalArgs.__doc__ += "\n\nModes: " + help_text() + "."
+EvalArgs.__doc__ = (EvalArgs.__doc__ or "").rstrip() + "\n\nModes (--modes): " + help_text() + "."
 
 
 def _load_policy_meta(args: EvalArgs) -> dict:
