@@ -81,9 +81,6 @@ class TrainArgs:
     """torch CPU threads (default: torch's choice)."""
 
     def __post_init__(self) -> None:
-        from fasa.envs.maniskill import task_spec
-
-        task_spec(self.task)
         if self.iterations < 1:
             raise UsageError(f"TrainArgs.iterations must be >= 1, got {self.iterations=}")
         if self.batch_size < 1:
@@ -143,11 +140,11 @@ def train(args: TrainArgs, stop_after: int | None = None) -> Path | None:
     if args.threads:
         torch.set_num_threads(args.threads)
     run = args.run_dir
+    if (run / STATE_FILE).exists():
+        _check_resumable(run, args)
+    demos = training.load_demonstrations(args)  # missing demonstrations fail before a run folder exists
     run.mkdir(parents=True, exist_ok=True)
     state = run / STATE_FILE
-    if state.exists():
-        _check_resumable(run, args)
-    demos = training.load_demonstrations(args)
     torch.manual_seed(args.seed)  # the weights' initialization, then the batches and the noise
     model, targets = training.build_model(args, demos)
     batches = training.make_batches(model, demos, targets)
