@@ -269,6 +269,9 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
     assert "static-4: 4.0 steps" in headline and "fasa-plus[min=3]: 4.5 steps" in headline
     png = plot_knee(summary, tmp_path / "knee.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a schedule that never succeeds has an interval starting at 0 % (rounding may put it a hair above)
+    summary["modes"]["static-2"].update(success_rate=0.0, success_ci95=[1e-17, 0.0874])
+    plot_knee(summary, tmp_path / "zero.png")
 
 
 def test_no_schedule_that_keeps_success_is_said(tmp_path):
