@@ -76,8 +76,13 @@ class DDPMObjective:
             "beta_schedule": self.beta_schedule,
             "prediction_type": self.prediction_type,
         }
-        if name != "dpm":  # DPM-Solver has no x0 clipping; finish() clamps its output instead
+        if name != "dpm":
             settings["clip_sample"] = self.clip_sample
+        elif self.clip_sample:
+            # DPM-Solver has no clip_sample; dynamic thresholding with its bound fixed at 1 (the
+            # quantile is clamped into [1, sample_max_value] = [1, 1]) clips x0 to [-1, 1] the same way,
+            # without which its multistep extrapolation leaves the range the policy was trained in
+            settings.update(thresholding=True, sample_max_value=1.0)
         return make_scheduler(name, **settings)
 
     def sampler(self, name: str) -> DiffusersSampler:
