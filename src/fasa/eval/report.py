@@ -248,7 +248,9 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
         lo, hi = (100 * v for v in m["success_ci95"])
         if parse_mode(mode).kind in ("static", "static-match"):
             static.append((x, y, m.get("static_steps") or mode))
-            ax.errorbar(x, y, yerr=[[max(0.0, y - lo)], [max(0.0, hi - y)]], fmt="s", color="gray", alpha=0.6, capsize=2)
+            ax.errorbar(
+                x, y, yerr=[[max(0.0, y - lo)], [max(0.0, hi - y)]], fmt="s", color="gray", alpha=0.6, capsize=2
+            )
             continue
         ax.errorbar(x, y, yerr=[[max(0.0, y - lo)], [max(0.0, hi - y)]], fmt="o", capsize=3, label=mode)
     if "baseline" in summary["modes"]:
