@@ -265,7 +265,7 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
     s2, s4 = (summary["modes"][m]["success_rate"] for m in ("static-2", "static-4"))
     assert static_curve_at(summary, ["static-2", "static-4"], 3.0) == pytest.approx((s2 + s4) / 2)
     assert static_curve_at(summary, ["static-2", "static-4"], 1.0) is None  # below the curve: no reference
-    headline = knee_headline([(summary, lines)], [Path("knee")])
+    headline = knee_headline([(summary, lines)], ["knee"])
     assert "static-4: 4.0 steps" in headline and "fasa-plus[min=3]: 4.5 steps" in headline
     png = plot_knee(summary, tmp_path / "knee.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -292,3 +292,10 @@ def test_no_schedule_that_keeps_success_is_said(tmp_path):
     )
     assert fastest_kept(summary) == {"static": None, "adaptive": None}
     assert "| static | none |" in knee_table(summary, lines) and "| adaptive | none |" in knee_table(summary, lines)
+
+
+def test_runs_of_the_same_folder_name_keep_their_plots_apart():
+    from fasa.eval.report import run_names
+
+    folders = [Path("results/eval/PickCube-v1-ddim-16"), Path("results/knee/PickCube-v1-ddim-16"), Path("r/Push")]
+    assert run_names(folders) == ["eval-PickCube-v1-ddim-16", "knee-PickCube-v1-ddim-16", "Push"]

@@ -172,16 +172,25 @@ def static_verdicts(summary: dict, lines: list[dict]) -> str:
     return "\n".join(out) + "\n" if out else ""
 
 
-def static_table(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> str:
+def run_names(folders: list[Path]) -> list[str]:
+    """A name per run folder, unique within one report: the folder's name, with its parent's
+    in front where two folders share a name (results/eval/X and results/knee/X)."""
+    counts: dict[str, int] = {}
+    for folder in folders:
+        counts[folder.name] = counts.get(folder.name, 0) + 1
+    return [f"{f.parent.name}-{f.name}" if counts[f.name] > 1 else f.name for f in folders]
+
+
+def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
     """Every run's adaptive modes against their equal-budget static schedules, one row each."""
     rows = []
-    for (summary, lines), folder in zip(runs, folders, strict=True):
+    for (summary, lines), name in zip(runs, names, strict=True):
         rollout = summary.get("rollout", 1)
         for c in static_comparisons(summary, lines):
             t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
             verdict = "beats" if lo > 0 else "loses" if hi < 0 else "no resolvable difference"
             rows.append(
-                f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{folder.name}`) | "
+                f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{name}`) | "
                 f"{c.target} | {c.static_steps} | {_pct(c.target_success)} | {_pct(c.static_success)} | "
                 f"{t:+.1f} ({lo:+.1f}, {hi:+.1f}) | {c.latency_ratio:.2f} | {verdict} | {rollout} |"
             )
@@ -374,10 +383,10 @@ def static_curve_at(summary: dict, statics: list[str], steps: float) -> float | 
     return None
 
 
-def knee_headline(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> str:
+def knee_headline(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
     """One row per run with a static curve: the fastest static and adaptive schedules that keep success."""
     rows = []
-    for (summary, _), folder in zip(runs, folders, strict=True):
+    for (summary, _), name in zip(runs, names, strict=True):
         if sum(parse_mode(m).kind == "static" for m in summary["modes"]) < 2:
             continue
         cells = []
@@ -392,7 +401,7 @@ def knee_headline(runs: list[tuple[dict, list[dict]]], folders: list[Path]) -> s
             )
         base = summary["modes"]["baseline"]
         rows.append(
-            f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{folder.name}`) | "
+            f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{name}`) | "
             f"{summary['episodes']} | {_pct(base['success_rate'])} | {cells[0]} | {cells[1]} |"
         )
     if not rows:
@@ -462,21 +471,18 @@ def report(args: ReportArgs) -> Path:
         table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
         if table:
             headline.append(f"## Success and speedup ({sampler})\n\n{table}")
-    knee = knee_headline(runs, finished)
+    names = run_names(finished)
+    knee = knee_headline(runs, names)
     if knee:
         headline.append(
             "## Below the knee: the fastest schedule that keeps the baseline's success\n\n"
             f"Kept: the lower 95 % bound of the paired success difference to the baseline is at least "
             f"{100 * KEPT_SUCCESS_FLOOR:+.0f} points.\n\n{knee}"
         )
-    against_static = static_table(runs, finished)
+    against_static = static_table(runs, names)
     if against_static:
         headline.append(f"## Against the static schedule of the same mean budget\n\n{against_static}")
-    old = [
-        f"`{folder.name}`"
-        for (summary, _), folder in zip(runs, finished, strict=True)
-        if summary.get("rollout", 1) == 1
-    ]
+    old = [f"`{name}`" for (summary, _), name in zip(runs, names, strict=True) if summary.get("rollout", 1) == 1]
     if old:
         headline.append(
             "Made with rollout 1 (one env reused across episodes, whose physics carried state between them): "
@@ -484,13 +490,13 @@ def report(args: ReportArgs) -> Path:
             + ".\n"
         )
     per_run = ["## Per run\n"]
-    for (summary, lines), folder in zip(runs, finished, strict=True):
-        stem = folder.name  # unique per run: two runs of one task and sampler (e.g. force-free) keep apart
-        per_run.append(ablation_table(summary, folder.name))
+    for (summary, lines), folder, stem in zip(runs, finished, names, strict=True):
+        # the stem names the plots too: unique per run, so two runs of one task and sampler keep apart
+        per_run.append(ablation_table(summary, stem))
         verdicts = static_verdicts(summary, lines)
         if verdicts:
             per_run.append(verdicts)
-        knee = knee_table(summary, lines, folder.name)
+        knee = knee_table(summary, lines, stem)
         if knee:
             per_run.append(knee)
             per_run.append(f"![success vs steps]({plot_knee(summary, out / f'knee_{stem}.png').name})\n")
