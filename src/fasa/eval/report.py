@@ -392,7 +392,8 @@ def knee_headline(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
         cells = []
         for kind, mode in fastest_kept(summary).items():
             if mode is None:
-                cells.append(f"none of the {kind} ones")
+                ran = any(is_adaptive(m) == (kind == "adaptive") for m in summary["modes"] if m != "baseline")
+                cells.append(f"none of the {kind} ones" if ran else f"no {kind} schedule in this run")
                 continue
             m = summary["modes"][mode]
             lo = 100 * m["success_diff_vs_baseline"]["ci95"][0]
