@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from fasa.errors import UsageError
+
 WEIGHTS = "model.safetensors"
 
 
@@ -56,8 +58,24 @@ def find_result(relative: str) -> Path | None:
     return None
 
 
+def require_policy(folder: Path, looked: str | None = None) -> Path:
+    """``folder`` if it holds a checkpoint (weights and config.json); else a UsageError naming where it looked."""
+    folder = Path(folder)
+    if not (folder / WEIGHTS).is_file() or not (folder / "config.json").is_file():
+        raise UsageError(f"no policy checkpoint ({WEIGHTS} + config.json) at {looked or folder}")
+    return folder
+
+
 def where_looked(name: str) -> str:
     return ", ".join(str(root / name) for root in checkpoint_roots())
 
 
-__all__ = ["checkout_root", "checkpoint_roots", "default_policy_dir", "find_policy", "find_result", "where_looked"]
+__all__ = [
+    "checkout_root",
+    "checkpoint_roots",
+    "default_policy_dir",
+    "find_policy",
+    "find_result",
+    "require_policy",
+    "where_looked",
+]

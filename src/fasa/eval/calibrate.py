@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
+from fasa.eval.evaluate import SAMPLERS, default_base_steps
 from fasa.eval.modes import is_adaptive, parse_mode
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
-SAMPLERS = ("ddpm", "ddim", "dpm")  # as `fasa eval --sampler`
 DEFAULT_DEMOS_ROOT = Path("data/demos")
 CALIBRATION_FILE = "calibration.json"
 PLOT_FILE = "calibration.png"
@@ -92,6 +92,7 @@ class CalibrateArgs:
 
     def __post_init__(self) -> None:
         from fasa.envs.maniskill import task_spec
+        from fasa.paths import require_policy
 
         if self.task is None:
             object.__setattr__(self, "task", self._recorded_task() or "PickCube-v1")
@@ -99,7 +100,7 @@ class CalibrateArgs:
         if self.sampler not in SAMPLERS:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler=}")
         if self.base_steps is None:
-            object.__setattr__(self, "base_steps", 100 if self.sampler == "ddpm" else 16)
+            object.__setattr__(self, "base_steps", default_base_steps(self.sampler))
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps=}")
         if self.episodes < 1:
@@ -116,9 +117,7 @@ class CalibrateArgs:
                 f"no recorded episodes at {folder} (meta.json missing); run `fasa data --tasks {self._data_task()}"
                 f"{'' if folder.parent == DEFAULT_DEMOS_ROOT else f' --root {folder.parent}'}` first"
             )
-        policy = self.policy_dir
-        if not (policy / "model.safetensors").is_file() or not (policy / "config.json").is_file():
-            raise UsageError(f"no policy checkpoint (model.safetensors + config.json) at {policy}")
+        require_policy(self.policy_dir)
 
     def _recorded_task(self) -> str | None:
         """The task of the --demos folder: its meta.json's, else its name (`fasa data` writes ROOT/TASK)."""
@@ -559,15 +558,10 @@ def _check_episodes(args: CalibrateArgs, policy, episodes: list[RecordedEpisode]
 
 
 def _configs(args: CalibrateArgs, policy) -> dict:
-    from fasa.eval.modes import mode_config
+    from fasa.eval.modes import runnable_configs
 
     stats = policy.extra.get("fasa_stats")
-    configs = {name: mode_config(name, args.base_steps, stats) for name in args.candidates}
-    limit = policy.config.num_train_timesteps
-    too_many = [name for name, config in configs.items() if config.max_steps > limit]
-    if too_many:
-        raise UsageError(f"{too_many} sample more steps than the policy's {limit} train timesteps")
-    return configs
+    return runnable_configs(args.candidates, args.base_steps, stats, policy.config.num_train_timesteps)
 
 
 def calibrate(args: CalibrateArgs) -> dict:

@@ -10,6 +10,7 @@ done, at MODE's measured mean steps. Every finished episode is appended to
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode
-from fasa.eval.results import RunFolder, open_run
+from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
+from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
 
 SAMPLERS = ("ddpm", "ddim", "dpm")
@@ -31,9 +32,7 @@ def default_base_steps(sampler: str) -> int:
 
 @dataclass(frozen=True)
 class EvalArgs:
-    """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes).
-
-    """
+    """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes)."""
 
     task: str = "PickCube-v1"
     """ManiSkill3 env id (PickCube-v1, PushCube-v1, StackCube-v1)."""
@@ -103,14 +102,12 @@ class EvalArgs:
 EvalArgs.__doc__ = (EvalArgs.__doc__ or "").rstrip() + "\n\nModes (--modes): " + help_text() + "."
 
 
-def _load_policy_meta(args: EvalArgs) -> dict:
+def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
+    """The policy's config.json and its number of train timesteps, checked against the task."""
     from fasa.io import read_json_object
-    from fasa.paths import where_looked
+    from fasa.paths import require_policy, where_looked
 
-    folder = args.policy_dir
-    if not (folder / "model.safetensors").is_file() or not (folder / "config.json").is_file():
-        looked = str(folder) if args.policy is not None else where_looked(args.task)
-        raise UsageError(f"no policy checkpoint (model.safetensors + config.json) at {looked}")
+    folder = require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task))
     meta = read_json_object(folder / "config.json")
     if "policy" not in meta or "config" not in meta:
         raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
@@ -156,18 +153,11 @@ def evaluate(args: EvalArgs) -> dict:
 
     meta, timesteps = _load_policy_meta(args)
     stats = meta.get("fasa_stats")
-    for mode in args.modes:  # a mode the policy cannot run fails now, before a run folder exists
-        config = mode_config(mode, args.base_steps, stats, 1)
-        if timesteps is not None and config.max_steps > timesteps:
-            raise UsageError(f"{mode} runs up to {config.max_steps} steps; the policy has {timesteps} train timesteps")
-    if timesteps is not None and args.base_steps > timesteps:
-        raise UsageError(f"--base-steps {args.base_steps} exceeds the policy's {timesteps} train timesteps")
+    runnable_configs(args.modes, args.base_steps, stats, timesteps)  # fails before a run folder exists
     folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)
     if folder.finished:
-        import json
-
-        print(f"{folder.path} is already finished; its summary is {folder.path / 'summary.json'}")
-        return json.loads((folder.path / "summary.json").read_text())
+        print(f"{folder.path} is already finished; its summary is {folder.path / SUMMARY_FILE}")
+        return json.loads((folder.path / SUMMARY_FILE).read_text())
     lines = folder.lines
     done = {(line["mode"], line["episode"]) for line in lines}
 
@@ -183,18 +173,20 @@ def evaluate(args: EvalArgs) -> dict:
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
     bar = tqdm(total=args.episodes * len(args.modes), initial=len(done), desc=f"eval {args.task}", unit="ep")
 
+    tally = {mode: [0, 0] for mode in args.modes}  # successes, episodes: the bar's running rates
+    for line in lines:
+        tally[line["mode"]][0] += bool(line["success"])
+        tally[line["mode"]][1] += 1
+
     def run_phase(pool: EpisodePool, jobs: list[dict]) -> None:
         with folder.episodes_path.open("a") as file:
             for line in pool.run(jobs):
                 append_json_line(file, line)
                 lines.append(line)
+                tally[line["mode"]][0] += bool(line["success"])
+                tally[line["mode"]][1] += 1
                 bar.update(1)
-                rates = {}
-                for mode in args.modes:
-                    finished = [x["success"] for x in lines if x["mode"] == mode]
-                    if finished:
-                        rates[mode] = f"{100 * sum(finished) / len(finished):.0f}%"
-                bar.set_postfix(rates)
+                bar.set_postfix({m: f"{100 * won / ran:.0f}%" for m, (won, ran) in tally.items() if ran})
 
     started = time.time()
     try:

@@ -177,6 +177,23 @@ def mode_config(name: str, base_steps: int, stats: dict | None, matched_steps: i
     return static_config(base_steps, matched_steps)
 
 
+def runnable_configs(
+    names: tuple[str, ...] | list[str], base_steps: int, stats: dict | None, train_timesteps: int | None
+) -> dict[str, FASAConfig]:
+    """Each mode's config for a policy (a static-match one at a placeholder N of 1), refusing any that
+    would sample more steps than the policy has train timesteps: fails before anything runs."""
+    configs = {name: mode_config(name, base_steps, stats, matched_steps=1) for name in names}
+    if train_timesteps is not None:
+        if base_steps > train_timesteps:
+            raise UsageError(f"--base-steps {base_steps} exceeds the policy's {train_timesteps} train timesteps")
+        for name, config in configs.items():
+            if config.max_steps > train_timesteps:
+                raise UsageError(
+                    f"{name} runs up to {config.max_steps} steps; the policy has {train_timesteps} train timesteps"
+                )
+    return configs
+
+
 def check_modes(names: tuple[str, ...] | list[str]) -> None:
     """Every name parses, none twice, and each static-match has its target among them."""
     if not names:
@@ -192,10 +209,10 @@ def check_modes(names: tuple[str, ...] | list[str]) -> None:
 def is_adaptive(name: str) -> bool:
     """Whether a mode's step count follows feedback (False for baseline and the static schedules)."""
     try:
-        mode = parse_mode(name) if name in REGISTRY or "[" in name else None
+        mode = parse_mode(name)
     except UsageError:
         return False
-    return mode is not None and REGISTRY[mode.family].adaptive
+    return mode.kind == "fixed" and REGISTRY[mode.family].adaptive
 
 
 def help_text() -> str:
@@ -216,4 +233,5 @@ __all__ = [
     "is_adaptive",
     "mode_config",
     "parse_mode",
+    "runnable_configs",
 ]

@@ -16,6 +16,7 @@ import tyro
 from fasa.errors import UsageError
 from fasa.eval.modes import is_adaptive, parse_mode
 from fasa.eval.results import SUMMARY_FILE, count_lines, load_run
+from fasa.eval.summary import outcome, paired_between
 
 
 @dataclass(frozen=True)
@@ -119,18 +120,15 @@ class StaticComparison:
 
     @property
     def verdict(self) -> str:
-        lo, hi = self.diff["ci95"]
-        if lo > 0:
-            return f"{self.target} beats the static schedule"
-        if hi < 0:
-            return f"{self.target} loses to the static schedule"
-        return f"{self.target} does not beat the static schedule (no difference this run can resolve)"
+        return {
+            "beats": f"{self.target} beats the static schedule",
+            "loses": f"{self.target} loses to the static schedule",
+            "ties": f"{self.target} does not beat the static schedule (no difference this run can resolve)",
+        }[outcome(self.diff)]
 
 
 def static_comparisons(summary: dict, lines: list[dict]) -> list[StaticComparison]:
     """One comparison for each static-match:MODE whose MODE ran too."""
-    from fasa.eval.stats import paired_difference
-
     out = []
     for mode, m in summary["modes"].items():
         if parse_mode(mode).kind != "static-match" or m.get("static_steps") is None:
@@ -138,16 +136,13 @@ def static_comparisons(summary: dict, lines: list[dict]) -> list[StaticCompariso
         target = parse_mode(mode).target
         if target not in summary["modes"]:
             continue
-        adaptive = {x["episode"]: x["success"] for x in lines if x["mode"] == target}
-        static = {x["episode"]: x["success"] for x in lines if x["mode"] == mode}
-        common = sorted(set(adaptive) & set(static))
         out.append(
             StaticComparison(
                 target=target,
                 static_steps=m["static_steps"],
                 target_success=summary["modes"][target]["success_rate"],
                 static_success=m["success_rate"],
-                diff=paired_difference([adaptive[i] for i in common], [static[i] for i in common]),
+                diff=paired_between(lines, target, mode),
                 latency_ratio=summary["modes"][target]["latency_ms"]["mean"] / m["latency_ms"]["mean"],
             )
         )
@@ -188,7 +183,7 @@ def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
         rollout = summary.get("rollout", 1)
         for c in static_comparisons(summary, lines):
             t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
-            verdict = "beats" if lo > 0 else "loses" if hi < 0 else "no resolvable difference"
+            verdict = {"beats": "beats", "loses": "loses", "ties": "no resolvable difference"}[outcome(c.diff)]
             rows.append(
                 f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{name}`) | "
                 f"{c.target} | {c.static_steps} | {_pct(c.target_success)} | {_pct(c.static_success)} | "
@@ -313,8 +308,6 @@ def fastest_kept(summary: dict) -> dict[str, str | None]:
 def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> str:
     """Success against mean steps: every static schedule and adaptive mode, the fastest that keep success,
     and each adaptive mode against the static schedule nearest below its mean budget (paired)."""
-    from fasa.eval.stats import paired_difference
-
     statics = [m for m in summary["modes"] if parse_mode(m).kind == "static"]
     if len(statics) < 2:
         return ""
@@ -338,9 +331,6 @@ def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> s
             f"| {kind} | {mode} | {m['mean_steps']:.1f} | {_pct(m['success_rate'])} | "
             f"{100 * d['mean']:+.1f} ({100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}) | {_x(m['speedup'])} |"
         )
-    by_episode = {}
-    for x in lines:
-        by_episode.setdefault(x["mode"], {})[x["episode"]] = x["success"]
     rows = []
     for mode in (m for m in summary["modes"] if is_adaptive(m)):
         steps = schedule_steps(summary, mode)
@@ -348,10 +338,9 @@ def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> s
         if not below:
             continue
         static = max(below, key=lambda s: schedule_steps(summary, s))
-        common = sorted(set(by_episode[mode]) & set(by_episode[static]))
-        d = paired_difference([by_episode[mode][i] for i in common], [by_episode[static][i] for i in common])
+        d = paired_between(lines, mode, static)
         lo, hi = d["ci95"]
-        verdict = "beats it" if lo > 0 else "loses to it" if hi < 0 else "no resolvable difference"
+        verdict = {"beats": "beats it", "loses": "loses to it", "ties": "no resolvable difference"}[outcome(d)]
         curve = static_curve_at(summary, statics, steps)
         rows.append(
             f"| {mode} | {steps:.2f} | {_pct(summary['modes'][mode]['success_rate'])} | {static} | "

@@ -20,6 +20,19 @@ def _pooled(episodes: list[dict], key: str) -> np.ndarray:
     return np.array([x for e in episodes for x in e[key]], dtype=float)
 
 
+def paired_between(lines: list[dict], a: str, b: str) -> dict:
+    """Mode ``a``'s successes minus mode ``b``'s on the episodes both ran (a paired difference)."""
+    won = {mode: {x["episode"]: x["success"] for x in lines if x["mode"] == mode} for mode in (a, b)}
+    common = sorted(set(won[a]) & set(won[b]))
+    return paired_difference([won[a][i] for i in common], [won[b][i] for i in common])
+
+
+def outcome(diff: dict) -> str:
+    """``beats``, ``loses`` or ``ties`` (an interval that holds zero: no difference the run resolves)."""
+    lo, hi = diff["ci95"]
+    return "beats" if lo > 0 else "loses" if hi < 0 else "ties"
+
+
 def summarize(lines: list[dict], run: dict) -> dict:
     """The summary of a run: ``run`` gives the request (task, policy, sampler, base_steps, ..., modes)."""
     by_mode: dict[str, list[dict]] = {}
@@ -59,11 +72,7 @@ def summarize(lines: list[dict], run: dict) -> dict:
         if episodes[0].get("static_steps") is not None:
             entry["static_steps"] = episodes[0]["static_steps"]
         if base and mode != "baseline":
-            paired = {e["episode"]: e["success"] for e in base}
-            common = [e for e in episodes if e["episode"] in paired]
-            entry["success_diff_vs_baseline"] = paired_difference(
-                [e["success"] for e in common], [paired[e["episode"]] for e in common]
-            )
+            entry["success_diff_vs_baseline"] = paired_between(lines, mode, "baseline")
         modes[mode] = entry
     return {
         "task": run["task"],
@@ -96,4 +105,4 @@ def format_summary(summary: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["format_summary", "summarize"]
+__all__ = ["format_summary", "outcome", "paired_between", "summarize"]
