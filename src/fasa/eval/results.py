@@ -69,15 +69,17 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
                     f"{path} was measured with the U-Net {unet}; resuming it "
                     f"{'traced' if trace else 'eager'} would mix latencies (leave --trace out to resume)"
                 )
-            # the code and machine of every resume, beside those the run was started with
-            run = {**run, "resumes": [*run.get("resumes", []), provenance()]}
-            write_json_atomic(run_path, run)
+        resuming = not (path / SUMMARY_FILE).exists()
     else:
         run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION, **provenance()}
         write_json_atomic(run_path, run)
-    lines, torn = read_json_lines(path / EPISODES_FILE)
+        resuming = False
+    lines, torn = read_json_lines(path / EPISODES_FILE)  # a damaged file stops here, before anything is written
     if torn:
         drop_torn_tail(path / EPISODES_FILE, lines)
+    if resuming:  # the code and machine of every resume, beside those the run was started with
+        run = {**run, "resumes": [*run.get("resumes", []), provenance()]}
+        write_json_atomic(run_path, run)
     return RunFolder(path, run, lines)
 
 
