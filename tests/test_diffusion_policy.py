@@ -167,3 +167,15 @@ def test_an_unknown_objective_in_a_checkpoint_is_a_clear_error(tmp_path):
     config.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="unknown objective 'flow'"):
         DiffusionPolicy.load(tmp_path / "ck")
+
+
+def test_dpm_solver_clips_its_x0_prediction_like_ddim():
+    """DPM-Solver++ has no clip_sample: dynamic thresholding with its bound fixed at 1 clips x0 to [-1, 1]."""
+    import torch
+
+    policy = small_policy()
+    scheduler = policy.objective.scheduler("dpm")
+    assert scheduler.config.thresholding and scheduler.config.sample_max_value == 1.0
+    x0 = torch.tensor([[[3.0, -0.5, 0.25, -7.0]]])
+    clipped = scheduler._threshold_sample(x0)
+    torch.testing.assert_close(clipped, x0.clamp(-1.0, 1.0))
