@@ -120,3 +120,19 @@ def test_bad_options_are_usage_errors(name, message):
 def test_options_the_config_refuses_name_the_mode():
     with pytest.raises(UsageError, match=r"fasa\[min=20\].*min_steps must be <= max_steps"):
         mode_config("fasa[min=20]", 16, None)
+
+
+def test_probe_names_carry_a_tau_and_a_range():
+    config = mode_config("probe[min=4,tau=0.003]", 16, None)
+    assert (config.mode, config.min_steps, config.max_steps, config.probe_tau) == ("baseline", 4, 16, 0.003)
+    assert is_adaptive("probe[min=4,tau=0.003]")
+    stats = {"motion_median": 0.2, "motion_std": 0.1}
+    combined = mode_config("fasa-plus-probe[tau=0.004]", 16, stats)
+    plain = mode_config("fasa-plus", 16, stats)
+    assert combined.probe_tau == 0.004 and plain.probe_tau is None
+    assert {**combined.to_dict(), "probe_tau": None} == plain.to_dict()  # fasa-plus's range, the probe's choice
+
+
+def test_a_probe_tau_that_is_not_positive_is_a_usage_error():
+    with pytest.raises(UsageError, match="probe_tau must be > 0"):
+        mode_config("probe[tau=0]", 16, None)

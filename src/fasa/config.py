@@ -56,6 +56,9 @@ class FASAConfig:
     """The MotionIndex is centred on this before the sigmoid (0: the paper's sigmoid(MotionIndex))."""
     motion_scale: float = 1.0
     """... and divided by this (> 0; 1: the paper's sigmoid(MotionIndex))."""
+    probe_tau: float | None = None
+    """Not in the paper. When set, the denoiser-consistency probe (:mod:`fasa.probe`) picks each request's
+    step count inside the decided range with this tau, in place of the step adaptor (None: no probe)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.base_steps, bool) or not isinstance(self.base_steps, int) or self.base_steps < 1:
@@ -97,6 +100,11 @@ class FASAConfig:
             _finite("contact_threshold", float(self.contact_threshold))
             if self.contact_threshold < 0:
                 raise ValueError(f"FASAConfig.contact_threshold must be >= 0, got {self.contact_threshold=}")
+
+        if self.probe_tau is not None:
+            _finite("probe_tau", float(self.probe_tau))
+            if self.probe_tau <= 0:
+                raise ValueError(f"FASAConfig.probe_tau must be > 0, got {self.probe_tau=}")
 
     def clip(self, value: float) -> float:
         """clip(x) = min(max(x, min_steps), max_steps)."""

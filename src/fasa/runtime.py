@@ -22,6 +22,7 @@ import numpy as np
 from fasa.config import FASAConfig
 from fasa.controller import Decision, FASAController
 from fasa.feedback import Feedback
+from fasa.probe import ProbeOutcome, probe_range
 
 
 @dataclass
@@ -51,6 +52,16 @@ class FASAPolicy(Protocol):
         """Sample an action chunk with ``num_steps`` denoising steps from an encoding."""
 
 
+@runtime_checkable
+class ProbedPolicy(FASAPolicy, Protocol):
+    """A policy that can also let the denoiser-consistency probe pick the step count (``FASAConfig.probe_tau``)."""
+
+    def generate_probed(
+        self, encoding: Encoding, tau: float, lo: int, hi: int, generator: Any = None
+    ) -> tuple[np.ndarray, ProbeOutcome]:
+        """Sample an action chunk at the step count the probe picks in [lo, hi]."""
+
+
 @dataclass
 class ActionResult:
     """An action chunk with the decision that produced it and where the time went."""
@@ -63,7 +74,10 @@ class ActionResult:
     retried: bool = False
     """True when the first sampling held a NaN or inf and ``actions`` come from the retry at ``max_steps``."""
     steps: int | None = None
-    """Denoising steps behind ``actions``: ``decision.steps``, or ``max_steps`` after a retry (None: decision.steps)."""
+    """Denoiser calls behind ``actions``: ``decision.steps``, the probe's ``calls`` (its own two included), or
+    ``max_steps`` after a retry (None: decision.steps)."""
+    probe: ProbeOutcome | None = None
+    """What the denoiser-consistency probe measured and chose (None: no probe ran)."""
 
     def __post_init__(self) -> None:
         if self.steps is None:
@@ -107,6 +121,8 @@ class FASARuntime:
             raise ValueError(
                 f"FASAConfig.base_steps={config.base_steps} differs from the policy's base_steps={policy.base_steps}"
             )
+        if config.probe_tau is not None and not isinstance(policy, ProbedPolicy):
+            raise TypeError(f"FASAConfig.probe_tau is set but {type(policy).__name__} has no generate_probed")
         self.policy = policy
         self.config = config
         self.controller = FASAController(self.config)
@@ -139,16 +155,24 @@ class FASARuntime:
         )
         decided = clock()
         rewind = _rewinder(generator)
-        actions = self.policy.generate(encoding, decision.steps, generator)
+        probe = None
+        if self.config.probe_tau is not None and not decision.fallback:
+            lo, hi = probe_range(self.config, decision)
+            actions, probe = self.policy.generate_probed(encoding, self.config.probe_tau, lo, hi, generator)
+            steps = probe.calls
+        else:
+            actions = self.policy.generate(encoding, decision.steps, generator)
+            steps = decision.steps
         denoised = clock()
-        steps, retried = decision.steps, not _finite(actions)
+        retried = not _finite(actions)
         if retried:
             rewind()
             steps = self.config.max_steps
             actions = self.policy.generate(encoding, steps, generator)
             if not _finite(actions):
+                first = probe.steps if probe is not None else decision.steps
                 raise FloatingPointError(
-                    f"request {request} since reset sampled non-finite actions at {decision.steps} steps "
+                    f"request {request} since reset sampled non-finite actions at {first} steps "
                     f"and again at the retry with max_steps={steps}"
                 )
         done = clock()
@@ -159,4 +183,6 @@ class FASARuntime:
             "retry": (done - denoised) * 1e3,
             "total": (done - start) * 1e3,
         }
-        return ActionResult(actions=actions, decision=decision, timing_ms=timing, retried=retried, steps=steps)
+        return ActionResult(
+            actions=actions, decision=decision, timing_ms=timing, retried=retried, steps=steps, probe=probe
+        )

@@ -41,6 +41,16 @@ def make_scheduler(name: str, **config: Any):
     return classes[name](**config)
 
 
+def initial_noise(
+    shape: tuple[int, ...],
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """The starting sample every sampler draws first from the request's generator."""
+    return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+
+
 def _check_steps(num_steps: int) -> None:
     if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
         raise ValueError(f"num_steps must be an int >= 1, got {num_steps=!r}")
@@ -83,8 +93,12 @@ class DiffusersSampler:
         generator: torch.Generator | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Draw one batch of samples with exactly ``num_steps`` denoiser calls."""
+        """Draw one batch of samples with exactly ``num_steps`` denoiser calls.
+
+        ``noise`` (of ``shape``) is the starting sample; None draws it from ``generator``.
+        """
         _check_steps(num_steps)
         if num_steps > self.max_steps:
             raise ValueError(f"num_steps={num_steps} exceeds the scheduler's {self.max_steps} train timesteps")
@@ -96,12 +110,41 @@ class DiffusersSampler:
                 f"{self.scheduler_class.__name__} repeats timesteps at num_steps={num_steps} "
                 f"(timestep_spacing={self.scheduler_config.get('timestep_spacing')!r}); use 'trailing'"
             )
-        sample = torch.randn(shape, generator=generator, device=device, dtype=dtype) * scheduler.init_noise_sigma
+        if noise is None:
+            noise = initial_noise(shape, generator, device, dtype)
+        sample = noise * scheduler.init_noise_sigma
         for timestep in scheduler.timesteps:
             model_input = scheduler.scale_model_input(sample, timestep)
             model_output = denoiser(model_input, timestep, condition)
             sample = scheduler.step(model_output, timestep, sample, generator=generator).prev_sample
         return sample
+
+    @torch.no_grad()
+    def probe(
+        self,
+        denoiser: Denoiser,
+        noise: torch.Tensor,
+        num_steps: int,
+        *,
+        condition: Any = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The clean chunks (x0) the denoiser predicts at the first two evaluations of a ``num_steps``
+        run from ``noise``: the same two calls, on the same inputs, as :meth:`sample` makes first."""
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 2:
+            raise ValueError(f"the probe needs two evaluations, so num_steps >= 2, got {num_steps=!r}")
+        scheduler = self.scheduler()
+        scheduler.set_timesteps(num_steps, device=noise.device)
+        sample = noise * scheduler.init_noise_sigma
+        predictions = []
+        for timestep in scheduler.timesteps[:2]:
+            model_output = denoiser(scheduler.scale_model_input(sample, timestep), timestep, condition)
+            step = scheduler.step(model_output, timestep, sample, generator=generator)
+            # DDPM and DDIM return their x0; DPM-Solver++ keeps it as the last converted model output
+            x0 = getattr(step, "pred_original_sample", None)
+            predictions.append(x0 if x0 is not None else scheduler.model_outputs[-1])
+            sample = step.prev_sample
+        return predictions[0], predictions[1]
 
 
 class FlowMatchingSampler:
@@ -122,11 +165,34 @@ class FlowMatchingSampler:
         generator: torch.Generator | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """Integrate from ``noise`` (None: drawn from ``generator``) with ``num_steps`` Euler steps."""
         _check_steps(num_steps)
-        sample = torch.randn(shape, generator=generator, device=device, dtype=dtype)
+        sample = initial_noise(shape, generator, device, dtype) if noise is None else noise
         dt = -1.0 / num_steps
         for i in range(num_steps):
             t = torch.full((shape[0],), 1.0 + i * dt, device=device, dtype=dtype)
             sample = sample + dt * velocity(sample, t, condition)
         return sample
+
+    @torch.no_grad()
+    def probe(
+        self,
+        velocity: Denoiser,
+        noise: torch.Tensor,
+        num_steps: int = 2,
+        *,
+        condition: Any = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The velocities at the first two evaluations of a ``num_steps`` Euler run from ``noise``; at
+        two steps, ProbeFlow's probe (t = 1 on the noise, t = 0.5 on the Euler look-ahead). The same two
+        calls, on the same inputs, as :meth:`sample` makes first."""
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 2:
+            raise ValueError(f"the probe needs two evaluations, so num_steps >= 2, got {num_steps=!r}")
+        batch, dt = noise.shape[0], -1.0 / num_steps
+        v_start = velocity(noise, torch.full((batch,), 1.0, device=noise.device, dtype=noise.dtype), condition)
+        ahead = noise + dt * v_start
+        t_ahead = torch.full((batch,), 1.0 + dt, device=noise.device, dtype=noise.dtype)
+        return v_start, velocity(ahead, t_ahead, condition)

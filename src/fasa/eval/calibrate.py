@@ -269,6 +269,7 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
     from fasa.controller import FASAController
     from fasa.eval.rollout import request_seed
     from fasa.feedback import Feedback
+    from fasa.probe import probe_range
 
     c = policy.config
     k = policy.base_steps
@@ -300,7 +301,14 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
                     trace.fallbacks += int(decision.fallback)
                 else:
                     steps = config.max_steps
-                actions = chunk(steps)
+                if config.probe_tau is not None and not decision.fallback:
+                    # as FASARuntime does: the probe picks in the decided range, its calls are the cost
+                    lo, hi = probe_range(config, decision)
+                    probed = torch.Generator().manual_seed(seed)
+                    actions, outcome = policy.generate_probed(encoding, config.probe_tau, lo, hi, probed)
+                    steps = outcome.calls
+                else:
+                    actions = chunk(steps)
                 if not np.isfinite(actions).all():
                     # as FASARuntime does: once more at max_steps from the same noise
                     trace.retries += 1

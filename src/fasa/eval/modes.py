@@ -57,8 +57,14 @@ OPTIONS: dict[str, tuple[str, type, str]] = {
     "s0": ("s_min0", float, "the initial lower bound of the range (default K/2)"),
     "s1": ("s_max0", float, "the initial upper bound (default 2 s0)"),
     "beta": ("beta", float, "the offset of the range scale alpha (default 1.5)"),
+    "tau": ("probe_tau", float, "the probe's cosine bin width (probe modes; smaller: more steps)"),
 }
 """Options an adaptive name takes in brackets: option -> (FASAConfig field, type, meaning)."""
+
+
+PROBE_TAU = 0.005
+"""The probe modes' default tau (set with tau=): the shipped DDIM policies' probe cosines on their
+calibration demonstrations (not evaluation episodes) put it near their knee."""
 
 
 def static_config(k: int, steps: int) -> FASAConfig:
@@ -91,6 +97,17 @@ REGISTRY: dict[str, Mode] = {
             "step-only",
             "the step adaptor alone; the bounds stay at their initial values",
             lambda s: {"mode": "step_only"},
+        ),
+        Mode(
+            "probe",
+            "the denoiser-consistency probe alone (ProbeFlow's rule, not the paper): two denoiser calls "
+            f"measure how much the prediction moves and pick steps in [min, max] (default min 2, tau {PROBE_TAU})",
+            lambda s: {"mode": "baseline", "min_steps": 2, "probe_tau": PROBE_TAU},
+        ),
+        Mode(
+            "fasa-plus-probe",
+            "fasa-plus sets each request's range, the probe picks the step count inside it",
+            lambda s: {**_fasa_plus(s), "probe_tau": PROBE_TAU},
         ),
     )
 }

@@ -64,6 +64,9 @@ class EpisodeRecord:
     delta_vision: list[float | None] = field(default_factory=list)
     delta_force: list[float | None] = field(default_factory=list)
     force_norm: list[float] = field(default_factory=list)
+    probe_cosine: list[float] = field(default_factory=list)
+    probe_steps: list[int] = field(default_factory=list)
+    """Per request of a probe mode: the probe's cosine and the step count it chose (``steps`` holds the calls)."""
     fallbacks: int = 0
     retries: int = 0
     """Requests whose first sample was not finite and were sampled again at max_steps."""
@@ -89,7 +92,7 @@ def run_episode(
         generator = torch.Generator().manual_seed(request_seed(seed, request))
         result = runtime.act(_stack(frames, uses_images), force=force if use_force else None, generator=generator)
         d = result.decision
-        record.steps.append(result.steps)  # the steps behind the actions (max_steps after a retry)
+        record.steps.append(result.steps)  # denoiser calls behind the actions (probe calls included)
         record.latency_ms.append(result.timing_ms["total"])
         record.controller_us.append(result.timing_ms["controller"] * 1e3)
         record.encode_ms.append(result.timing_ms["encode"])
@@ -101,6 +104,9 @@ def run_episode(
         record.force_norm.append(float(np.linalg.norm(force)))
         record.fallbacks += int(d.fallback)
         record.retries += int(result.retried)
+        if result.probe is not None:
+            record.probe_cosine.append(result.probe.cosine)
+            record.probe_steps.append(result.probe.steps)
         request += 1
         for action in result.actions:
             obs, _, terminated, truncated, info = env.step(action)

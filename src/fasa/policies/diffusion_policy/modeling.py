@@ -42,6 +42,7 @@ from fasa.policies.diffusion_policy.registry import build_denoiser, build_object
 from fasa.policies.diffusion_policy.tracing import traced_denoiser
 from fasa.policies.diffusion_policy.vision import PlainConvEncoder
 from fasa.policies.normalization import Normalizer
+from fasa.probe import ProbeOutcome, sample_probed
 from fasa.runtime import Encoding
 
 POLICY_NAME = "diffusion_policy"
@@ -211,6 +212,31 @@ class DiffusionPolicy(nn.Module):
             condition=condition,
             generator=generator,
         )
+        return self._chunk(trajectory)
+
+    @torch.inference_mode()
+    def generate_probed(
+        self, encoding: Encoding, tau: float, lo: int, hi: int, generator: torch.Generator | None = None
+    ) -> tuple[np.ndarray, ProbeOutcome]:
+        """An action chunk at the step count the denoiser-consistency probe picks in [lo, hi]
+        (see :mod:`fasa.probe`), from the noise ``generate`` would draw."""
+        c = self.config
+        condition = encoding.condition
+        trajectory, outcome = sample_probed(
+            self.sampler,
+            self._traced or self.denoiser,
+            (condition.shape[0], c.pred_horizon, c.act_dim),
+            tau,
+            lo,
+            hi,
+            condition=condition,
+            generator=generator,
+        )
+        return self._chunk(trajectory), outcome
+
+    def _chunk(self, trajectory: torch.Tensor) -> np.ndarray:
+        """The executed part of a sampled trajectory, as actions."""
+        c = self.config
         start = c.obs_horizon - 1
         return self.objective.finish(trajectory)[0, start : start + c.act_horizon].numpy()
 
