@@ -163,3 +163,38 @@ def test_report_refuses_an_unknown_mode_and_a_document_without_markers(tmp_path,
     with pytest.raises(SystemExit):
         main(["report", str(fixture), "--out", str(tmp_path / "r"), "--doc", str(tmp_path / "doc.md")])
     assert "block to fill" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+def test_bench_takes_the_fastest_kept_schedules_across_the_sweeps(tmp_path, monkeypatch):
+    from fasa.cli import bench_modes
+    from fasa.eval.summary import summarize
+
+    def write(folder, steps_of):
+        modes = list(steps_of)
+        lines = [
+            {
+                "mode": m,
+                "episode": i,
+                "seed": 1000 + i,
+                "success": i != 0,
+                "env_steps": 1,
+                "steps": [steps_of[m]],
+                "latency_ms": [1.0],
+                "controller_us": [1.0],
+                "static_steps": None,
+            }
+            for m in modes
+            for i in range(40)
+        ]
+        run = {"task": "PickCube-v1", "policy": "p", "sampler": "ddim", "base_steps": 16, "episodes": 40}
+        sweep = tmp_path / "results" / "knee" / folder
+        sweep.mkdir(parents=True)
+        (sweep / "summary.json").write_text(json.dumps(summarize(lines, {**run, "seed": 1000, "modes": modes})))
+        (sweep / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+    write("PickCube-v1-ddim-16", {"baseline": 16, "static-6": 6, "fasa-plus[min=3]": 7})
+    write("PickCube-v1-ddim-16-probe", {"baseline": 16, "static-8": 8, "probe[min=4]": 5})
+    monkeypatch.chdir(tmp_path)
+    chosen, source = bench_modes("PickCube-v1", "ddim", 16)
+    assert chosen == ("baseline", "fasa", "static-6", "probe[min=4]")
+    assert "PickCube-v1-ddim-16-probe" in source

@@ -116,21 +116,31 @@ class TimingArgs:
             raise UsageError(f"--threads must be >= 1, got {self.threads}")
 
 
+SWEEPS = ("", "-probe")
+"""The committed below-the-knee sweeps of a task, sampler and K: results/knee/TASK-SAMPLER-K plus these suffixes
+(scripts/knee_sweep.sh and scripts/probe_sweep.sh)."""
+
+
 def bench_modes(task: str, sampler: str, base_steps: int) -> tuple[tuple[str, ...], str | None]:
-    """baseline and fasa, plus the fastest kept-success schedules of the committed sweep (and where they came from)."""
-    from fasa.eval.report import fastest_kept
+    """baseline and fasa, plus the fastest kept-success static and adaptive schedules across the committed sweeps
+    (and where they came from)."""
+    from fasa.eval.report import fastest_kept, schedule_steps
     from fasa.eval.results import load_run
     from fasa.paths import find_result
 
-    modes = ["baseline", "fasa"]
-    sweep = find_result(f"knee/{task}-{sampler}-{base_steps}")
-    if sweep is None:
-        return tuple(modes), None
-    summary, _ = load_run(sweep)
-    for mode in fastest_kept(summary).values():
-        if mode is not None and mode not in modes:
-            modes.append(mode)
-    return tuple(modes), str(sweep)
+    best: dict[str, tuple[float, str]] = {}
+    sources = []
+    for suffix in SWEEPS:
+        sweep = find_result(f"knee/{task}-{sampler}-{base_steps}{suffix}")
+        if sweep is None:
+            continue
+        sources.append(str(sweep))
+        summary, _ = load_run(sweep)
+        for kind, mode in fastest_kept(summary).items():
+            if mode is not None and (kind not in best or schedule_steps(summary, mode) < best[kind][0]):
+                best[kind] = (schedule_steps(summary, mode), mode)
+    modes = ["baseline", "fasa"] + [best[k][1] for k in ("static", "adaptive") if k in best]
+    return tuple(dict.fromkeys(modes)), ", ".join(sources) or None
 
 
 def bench(args: BenchArgs) -> None:
