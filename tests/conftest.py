@@ -28,3 +28,15 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def metaworld():
+    """Skip a Meta-World test where the package is missing (`pip install fasa[metaworld]`); in CI fail instead."""
+    try:
+        import metaworld as package  # noqa: F401
+    except ImportError as error:
+        if os.environ.get("FASA_REQUIRE_SIM"):
+            pytest.fail(f"FASA_REQUIRE_SIM is set but Meta-World does not import ({error})")
+        pytest.skip(f"Meta-World is not installed ({error})")
+    return True

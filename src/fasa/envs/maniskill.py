@@ -1,4 +1,5 @@
-"""ManiSkill3 environments for FASA: the env factory and the feedback FASA reads from them."""
+"""ManiSkill3 environments for FASA: the env factory, the feedback FASA reads from them, and
+:class:`ManiSkillAdapter`, the family's :class:`~fasa.envs.base.EnvAdapter`."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fasa.envs.base import EnvAdapter, Frame, Step
 from fasa.envs.vulkan import configure_vulkan
 from fasa.errors import UsageError
 
@@ -113,3 +115,90 @@ def split_rgb_obs(obs) -> tuple[np.ndarray, np.ndarray]:
     if image.dtype != np.uint8 or image.ndim != 4 or image.shape[-1] != 3:
         raise ValueError(f"expected uint8 RGB frames (N, H, W, 3), got {image.dtype} {image.shape}")
     return state, image
+
+
+def reset_scene(env, seed: int):
+    """Reset to env seed ``seed`` with the scene rebuilt, as if the env were new.
+
+    A plain ``reset(seed=...)`` keeps the physics scene, whose solver state (contact caches,
+    warm starts) leaks from one episode into the next; ``reconfigure`` builds a new one.
+    """
+    return env.reset(seed=seed, options={"reconfigure": True})
+
+
+def frame_of(obs, uses_images: bool) -> Frame:
+    """What the policy keeps of one env step: the state vector, or (state, camera frame)."""
+    if not uses_images:
+        return flat_obs(obs)
+    state, image = split_rgb_obs(obs)
+    return state[0], image[0]
+
+
+class ManiSkillAdapter(EnvAdapter):
+    """A ManiSkill3 gym env (from :func:`make_env`) behind :class:`~fasa.envs.base.EnvAdapter`.
+
+    Exactly what the rollout did with the env before the interface existed (rollout 2): the
+    scene rebuilt at every reset, the state (or state and camera frame) of each step, success
+    when ``info["success"]`` is set, done when the env terminates or truncates, F_t from the
+    finger links' net contact forces. ``env`` stays reachable for ManiSkill-specific checks.
+    """
+
+    family = "maniskill"
+
+    def __init__(self, env, task: str | None = None, uses_images: bool | None = None) -> None:
+        self.env = env
+        base = env.unwrapped
+        self.task = task or base.spec.id
+        obs_mode = getattr(base, "obs_mode", "state")
+        self.uses_images = obs_mode == "rgb" if uses_images is None else uses_images
+        self.max_episode_steps = int(env.spec.max_episode_steps) if env.spec and env.spec.max_episode_steps else 0
+        self._frame: Frame | None = None
+
+    @property
+    def obs_dim(self) -> int:
+        space = self.env.unwrapped.single_observation_space
+        if not self.uses_images:
+            return int(np.prod(space.shape))
+        parts = [space["agent"]["qpos"], space["agent"]["qvel"], *space["extra"].values()]
+        return int(sum(max(1, int(np.prod(part.shape))) for part in parts))
+
+    @property
+    def act_dim(self) -> int:
+        return int(np.prod(self.env.unwrapped.single_action_space.shape))
+
+    def reset(self, seed: int) -> Frame:
+        obs, _ = reset_scene(self.env, seed)
+        self._frame = frame_of(obs, self.uses_images)
+        return self._frame
+
+    def step(self, action: np.ndarray) -> Step:
+        obs, _, terminated, truncated, info = self.env.step(action)
+        self._frame = frame_of(obs, self.uses_images)
+        success = bool(np.asarray(info["success"]).any())
+        done = bool(np.asarray(terminated).any() or np.asarray(truncated).any())
+        return Step(self._frame, success, done)
+
+    def observation(self) -> Frame:
+        if self._frame is None:
+            raise RuntimeError("observation() before reset()")
+        return self._frame
+
+    def force(self) -> np.ndarray:
+        return finger_forces(self.env)
+
+    def qpos_qvel(self) -> tuple[np.ndarray, np.ndarray]:
+        robot = self.env.unwrapped.agent.robot
+        return _array(robot.get_qpos()).reshape(-1).astype(np.float64), _array(robot.get_qvel()).reshape(-1).astype(
+            np.float64
+        )
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_adapter(
+    task: str, obs_mode: str = "state", image_size: int | None = None, max_episode_steps: int | None = None
+) -> ManiSkillAdapter:
+    """:func:`make_env` behind the adapter interface."""
+    env = make_env(task, obs_mode=obs_mode, max_episode_steps=max_episode_steps, image_size=image_size)
+    return ManiSkillAdapter(env, task, uses_images=obs_mode == "rgb")

@@ -32,10 +32,11 @@ def default_base_steps(sampler: str) -> int:
 
 @dataclass(frozen=True)
 class EvalArgs:
-    """Evaluate FASA modes on a ManiSkill3 task with a trained Diffusion Policy (paired episodes)."""
+    """Evaluate FASA modes on a ManiSkill3 or Meta-World task with a trained Diffusion Policy (paired episodes)."""
 
     task: str = "PickCube-v1"
-    """ManiSkill3 env id (PickCube-v1, PushCube-v1, StackCube-v1)."""
+    """ManiSkill3 env id (PickCube-v1, PushCube-v1, StackCube-v1) or Meta-World MT10 task (pick-place-v3, ...;
+    metaworld/pick-place-v3 is the same)."""
     modes: tuple[str, ...] = ("baseline", "fasa")
     """Evaluation modes (see the list above); static-match:MODE runs after MODE at its mean steps."""
     episodes: int = 100
@@ -59,9 +60,9 @@ class EvalArgs:
     latencies inside one run are never mixed."""
 
     def __post_init__(self) -> None:
-        from fasa.envs.maniskill import task_spec
+        from fasa.envs.registry import check_task
 
-        task_spec(self.task)
+        object.__setattr__(self, "task", check_task(self.task))
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
         if self.sampler not in SAMPLERS:
@@ -82,9 +83,15 @@ class EvalArgs:
 
     @property
     def policy_dir(self) -> Path:
-        from fasa.paths import default_policy_dir
+        from fasa.envs.registry import suite_of
+        from fasa.paths import default_policy_dir, find_policy
 
-        return Path(self.policy) if self.policy is not None else default_policy_dir(self.task)
+        if self.policy is not None:
+            return Path(self.policy)
+        suite = suite_of(self.task)  # a Meta-World task's policy may be its suite's multi-task one
+        if find_policy(self.task) is None and suite is not None and find_policy(suite) is not None:
+            return find_policy(suite)
+        return default_policy_dir(self.task)
 
     def request(self) -> dict:
         """What run.json records of the request; a resumed run must repeat it."""
@@ -111,8 +118,10 @@ def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
     meta = read_json_object(folder / "config.json")
     if "policy" not in meta or "config" not in meta:
         raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
+    from fasa.envs.registry import suite_of
+
     trained_on = meta.get("training", {}).get("task")
-    if trained_on is not None and trained_on != args.task:
+    if trained_on is not None and trained_on not in (args.task, suite_of(args.task)):
         raise UsageError(f"{folder} is a policy for {trained_on}, not {args.task} (pass its own --task)")
     timesteps = meta["config"].get("num_train_timesteps")
     return meta, timesteps

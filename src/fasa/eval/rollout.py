@@ -1,4 +1,8 @@
-"""Roll a FASA-driven policy through one ManiSkill3 episode and record every request."""
+"""Roll a FASA-driven policy through one episode of any simulator family and record every request.
+
+The env is an :class:`~fasa.envs.base.EnvAdapter` (a ManiSkill3 gym env is wrapped in one), so
+ManiSkill3 and Meta-World episodes run through the same code.
+"""
 
 from __future__ import annotations
 
@@ -7,16 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fasa.envs.maniskill import finger_forces, flat_obs, split_rgb_obs
+from fasa.envs.base import EnvAdapter
 from fasa.runtime import FASARuntime
-
-
-def _frame(obs, uses_images: bool):
-    """What the policy keeps of one env step: the state vector, or (state, camera frame)."""
-    if not uses_images:
-        return flat_obs(obs)
-    state, image = split_rgb_obs(obs)
-    return state[0], image[0]
 
 
 def _stack(frames, uses_images: bool):
@@ -25,20 +21,29 @@ def _stack(frames, uses_images: bool):
     return {"state": np.stack([f[0] for f in frames]), "rgb": np.stack([f[1] for f in frames])}
 
 
+def as_adapter(env, uses_images: bool | None = None) -> EnvAdapter:
+    """``env`` itself if it is an adapter; a ManiSkill3 gym env (``make_env``'s) wrapped in one."""
+    if isinstance(env, EnvAdapter):
+        return env
+    from fasa.envs.maniskill import ManiSkillAdapter
+
+    return ManiSkillAdapter(env, uses_images=uses_images)
+
+
 ROLLOUT_VERSION = 2
 """How episodes are rolled out; run.json records it. 1 (runs without the field): one env
 object reused across ``reset(seed=...)``, whose physics carried state from earlier episodes,
 so an episode depended on what its worker ran before. 2: the scene is rebuilt at every reset,
-so an episode is a function of (task, policy, mode, seed) alone."""
+so an episode is a function of (task, policy, mode, seed) alone. Meta-World episodes have been
+such a function since their first version, so they are rollout 2 as well."""
 
 
 def reset_episode(env, seed: int):
-    """Reset to env seed ``seed`` with the scene rebuilt, as if the env were new.
+    """Reset a ManiSkill3 gym env to env seed ``seed`` with the scene rebuilt, as if the env were new
+    (:func:`fasa.envs.maniskill.reset_scene`; an adapter's ``reset`` does this itself)."""
+    from fasa.envs.maniskill import reset_scene
 
-    A plain ``reset(seed=...)`` keeps the physics scene, whose solver state (contact caches,
-    warm starts) leaks from one episode into the next; ``reconfigure`` builds a new one.
-    """
-    return env.reset(seed=seed, options={"reconfigure": True})
+    return reset_scene(env, seed)
 
 
 def request_seed(episode_seed: int, request: int) -> int:
@@ -75,22 +80,26 @@ class EpisodeRecord:
 def run_episode(
     runtime: FASARuntime, env, seed: int, use_force: bool = True, stop_on_success: bool = True
 ) -> EpisodeRecord:
-    """One episode on env seed ``seed``; stops at the first success (success_once is then known)."""
+    """One episode on env seed ``seed``; stops at the first success (success_once is then known).
+
+    ``env``: an :class:`~fasa.envs.base.EnvAdapter`, or a ManiSkill3 gym env from ``make_env``.
+    """
     import torch
 
     policy = runtime.policy
     horizon = policy.config.obs_horizon
     uses_images = getattr(policy.config, "uses_images", False)
-    obs, _ = reset_episode(env, seed)
-    frames = deque([_frame(obs, uses_images)] * horizon, maxlen=horizon)
+    env = as_adapter(env, uses_images)
+    first = env.reset(seed)
+    frames = deque([first] * horizon, maxlen=horizon)
     runtime.reset()
     record = EpisodeRecord(seed=seed, success=False, env_steps=0)
     done = False
     request = 0
     while not done:
-        force = finger_forces(env)
+        sensed = env.force()  # recorded in every mode; the controller sees it only with use_force
         generator = torch.Generator().manual_seed(request_seed(seed, request))
-        result = runtime.act(_stack(frames, uses_images), force=force if use_force else None, generator=generator)
+        result = runtime.act(_stack(frames, uses_images), force=sensed if use_force else None, generator=generator)
         d = result.decision
         record.steps.append(result.steps)  # denoiser calls behind the actions (probe calls included)
         record.latency_ms.append(result.timing_ms["total"])
@@ -101,7 +110,7 @@ def run_episode(
         record.motion_index.append(d.motion_index)
         record.delta_vision.append(d.delta_vision)
         record.delta_force.append(d.delta_force)
-        record.force_norm.append(float(np.linalg.norm(force)))
+        record.force_norm.append(float(np.linalg.norm(sensed)) if sensed is not None else float("nan"))
         record.fallbacks += int(d.fallback)
         record.retries += int(result.retried)
         if result.probe is not None:
@@ -109,14 +118,12 @@ def run_episode(
             record.probe_steps.append(result.probe.steps)
         request += 1
         for action in result.actions:
-            obs, _, terminated, truncated, info = env.step(action)
-            frames.append(_frame(obs, uses_images))
+            step = env.step(action)
+            frames.append(step.frame)
             record.env_steps += 1
-            if bool(np.asarray(info["success"]).any()):
+            if step.success:
                 record.success = True
-            done = bool(np.asarray(terminated).any() or np.asarray(truncated).any()) or (
-                stop_on_success and record.success
-            )
+            done = step.done or (stop_on_success and record.success)
             if done:
                 break
     return record

@@ -1,4 +1,5 @@
-"""Running episodes: one policy and one env per worker process, jobs handed out in order.
+"""Running episodes: one policy and one env (an :class:`~fasa.envs.base.EnvAdapter`) per worker
+process, jobs handed out in order.
 
 A job is one (mode, episode) pair; its result is one line of episodes.jsonl. With one
 worker the jobs run in this process; with more, in a pool of spawned processes, each
@@ -43,7 +44,7 @@ _WORKER: dict = {}
 def init_worker(setup: WorkerSetup) -> None:
     import torch
 
-    from fasa.envs.maniskill import make_env
+    from fasa.envs.registry import make_adapter
     from fasa.policies.diffusion_policy import DiffusionPolicy
 
     torch.set_num_threads(setup.threads)
@@ -52,7 +53,7 @@ def init_worker(setup: WorkerSetup) -> None:
     if setup.trace:
         policy.trace_for_inference()
     c = policy.config
-    env = make_env(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size)
+    env = make_adapter(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size)
     _WORKER.update(policy=policy, env=env)
 
 
