@@ -71,9 +71,12 @@ class DataArgs:
     """Generate motion-planned demonstrations and convert them to pd_ee_delta_pos / state (or rgb)."""
 
     tasks: tuple[str, ...] = ("PickCube-v1",)
-    """ManiSkill3 env ids (PickCube-v1, PushCube-v1, StackCube-v1)."""
+    """ManiSkill3 env ids (PickCube-v1, PushCube-v1, StackCube-v1), motion-planned, or Meta-World MT10 tasks
+    (pick-place-v3, ...), from their scripted experts; a suite name (MT10) stands for its tasks."""
+    suite: str | None = None
+    """A suite whose tasks to make instead of --tasks (MT10: Meta-World's ten)."""
     num_demos: int = 100
-    """Successful motion plans per task (ManiSkill3's DP baseline uses 100)."""
+    """Successful demonstrations per task (ManiSkill3's DP baseline uses 100)."""
     root: Path = Path("data/demos")
     """Where demonstrations go (ROOT/TASK); finished sets are reused."""
     start_seed: int = 0
@@ -85,10 +88,14 @@ class DataArgs:
     """Camera width and height of rgb demonstrations."""
 
     def __post_init__(self) -> None:
-        from fasa.envs.maniskill import task_spec
+        from fasa.envs.registry import SUITES, expand_tasks, task_family
 
-        for task in self.tasks:
-            task_spec(task)
+        if self.suite is not None and self.suite not in SUITES:
+            raise UsageError(f"unknown suite {self.suite!r}; supported: {sorted(SUITES)}")
+        tasks = expand_tasks([self.suite] if self.suite is not None else self.tasks)
+        object.__setattr__(self, "tasks", tuple(tasks))
+        if self.obs_mode == "rgb" and any(task_family(t) != "maniskill" for t in tasks):
+            raise UsageError("--obs-mode rgb is for ManiSkill3 tasks only (Meta-World demonstrations are state)")
         if self.obs_mode not in ("state", "rgb"):
             raise UsageError(f"--obs-mode must be state or rgb, got {self.obs_mode!r}")
         if self.num_demos < 1 or self.start_seed < 0 or self.image_size < 16:

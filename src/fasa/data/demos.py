@@ -1,4 +1,5 @@
-"""Demonstrations from ManiSkill3's own Panda motion-planning solutions.
+"""Demonstrations from ManiSkill3's own Panda motion-planning solutions (Meta-World's scripted
+experts are in :mod:`fasa.data.scripted`; :func:`generate_demos` and :func:`load_demos` serve both).
 
 ``generate_demos`` runs the motion planner (CPU physics, joint-position control) until N
 episodes succeed, then converts them with ManiSkill3's replay tool to ``pd_ee_delta_pos``
@@ -142,7 +143,19 @@ def _publish(work: Path, target: Path, meta: dict) -> None:
 def generate_demos(
     env_id: str, num_demos: int = 100, root: Path = Path("data/demos"), start_seed: int = 0, obs_mode: str = "state"
 ) -> Path:
-    """Make (or reuse) ``num_demos`` motion-planned demonstrations of ``env_id``; returns their folder."""
+    """Make (or reuse) ``num_demos`` demonstrations of ``env_id``; returns their folder.
+
+    ManiSkill3 tasks are motion-planned (this module); Meta-World tasks come from their scripted
+    experts (:mod:`fasa.data.scripted`), in the same format.
+    """
+    from fasa.envs.registry import canonical_task, task_family
+
+    if task_family(env_id) == "metaworld":
+        if obs_mode != "state":
+            raise UsageError(f"Meta-World demonstrations are state only, got {obs_mode=}")
+        from fasa.data.scripted import generate_scripted_demos
+
+        return generate_scripted_demos(canonical_task(env_id), num_demos, root, start_seed)
     task_spec(env_id)
     if num_demos < 1:
         raise UsageError(f"num_demos must be >= 1, got {num_demos=}")
@@ -181,6 +194,10 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
     JSON, which the tool reads its env from. Lives in ``ROOT/TASK/rgbSIZE``, made and reused
     the same way as the state set.
     """
+    from fasa.envs.registry import task_family
+
+    if task_family(env_id) != "maniskill":
+        raise UsageError(f"rgb demonstrations are made for ManiSkill3 tasks only, not {env_id}")
     source = demo_dir(root, env_id)
     source_meta = source / META_FILE
     if not source_meta.exists():
