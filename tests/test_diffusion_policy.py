@@ -179,3 +179,17 @@ def test_dpm_solver_clips_its_x0_prediction_like_ddim():
     x0 = torch.tensor([[[3.0, -0.5, 0.25, -7.0]]])
     clipped = scheduler._threshold_sample(x0)
     torch.testing.assert_close(clipped, x0.clamp(-1.0, 1.0))
+
+
+def test_a_multi_task_config_keeps_its_one_hot_out_of_the_feature():
+    config = DiffusionPolicyConfig(
+        obs_dim=OBS_DIM + 3, act_dim=ACT_DIM, down_dims=(16, 32, 64), task_embedding="onehot", tasks=("a", "b", "c")
+    )
+    assert config.task_dims == 3
+    assert DiffusionPolicyConfig.from_dict(config.to_dict()) == config
+    assert "tasks" not in DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM).to_dict()  # saved as before
+    policy = DiffusionPolicy(config)
+    encoding = policy.encode(np.zeros((config.obs_horizon, config.obs_dim), np.float32))
+    assert encoding.vision.shape == (OBS_DIM - 2 * config.num_joints,)
+    with pytest.raises(ValueError, match="needs its tasks"):
+        DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, task_embedding="onehot")

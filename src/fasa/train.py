@@ -26,16 +26,17 @@ STATE_FILE = "state.safetensors"
 
 @dataclass(frozen=True)
 class TrainArgs:
-    """Train a Diffusion Policy (state-based, or visuomotor with --obs-mode rgb) for one ManiSkill3 task."""
+    """Train a Diffusion Policy (state-based, or visuomotor with --obs-mode rgb) for one task, or one
+    multi-task state policy for a suite (--task MT10: Meta-World's ten, a task one-hot in the condition)."""
 
     task: str = "PickCube-v1"
-    """ManiSkill3 env id whose demonstrations to train on."""
+    """The task whose demonstrations to train on (a ManiSkill3 env id or a Meta-World task), or a suite (MT10)."""
     demos: Path = Path("data/demos")
-    """Root folder of `fasa data` (demonstrations are read from DEMOS/TASK)."""
+    """Root folder of `fasa data` (demonstrations are read from DEMOS/TASK, a suite's from each DEMOS/TASK)."""
     out: Path | None = None
     """Run folder; default runs/train/TASK."""
     num_demos: int | None = None
-    """Train on the first N demonstrations only (default: all)."""
+    """Train on the first N demonstrations only (of each task for a suite; default: all)."""
     iterations: int = 8000
     """Optimizer steps."""
     batch_size: int = 128

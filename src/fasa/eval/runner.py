@@ -53,7 +53,8 @@ def init_worker(setup: WorkerSetup) -> None:
     if setup.trace:
         policy.trace_for_inference()
     c = policy.config
-    env = make_adapter(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size)
+    options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
+    env = make_adapter(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size, **options)
     _WORKER.update(policy=policy, env=env)
 
 

@@ -64,12 +64,25 @@ class DiffusionPolicyConfig:
     the rgb state and the -1 dims (e.g. the tool-to-object vector; weights in the checkpoint).
     Lets a state policy's trained denoiser serve an rgb policy: only the encoder and the head
     learn (`fasa train --from-state-policy`)."""
+    task_embedding: str | None = None
+    """``"onehot"``: a multi-task policy, whose state ends with the task's one-hot among ``tasks``
+    (the env adapter appends it; it conditions the denoiser and is kept out of FASA's visual
+    feature, where a constant block would only pull every cosine toward 1). None: one task."""
+    tasks: tuple[str, ...] = ()
+    """The tasks of a ``task_embedding="onehot"`` policy, in the one-hot's order."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
     def __post_init__(self) -> None:
         self.down_dims = tuple(int(d) for d in self.down_dims)
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
+        self.tasks = tuple(str(t) for t in self.tasks)
+        if self.task_embedding not in (None, "onehot"):
+            raise ValueError(f"task_embedding must be None or 'onehot', got {self.task_embedding=}")
+        if (self.task_embedding is None) != (not self.tasks):
+            raise ValueError(f"task_embedding='onehot' needs its tasks (and only it), got {self.task_embedding=}")
+        if self.tasks and (self.image_size is not None or self.obs_dim - len(self.tasks) <= 2 * self.num_joints):
+            raise ValueError(f"a task one-hot ends a state policy's state, got {self.image_size=}, {self.obs_dim=}")
         for name in ("denoiser", "objective"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ValueError(f"{name} must be a registry name, got {getattr(self, name)!r}")
@@ -177,10 +190,19 @@ class DiffusionPolicyConfig:
     def global_cond_dim(self) -> int:
         return self.obs_horizon * self.frame_dim
 
+    @property
+    def task_dims(self) -> int:
+        """Trailing state entries that are the task one-hot (0 for a single-task policy)."""
+        return len(self.tasks)
+
     def to_dict(self) -> dict:
         data = asdict(self)
         data["down_dims"] = list(self.down_dims)
         data["encoder_channels"] = list(self.encoder_channels)
+        if self.task_embedding is None:  # a single-task config is saved as before the fields existed
+            del data["task_embedding"], data["tasks"]
+        else:
+            data["tasks"] = list(self.tasks)
         if self.state_completion is not None:
             data["state_completion"] = list(self.state_completion)
         return data

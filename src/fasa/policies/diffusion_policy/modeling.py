@@ -150,6 +150,9 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         normalized = self.normalizer(state)
         if self.encoder is None:
+            if c.task_dims:  # the task one-hot conditions the denoiser but is no part of FASA's feature
+                world = normalized[..., 2 * c.num_joints : c.obs_dim - c.task_dims]
+                return Conditioning(normalized.flatten(1), world, normalized, None)
             return Conditioning(normalized.flatten(1), normalized[..., 2 * c.num_joints :], normalized, None)
         if frames is None:
             raise ValueError("a visuomotor policy needs camera frames")

@@ -48,6 +48,8 @@ class Demonstrations:
     """rgb: uint8 camera frames (L+1, H, W, 3)."""
     full_states: list[np.ndarray] | None = None
     """rgb with an auxiliary head: the flat simulator states of the same steps (L+1, D)."""
+    tasks: tuple[str, ...] = ()
+    """A suite's demonstrations: its tasks, whose one-hot ends every observation (in this order)."""
 
     def first(self, count: int) -> Demonstrations:
         def cut(episodes: list[np.ndarray] | None) -> list[np.ndarray] | None:
@@ -60,6 +62,10 @@ class Demonstrations:
 
 def load_demonstrations(args: TrainArgs) -> Demonstrations:
     """The demonstrations ``args`` asks for, with the simulator states where a head needs them."""
+    from fasa.envs.registry import SUITES
+
+    if args.task in SUITES:
+        return _suite_demonstrations(args, SUITES[args.task])
     if args.obs_mode == "state":
         observations, actions, meta = load_demos(args.demo_folder)
         demos = Demonstrations(observations, actions, meta)
@@ -76,6 +82,27 @@ def load_demonstrations(args: TrainArgs) -> Demonstrations:
             )
         demos = demos.first(args.num_demos)
     return demos
+
+
+def _suite_demonstrations(args: TrainArgs, tasks: tuple[str, ...]) -> Demonstrations:
+    """Every task's demonstrations (the first ``num_demos`` of each), each observation followed by
+    its task's one-hot among ``tasks``: one multi-task policy's training set."""
+    from fasa.envs.metaworld import task_onehot
+
+    if args.obs_mode != "state":
+        raise UsageError(f"a suite ({args.task}) trains a state policy, got obs_mode={args.obs_mode!r}")
+    observations, actions, metas = [], [], {}
+    for task in tasks:
+        folder = demo_dir(args.demos, task)
+        task_obs, task_actions, metas[task] = load_demos(folder)
+        if args.num_demos is not None:
+            if args.num_demos > len(task_obs):
+                raise UsageError(f"asked for {args.num_demos} demonstrations per task, {folder} has {len(task_obs)}")
+            task_obs, task_actions = task_obs[: args.num_demos], task_actions[: args.num_demos]
+        onehot = task_onehot(task, tasks)
+        observations += [np.concatenate([obs, np.tile(onehot, (len(obs), 1))], axis=1) for obs in task_obs]
+        actions += task_actions
+    return Demonstrations(observations, actions, {"suite": args.task, "tasks": metas}, tasks=tuple(tasks))
 
 
 def make_batches(model: DiffusionPolicy, demos: Demonstrations, targets: np.ndarray | None) -> WindowBatches:
@@ -117,6 +144,8 @@ def build_model(args: TrainArgs, demos: Demonstrations) -> tuple[DiffusionPolicy
         vision_feature_dim=args.vision_feature_dim,
         encoder_keypoints=args.encoder_keypoints if rgb else 0,
         privileged_dim=world.shape[1] if world is not None else 0,
+        task_embedding="onehot" if demos.tasks else None,
+        tasks=demos.tasks,
     )
     observed = Normalizer.fit(np.concatenate(demos.observations))
     model = DiffusionPolicy(config, obs_mean=observed.mean, obs_std=observed.std)
