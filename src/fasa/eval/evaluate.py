@@ -51,7 +51,14 @@ class EvalArgs:
     policy: Path | None = None
     """Policy checkpoint folder; default the shipped checkpoints/TASK."""
     workers: int = 1
-    """Episodes run at once, one process each (no more than the machine's cores)."""
+    """Episodes run at once, one worker each (a process, or a Ray actor; with processes no more than the
+    machine's cores)."""
+    backend: str = "process"
+    """Where episodes run: process (a local process pool) or ray (Ray actors, each holding an env and a
+    policy; `pip install fasa[ray]`). Both give the same episodes, and a run resumes on either."""
+    address: str | None = None
+    """--backend ray: the Ray cluster to run on (e.g. 10.0.0.5:6379 from `ray start --head`, or auto);
+    default $RAY_ADDRESS, else a local Ray instance of WORKERS x THREADS CPUs."""
     threads: int = 1
     """torch threads per worker."""
     trace: bool | None = None
@@ -73,6 +80,12 @@ class EvalArgs:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         if self.workers < 1 or self.threads < 1:
             raise UsageError(f"--workers and --threads must be >= 1, got {self.workers}, {self.threads}")
+        from fasa.eval.backends import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise UsageError(f"--backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.address is not None and self.backend != "ray":
+            raise UsageError("--address is for --backend ray")
         check_modes(self.modes)
 
     @property
@@ -157,7 +170,8 @@ def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
     from tqdm import tqdm
 
-    from fasa.eval.runner import EpisodePool, WorkerSetup
+    from fasa.eval.backends import make_backend
+    from fasa.eval.runner import WorkerSetup
     from fasa.io import append_json_line
 
     meta, timesteps = _load_policy_meta(args)
@@ -187,7 +201,7 @@ def evaluate(args: EvalArgs) -> dict:
         tally[line["mode"]][0] += bool(line["success"])
         tally[line["mode"]][1] += 1
 
-    def run_phase(pool: EpisodePool, jobs: list[dict]) -> None:
+    def run_phase(pool, jobs: list[dict]) -> None:
         with folder.episodes_path.open("a") as file:
             for line in pool.run(jobs):
                 append_json_line(file, line)
@@ -199,7 +213,7 @@ def evaluate(args: EvalArgs) -> dict:
 
     started = time.time()
     try:
-        with EpisodePool(setup, args.workers) as pool:
+        with make_backend(args.backend, setup, args.workers, args.address) as pool:
             run_phase(pool, _jobs(args, direct, done, stats, {}))
             if later:
                 matched = {mode: matched_steps(lines, parse_mode(mode).target) for mode in later}
@@ -210,6 +224,7 @@ def evaluate(args: EvalArgs) -> dict:
     summary = summarize(lines, folder.run)
     summary["wall_time_s"] = round(time.time() - started, 1)
     summary["workers"] = args.workers  # wall time depends on it; kept out of run.json so resuming with more works
+    summary["backend"] = args.backend
     image_size = meta.get("config", {}).get("image_size")
     summary["observation"] = f"rgb{image_size}" if image_size else "state"
     # latencies depend on it; lines written before the option existed ran eagerly
