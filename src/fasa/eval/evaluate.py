@@ -57,7 +57,7 @@ class EvalArgs:
     """Where episodes run: process (a local process pool) or ray (Ray actors, each holding an env and a
     policy; `pip install fasa[ray]`). Both give the same episodes, and a run resumes on either."""
     address: str | None = None
-    """--backend ray: the Ray cluster to run on (e.g. 10.0.0.5:6379 from `ray start --head`, or auto);
+    """--backend ray: the Ray cluster to run on (HEAD_IP:6379, as `ray start --head` prints it, or auto);
     default $RAY_ADDRESS, else a local Ray instance of WORKERS x THREADS CPUs."""
     threads: int = 1
     """torch threads per worker."""
