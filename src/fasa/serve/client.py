@@ -1,0 +1,156 @@
+"""A light client for `fasa serve`, shaped like openpi's ``WebsocketClientPolicy``.
+
+``WebsocketClientPolicy(host, port, api_key)`` connects as openpi's client does (no
+compression, no size limit on replies, ``Authorization: Api-Key KEY`` when a key is given),
+reads the server's metadata map, and ``infer(obs)`` sends one msgpack request and returns the
+reply map; a text frame from the server (its error message) raises :class:`ServerError`,
+a RuntimeError as openpi's client raises. Unlike openpi's client it gives up after
+``connect_timeout`` seconds instead of retrying forever.
+
+:class:`RemoteRuntime` puts a connection where ``fasa.eval.rollout.run_episode`` expects a
+``FASARuntime``, so a closed-loop episode can run through the server with the same seeds.
+
+Needs numpy, msgpack and websockets; no torch.
+"""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import websockets.sync.client
+
+from fasa.serve.protocol import packb, unpackb
+
+
+class ServerError(RuntimeError):
+    """The server answered a request with an error message (a text frame)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(f"Error in inference server:\n{message}")
+        self.message = message
+
+
+class WebsocketClientPolicy:
+    """A synchronous connection to a policy server: ``infer(obs) -> dict``, ``get_server_metadata()``."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        api_key: str | None = None,
+        *,
+        connect_timeout: float = 30.0,
+        timeout: float | None = None,
+    ) -> None:
+        self._uri = host if host.startswith("ws") else f"ws://{host}"
+        if port is not None:
+            self._uri += f":{port}"
+        self._timeout = timeout
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        deadline = time.monotonic() + connect_timeout
+        while True:
+            try:
+                self._ws = websockets.sync.client.connect(
+                    self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=connect_timeout
+                )
+                break
+            except ConnectionRefusedError:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(0.2)
+        self._metadata = unpackb(self._ws.recv(timeout=connect_timeout))
+
+    def get_server_metadata(self) -> dict:
+        return self._metadata
+
+    def infer(self, obs: dict) -> dict:
+        """One request; returns the reply map (``actions``, ``fasa``, ``server_timing``)."""
+        self._ws.send(packb(obs))
+        reply = self._ws.recv(timeout=self._timeout)
+        if isinstance(reply, str):
+            raise ServerError(reply)
+        return unpackb(reply)
+
+    def reset(self) -> None:
+        """openpi's BasePolicy has it; here a request's ``reset: True`` resets the server's controller."""
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> WebsocketClientPolicy:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RemoteRuntime:
+    """``FASARuntime``'s ``reset``/``act`` over a server connection, for ``run_episode``.
+
+    ``act(observation, force, generator)`` sends ``generator.initial_seed()`` as the request's
+    seed: ``run_episode`` makes a fresh ``torch.Generator().manual_seed(request_seed(...))`` per
+    request, so the server draws the same noise. The first request after :meth:`reset` carries
+    ``reset: True``.
+    """
+
+    def __init__(self, client: WebsocketClientPolicy) -> None:
+        self.client = client
+        meta = client.get_server_metadata()
+        state = meta["observation"]["state"]["shape"]
+        # what run_episode reads of the policy: its observation horizon and whether it takes frames
+        self.policy = SimpleNamespace(
+            config=SimpleNamespace(obs_horizon=int(state[0]), uses_images="rgb" in meta["observation"])
+        )
+        self._reset = True
+        self.replies: list[dict] = []
+
+    def reset(self) -> None:
+        self._reset = True
+
+    def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None):
+        from fasa.controller import Decision
+        from fasa.runtime import ActionResult
+
+        request = dict(observation) if isinstance(observation, dict) else {"state": observation}
+        request["state"] = np.asarray(request["state"], dtype=np.float32)
+        if force is not None:
+            request["force"] = np.asarray(force)
+        if generator is not None:
+            request["seed"] = int(generator.initial_seed())
+        request["reset"] = self._reset
+        started = time.perf_counter()
+        reply = self.client.infer(request)
+        total = (time.perf_counter() - started) * 1e3
+        self._reset = False
+        self.replies.append(reply)
+        f, timing = reply["fasa"], reply["server_timing"]
+        decision = Decision(
+            steps=int(f.get("decided_steps", f["steps"])),
+            s_min=f["s_min"],
+            s_max=f["s_max"],
+            alpha=f["alpha"],
+            motion_index=f["motion_index"],
+            s_opt=f["s_opt"],
+            fallback=f["fallback"],
+            delta_vision=f["delta_vision"],
+            delta_force=f["delta_force"],
+        )
+        return ActionResult(
+            actions=reply["actions"],
+            decision=decision,
+            timing_ms={
+                "encode": timing["encode_ms"],
+                "controller": timing["controller_ms"],
+                "denoise": timing["denoise_ms"],
+                "retry": 0.0,
+                "total": total,
+            },
+            retried=bool(f["retried"]),
+            steps=int(f["steps"]),
+        )
+
+
+__all__ = ["RemoteRuntime", "ServerError", "WebsocketClientPolicy"]

@@ -1,0 +1,252 @@
+"""The wire format of `fasa serve`: openpi's msgpack + numpy encoding, and what a request must hold.
+
+Messages are msgpack maps. A numpy array travels as the map openpi's
+``openpi_client.msgpack_numpy`` writes, ``{b"__ndarray__": True, b"data": bytes, b"dtype":
+dtype.str, b"shape": shape}`` and a numpy scalar as ``{b"__npgeneric__": True, b"data": item,
+b"dtype": dtype.str}`` (the marker keys are msgpack *bin* values, as openpi's packer writes
+Python bytes). Arrays of object, void (structured or subarray) and complex dtype are refused
+both ways: an object array is what pickle-based encodings smuggle code through, and openpi
+refuses all three.
+
+Everything a client can get wrong raises :class:`ProtocolError` with a one-line message that
+names the key and what was expected; the server sends that line back as a text frame (what
+openpi's client raises as an error) and keeps the connection open. Needs numpy and msgpack,
+no torch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+DEFAULT_MAX_MESSAGE_BYTES = 1 << 20
+"""The largest request `fasa serve` reads (1 MiB, the websockets default): a camera request of the
+shipped 64-pixel policy is about 25 KB. A bigger message closes its connection with code 1009
+(message too big) before it is read into memory; other connections are not affected."""
+
+FORCE_SHAPE = (6,)
+"""The force a request may carry: the two fingers' net contact forces, 3 numbers each (newtons)."""
+
+OPTIONAL_KEYS = ("force", "reset", "seed")
+"""Keys a request may carry besides the policy's observation keys."""
+
+SEED_RANGE = (0, 2**64 - 1)
+"""A request's ``seed`` seeds a torch.Generator, which takes an unsigned 64-bit number."""
+
+_REFUSED_KINDS = {"O": "object", "V": "void", "c": "complex"}
+
+
+class ProtocolError(ValueError):
+    """A message the server cannot use; its text is the one-line reply the client gets."""
+
+
+def _refuse_dtype(dtype: np.dtype) -> None:
+    if dtype.kind in _REFUSED_KINDS:
+        raise ProtocolError(f"arrays of {_REFUSED_KINDS[dtype.kind]} dtype ({dtype.str}) are not accepted")
+
+
+def pack_array(obj: Any) -> Any:
+    """msgpack's ``default`` hook: numpy arrays and scalars as openpi encodes them."""
+    if isinstance(obj, (np.ndarray, np.generic)):
+        _refuse_dtype(obj.dtype)
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _marker(obj: dict, name: str) -> Any:
+    # openpi writes the marker keys as bytes; a client in another language may write strings
+    key = name.encode()
+    return obj[key] if key in obj else obj.get(name)
+
+
+def _dtype(text: Any) -> np.dtype:
+    if isinstance(text, bytes):
+        text = text.decode("ascii", "replace")
+    if not isinstance(text, str):
+        raise ProtocolError(f"an encoded array's dtype must be a string, got {type(text).__name__}")
+    try:
+        dtype = np.dtype(text)
+    except TypeError:
+        raise ProtocolError(f"an encoded array has an unknown dtype {text!r}") from None
+    _refuse_dtype(dtype)
+    return dtype
+
+
+def unpack_array(obj: dict) -> Any:
+    """msgpack's ``object_hook``: a map openpi's ``pack_array`` wrote back to a numpy array or scalar."""
+    if _marker(obj, "__ndarray__") is not None:
+        dtype = _dtype(_marker(obj, "dtype"))
+        data, shape = _marker(obj, "data"), _marker(obj, "shape")
+        if not isinstance(data, bytes):
+            raise ProtocolError(f"an encoded array's data must be bytes, got {type(data).__name__}")
+        if not isinstance(shape, (list, tuple)) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+        ):
+            raise ProtocolError(f"an encoded array's shape must be a list of sizes >= 0, got {shape!r}")
+        expected = dtype.itemsize * math.prod(shape)
+        if len(data) != expected:
+            raise ProtocolError(
+                f"an encoded {dtype.str} array of shape {list(shape)} needs {expected} bytes of data, got {len(data)}"
+            )
+        return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
+    if _marker(obj, "__npgeneric__") is not None:
+        dtype = _dtype(_marker(obj, "dtype"))
+        try:
+            return dtype.type(_marker(obj, "data"))
+        except (TypeError, ValueError, OverflowError) as error:
+            raise ProtocolError(f"an encoded numpy scalar does not fit its dtype {dtype.str} ({error})") from None
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    """One message, as openpi's ``msgpack_numpy.packb`` writes it."""
+    return msgpack.packb(obj, default=pack_array)
+
+
+def unpackb(data: bytes) -> Any:
+    """One message back to Python and numpy values; anything malformed is a ProtocolError.
+
+    Arrays come back read-only, viewing ``data`` (as openpi's ``unpackb`` gives them).
+    """
+    try:
+        return msgpack.unpackb(data, object_hook=unpack_array)
+    except ProtocolError:
+        raise
+    except Exception as error:  # msgpack raises several kinds (ExtraData, FormatError, StackError, ValueError)
+        raise ProtocolError(f"not a msgpack message ({type(error).__name__}: {error})") from None
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """An array a request must hold: its shape and dtype."""
+
+    shape: tuple[int, ...]
+    dtype: str
+    """A numpy dtype name (``float32``, ``uint8``)."""
+
+    def describe(self) -> str:
+        return f"{self.dtype} array of shape {list(self.shape)}"
+
+    def to_dict(self) -> dict:
+        return {"shape": list(self.shape), "dtype": self.dtype}
+
+
+@dataclass(frozen=True)
+class RequestSpec:
+    """What a policy's requests hold: its observation keys, each an array of fixed shape and dtype."""
+
+    observation: dict[str, ArraySpec]
+    finite: tuple[str, ...] = ("state",)
+    """The observation keys that must hold no NaN or inf (the float ones)."""
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(self.observation)
+
+
+@dataclass
+class Request:
+    """A validated request."""
+
+    observation: dict[str, np.ndarray]
+    force: np.ndarray | None = None
+    reset: bool = False
+    seed: int | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"{value.dtype} array of shape {list(value.shape)}"
+    return type(value).__name__
+
+
+def _check_array(key: str, value: Any, spec: ArraySpec) -> np.ndarray:
+    if not isinstance(value, np.ndarray) or value.dtype != np.dtype(spec.dtype) or value.shape != spec.shape:
+        raise ProtocolError(f"{key}: expected a {spec.describe()}, got {_describe(value)}")
+    return value
+
+
+def _check_finite(key: str, value: np.ndarray) -> None:
+    if not np.isfinite(value).all():
+        bad = np.argwhere(~np.isfinite(value))[0]
+        raise ProtocolError(f"{key}: holds {value[tuple(bad)]} at index {bad.tolist()} (must be finite)")
+
+
+def validate_request(message: Any, spec: RequestSpec) -> Request:
+    """A decoded message as a :class:`Request`, or a ProtocolError naming what is wrong.
+
+    The map must hold exactly the policy's observation keys plus any of ``force`` (a float32 or
+    float64 array of shape [6], newtons), ``reset`` (a bool) and ``seed`` (an int in [0, 2**64)).
+    Float arrays must be finite. Arrays are copied, so the request owns writable memory.
+    """
+    if not isinstance(message, dict):
+        raise ProtocolError(f"a request must be a msgpack map, got {type(message).__name__}")
+    not_text = [k for k in message if not isinstance(k, str)]
+    if not_text:
+        raise ProtocolError(f"request keys must be strings, got {not_text[0]!r}")
+    missing = [k for k in spec.keys if k not in message]
+    if missing:
+        raise ProtocolError(
+            f"missing key {missing[0]!r}: a request needs {list(spec.keys)} (and may hold {list(OPTIONAL_KEYS)})"
+        )
+    extra = sorted(k for k in message if k not in spec.keys and k not in OPTIONAL_KEYS)
+    if extra:
+        raise ProtocolError(
+            f"unexpected key {extra[0]!r}: a request holds {list(spec.keys)} and optionally {list(OPTIONAL_KEYS)}"
+        )
+    observation = {}
+    for key, array_spec in spec.observation.items():
+        value = _check_array(key, message[key], array_spec)
+        if key in spec.finite:
+            _check_finite(key, value)
+        observation[key] = np.array(value)
+    request = Request(observation=observation)
+    force = message.get("force")
+    if force is not None:
+        if (
+            not isinstance(force, np.ndarray)
+            or force.dtype not in (np.float32, np.float64)
+            or force.shape != FORCE_SHAPE
+        ):
+            raise ProtocolError(
+                f"force: expected a float32 or float64 array of shape {list(FORCE_SHAPE)} (newtons), "
+                f"got {_describe(force)}"
+            )
+        _check_finite("force", force)
+        request.force = np.array(force)
+    reset = message.get("reset", False)
+    if not isinstance(reset, (bool, np.bool_)):
+        raise ProtocolError(f"reset: expected true or false, got {_describe(reset)}")
+    request.reset = bool(reset)
+    seed = message.get("seed")
+    if seed is not None:
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+            raise ProtocolError(f"seed: expected an integer, got {_describe(seed)}")
+        if not SEED_RANGE[0] <= int(seed) <= SEED_RANGE[1]:
+            raise ProtocolError(f"seed: must be in [0, 2**64), got {int(seed)}")
+        request.seed = int(seed)
+    return request
+
+
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "FORCE_SHAPE",
+    "OPTIONAL_KEYS",
+    "ArraySpec",
+    "ProtocolError",
+    "Request",
+    "RequestSpec",
+    "pack_array",
+    "packb",
+    "unpack_array",
+    "unpackb",
+    "validate_request",
+]

@@ -1,0 +1,499 @@
+"""`fasa serve`: a policy behind an openpi-compatible websocket, one FASA controller per connection.
+
+Each connection is one robot: it gets its own :class:`~fasa.runtime.FASARuntime` (its
+controller and request count), made when it connects and dropped when it goes. A request
+runs the runtime's own pieces, as ``FASARuntime.act`` does: the policy's encoder once, then
+``controller.step(Feedback(...))``; but instead of ``policy.generate`` the sample goes to
+the continuous batcher (:mod:`fasa.serve.batching`), where it is denoised together with
+the other connections' samples at their own step counts. All torch work (encoder,
+controller, denoiser) runs on the batcher's thread, so the event loop keeps accepting,
+validating and answering while a batch denoises.
+
+A request with ``seed`` draws its noise from ``torch.Generator().manual_seed(seed)``: denoised
+alone it gives bit for bit the actions of ``FASARuntime.act(observation, force,
+generator=torch.Generator().manual_seed(seed))`` at the same controller state; batched with
+others, the same within the denoiser's floating-point reductions (1e-5). A request without
+``seed`` gets a random one, which the reply names. Non-finite actions are sampled once more at
+``max_steps`` from the same noise, as the runtime does.
+
+Bad input never reaches torch: :func:`fasa.serve.protocol.validate_request` answers it with a
+one-line text frame and the connection stays open; a message over the size limit closes its
+own connection (1009); other connections notice nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import http
+import logging
+import math
+import secrets
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+import websockets
+from websockets.asyncio.server import Request as HttpRequest
+from websockets.asyncio.server import ServerConnection, serve
+
+from fasa.config import FASAConfig
+from fasa.feedback import Feedback
+from fasa.runtime import FASARuntime
+from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, kernel_for
+from fasa.serve.protocol import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    FORCE_SHAPE,
+    ArraySpec,
+    ProtocolError,
+    Request,
+    RequestSpec,
+    packb,
+    unpackb,
+    validate_request,
+)
+
+logger = logging.getLogger("fasa.serve")
+
+
+def request_spec(policy: Any) -> RequestSpec:
+    """The observation keys of a DiffusionPolicy's requests: ``state``, and ``rgb`` for a camera policy."""
+    c = policy.config
+    observation = {"state": ArraySpec((c.obs_horizon, c.obs_dim), "float32")}
+    if c.uses_images:
+        observation["rgb"] = ArraySpec((c.obs_horizon, c.image_size, c.image_size, 3), "uint8")
+    return RequestSpec(observation=observation, finite=("state",))
+
+
+def _chunk(policy: Any, trajectory: Any) -> np.ndarray:
+    """The action chunk of a denoised trajectory (1, pred_horizon, act_dim), as DiffusionPolicy.generate cuts it."""
+    c = policy.config
+    start = c.obs_horizon - 1
+    return policy.objective.finish(trajectory)[0, start : start + c.act_horizon].numpy()
+
+
+def _number(value: float | None) -> float | None:
+    return None if value is None else float(value)
+
+
+@dataclass
+class Session:
+    """One connection's robot: its runtime (controller, request count since reset)."""
+
+    runtime: FASARuntime
+    number: int
+
+
+class PolicyService:
+    """The policy side of the server: sessions, request validation, the batcher (no networking).
+
+    ``use_force=False`` ignores a request's force, as ``fasa eval`` does for a force-free mode.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        config: FASAConfig,
+        *,
+        name: str,
+        mode: str,
+        sampler: str,
+        max_batch: int | None = None,
+        use_force: bool = True,
+    ) -> None:
+        self.policy = policy
+        self.config = config
+        self.name, self.mode, self.sampler_name = name, mode, sampler
+        self.max_batch = max_batch
+        self.use_force = use_force
+        self.spec = request_spec(policy)
+        FASARuntime(policy, config)  # refuses a config whose K is not the policy's, before anything starts
+        c = policy.config
+        denoiser = getattr(policy, "_traced", None) or policy.denoiser
+        self.batch = ContinuousBatch(denoiser, kernel_for(policy.sampler), (c.pred_horizon, c.act_dim), max_batch)
+        self.worker = BatchWorker(self.batch)
+        self._sessions: dict[int, Session] = {}
+        self._lock = threading.Lock()
+        self._opened = 0
+
+    # -- sessions -----------------------------------------------------------------------
+    def open_session(self) -> Session:
+        with self._lock:
+            self._opened += 1
+            session = Session(FASARuntime(self.policy, self.config), self._opened)
+            self._sessions[session.number] = session
+        return session
+
+    def close_session(self, session: Session) -> None:
+        with self._lock:
+            self._sessions.pop(session.number, None)
+
+    @property
+    def sessions(self) -> int:
+        """Connections open now (each holds one controller)."""
+        with self._lock:
+            return len(self._sessions)
+
+    def close(self) -> None:
+        self.worker.close()
+
+    def warm_up(self, batch_sizes: int = 32) -> None:
+        """Run the encoder and the denoiser at every batch size up to ``batch_sizes`` (or max_batch) twice.
+
+        The first denoiser call at a new batch size builds its kernels; without this, the first
+        requests that meet at each new batch size would carry that cost in their latency.
+        """
+        import torch
+
+        c = self.policy.config
+        observation = {key: np.zeros(spec.shape, spec.dtype) for key, spec in self.spec.observation.items()}
+        encoding = self.policy.encode(observation if c.uses_images else observation["state"])
+        largest = min(batch_sizes, self.max_batch or batch_sizes)
+        denoiser = self.batch.denoiser
+        with torch.inference_mode():
+            for size in range(1, largest + 1):
+                for _ in range(2):
+                    denoiser(
+                        torch.zeros(size, c.pred_horizon, c.act_dim),
+                        torch.zeros(size, dtype=self.batch.kernel.timestep_dtype),
+                        encoding.condition.expand(size, -1),
+                    )
+
+    def metadata(self) -> dict:
+        """The map a connection gets first."""
+        from fasa import __version__
+
+        c = self.policy.config
+        return {
+            "server": "fasa",
+            "fasa_version": __version__,
+            "policy": self.name,
+            "task": getattr(self.policy, "extra", {}).get("training", {}).get("task"),
+            "observation": {key: spec.to_dict() for key, spec in self.spec.observation.items()},
+            "optional": {
+                "force": {"shape": list(FORCE_SHAPE), "dtype": "float32 or float64", "unit": "newtons"},
+                "reset": "bool: true at an episode's first request (resets this connection's controller)",
+                "seed": "int in [0, 2**64): this request's sampler noise",
+            },
+            "action_shape": [c.act_horizon, c.act_dim],
+            "action_dtype": "float32",
+            "base_steps": self.config.base_steps,
+            "mode": self.mode,
+            "sampler": self.sampler_name,
+            "max_batch": self.max_batch,
+            "fasa_config": self.config.to_dict(),
+        }
+
+    # -- one request --------------------------------------------------------------------
+    def _observation(self, request: Request) -> Any:
+        if self.policy.config.uses_images:
+            return {"state": request.observation["state"], "rgb": request.observation["rgb"]}
+        return request.observation["state"]
+
+    def _prepare(self, session: Session, request: Request, seed: int):
+        """The job's first half, on the batcher's thread: encode once, then the controller's decision."""
+        import torch
+
+        runtime = session.runtime
+
+        def prepare() -> tuple[SampleRequest, dict]:
+            clock = time.perf_counter
+            start = clock()
+            if request.reset:
+                runtime.reset()
+            encoding = self.policy.encode(self._observation(request))
+            encoded = clock()
+            force = request.force if self.use_force else None
+            decision = runtime.controller.step(
+                Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
+            )
+            decided = clock()
+            index = runtime.requests
+            runtime.requests += 1
+            context = {
+                "encoding": encoding,
+                "decision": decision,
+                "request": index,
+                "encode_ms": (encoded - start) * 1e3,
+                "controller_ms": (decided - encoded) * 1e3,
+            }
+            return SampleRequest(encoding.condition, decision.steps, torch.Generator().manual_seed(seed)), context
+
+        return prepare
+
+    def _retry(self, condition: Any, steps: int, seed: int):
+        import torch
+
+        def prepare() -> tuple[SampleRequest, dict]:
+            return SampleRequest(condition, steps, torch.Generator().manual_seed(seed)), {}
+
+        return prepare
+
+    async def _await(self, job, closed: asyncio.Future | None) -> SampleResult:
+        """The job's result; should the connection close first, the job leaves the batch and this raises."""
+        result = asyncio.wrap_future(job.future)
+        if closed is None:
+            return await result
+        done, _ = await asyncio.wait({result, closed}, return_when=asyncio.FIRST_COMPLETED)
+        if result not in done:
+            job.abandon()
+            result.cancel()
+            raise ConnectionAbortedError("the client went away mid-request")
+        return result.result()
+
+    async def infer(self, session: Session, request: Request, closed: asyncio.Future | None = None) -> dict:
+        """One validated request through the batcher: the reply map."""
+        seed = request.seed if request.seed is not None else secrets.randbits(63)
+        received = time.perf_counter()
+        first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
+        context = first.context
+        decision = context["decision"]
+        actions = _chunk(self.policy, first.sample)
+        steps, retried, results = decision.steps, False, [first]
+        if not np.isfinite(actions).all():
+            # as FASARuntime.act: once more at max_steps from the same noise, then give up
+            retried, steps = True, self.config.max_steps
+            again = await self._await(
+                self.worker.submit(self._retry(context["encoding"].condition, steps, seed)), closed
+            )
+            results.append(again)
+            actions = _chunk(self.policy, again.sample)
+            if not np.isfinite(actions).all():
+                raise FloatingPointError(
+                    f"request {context['request']} since reset sampled non-finite actions at {decision.steps} "
+                    f"steps and again at the retry with max_steps={steps}"
+                )
+        sizes = [size for result in results for size in result.batch_sizes]
+        denoise_ms = sum(result.denoise_ms for result in results)
+        queue_ms = sum(result.queue_ms for result in results)
+        infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
+        return {
+            "actions": np.ascontiguousarray(actions, dtype=np.float32),
+            "fasa": {
+                "steps": int(steps),
+                "fallback": bool(decision.fallback),
+                "s_min": float(decision.s_min),
+                "s_max": float(decision.s_max),
+                "alpha": float(decision.alpha),
+                "motion_index": float(decision.motion_index),
+                "delta_vision": _number(decision.delta_vision),
+                "delta_force": _number(decision.delta_force),
+                "s_opt": float(decision.s_opt),
+                "decided_steps": int(decision.steps),
+                "retried": retried,
+                "request": context["request"],
+                "seed": seed,
+            },
+            "server_timing": {
+                "infer_ms": infer_ms,
+                "queue_ms": queue_ms,
+                "encode_ms": context["encode_ms"],
+                "controller_ms": context["controller_ms"],
+                "denoise_ms": denoise_ms,
+                "batch_mean": float(np.mean(sizes)) if sizes else math.nan,
+                "batch_max": max(sizes, default=0),
+                "denoiser_calls": len(sizes),
+            },
+        }
+
+
+class PolicyServer:
+    """The websocket server around a :class:`PolicyService`.
+
+    ``api_key``: refuse a handshake without ``Authorization: Api-Key KEY`` (what openpi's client
+    sends) with 401. ``max_message_bytes``: the largest message read; a bigger one closes its
+    connection with 1009 (message too big).
+    """
+
+    def __init__(
+        self,
+        service: PolicyService,
+        *,
+        api_key: str | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        if max_message_bytes < 1:
+            raise ValueError(f"max_message_bytes must be >= 1, got {max_message_bytes}")
+        self.service = service
+        self.api_key = api_key
+        self.max_message_bytes = max_message_bytes
+        self.requests = 0
+        self.errors = 0
+
+    def _process_request(self, connection: ServerConnection, request: HttpRequest):
+        path = urlsplit(request.path).path
+        if path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if path != "/":
+            return connection.respond(http.HTTPStatus.NOT_FOUND, f"no endpoint {path}; the policy is at /\n")
+        if self.api_key is not None:
+            sent = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(sent.encode(), f"Api-Key {self.api_key}".encode()):
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key (send Authorization: Api-Key KEY)\n"
+                )
+        return None
+
+    async def _handler(self, connection: ServerConnection) -> None:
+        service = self.service
+        session = service.open_session()
+        closed = asyncio.ensure_future(connection.wait_closed())
+        logger.info("connection %d from %s opened", session.number, connection.remote_address)
+        try:
+            await connection.send(packb(service.metadata()))
+            async for message in connection:
+                try:
+                    if isinstance(message, str):
+                        raise ProtocolError("expected a binary msgpack message, got a text frame")
+                    request = validate_request(unpackb(message), service.spec)
+                    reply = packb(await service.infer(session, request, closed))
+                except ProtocolError as error:
+                    self.errors += 1
+                    await connection.send(str(error))
+                    continue
+                except ConnectionAbortedError:
+                    break
+                except Exception as error:  # a failure inside one request answers that request only
+                    self.errors += 1
+                    logger.warning("connection %d: request failed\n%s", session.number, traceback.format_exc())
+                    await connection.send(f"request failed: {type(error).__name__}: {error}".replace("\n", " "))
+                    continue
+                self.requests += 1
+                await connection.send(reply)
+        except websockets.ConnectionClosed:
+            pass
+        finally:
+            closed.cancel()
+            service.close_session(session)
+            logger.info("connection %d closed (%s)", session.number, connection.close_code)
+
+    @contextlib.asynccontextmanager
+    async def running(self, host: str = "127.0.0.1", port: int = 8000):
+        """Serve while inside the block; yields the websockets server (its port: ``sockets[0]``)."""
+        async with serve(
+            self._handler,
+            host,
+            port,
+            compression=None,
+            max_size=self.max_message_bytes,
+            process_request=self._process_request,
+        ) as server:
+            yield server
+
+    async def serve_forever(self, host: str = "127.0.0.1", port: int = 8000, announce: bool = True) -> None:
+        async with self.running(host, port) as server:
+            if announce:
+                bound = server.sockets[0].getsockname()
+                print(f"serving ws://{bound[0]}:{bound[1]}/ (GET /healthz answers 200)", flush=True)
+            await server.serve_forever()
+
+
+class ServerThread:
+    """A :class:`PolicyServer` on a background thread with its own event loop (tests, notebooks).
+
+    Binds ``host`` on ``port`` (0: a free port the OS picks); ``url`` is where it listens.
+    """
+
+    def __init__(self, server: PolicyServer, host: str = "127.0.0.1", port: int = 0, timeout: float = 30.0) -> None:
+        self.server = server
+        self._loop = asyncio.new_event_loop()
+        self._stop: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self.port: int | None = None
+        self.host = host
+        self._thread = threading.Thread(target=self._run, args=(host, port), name="fasa-serve", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout):
+            raise TimeoutError(f"the server did not start within {timeout} s")
+        if self._error is not None:
+            raise self._error
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def _run(self, host: str, port: int) -> None:
+        asyncio.set_event_loop(self._loop)
+
+        async def main() -> None:
+            self._stop = asyncio.Event()
+            try:
+                async with self.server.running(host, port) as server:
+                    self.port = server.sockets[0].getsockname()[1]
+                    self._ready.set()
+                    await self._stop.wait()
+            except BaseException as error:
+                self._error = error
+                self._ready.set()
+
+        self._loop.run_until_complete(main())
+        self._loop.close()
+
+    def close(self, timeout: float = 10.0) -> None:
+        if self._stop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout)
+
+    def __enter__(self) -> ServerThread:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def load_service(
+    policy_dir: str,
+    *,
+    sampler: str = "ddim",
+    base_steps: int = 16,
+    mode: str = "fasa",
+    max_batch: int | None = 32,
+    trace: bool = True,
+    warm_up: bool = True,
+) -> PolicyService:
+    """A service for a checkpoint folder under an evaluation mode (``fasa eval``'s names; not static-match).
+
+    Loads through the project's safetensors + JSON loader only. User mistakes are UsageErrors.
+    """
+    from pathlib import Path
+
+    from fasa.errors import UsageError
+    from fasa.eval.modes import parse_mode, runnable_configs
+    from fasa.io import read_json_object
+    from fasa.paths import require_policy
+    from fasa.policies.diffusion_policy import DiffusionPolicy
+
+    folder = require_policy(Path(policy_dir))
+    if parse_mode(mode).kind == "static-match":
+        raise UsageError(f"{mode} needs a measured run; serve a fixed schedule with static-N instead")
+    meta = read_json_object(folder / "config.json")
+    if "config" not in meta:
+        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no config)")
+    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), meta["config"].get("num_train_timesteps"))[
+        mode
+    ]
+    policy = DiffusionPolicy.load(folder)
+    policy.use_sampler(sampler, base_steps)
+    if trace:
+        policy.trace_for_inference()
+    service = PolicyService(
+        policy,
+        config,
+        name=folder.name,
+        mode=mode,
+        sampler=sampler,
+        max_batch=max_batch,
+        use_force=config.w_force > 0,
+    )
+    if warm_up:
+        service.warm_up()
+    return service
+
+
+__all__ = ["PolicyServer", "PolicyService", "ServerThread", "Session", "load_service", "request_spec"]
