@@ -217,6 +217,7 @@ def _commands() -> dict:
     from fasa.eval.calibrate import CalibrateArgs, calibrate
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.report import ReportArgs, report
+    from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
 
@@ -232,6 +233,8 @@ def _commands() -> dict:
         "eval": (evaluate, EvalArgs),
         "train": (train, TrainArgs),
         "report": (report, ReportArgs),
+        "serve": (serve, ServeArgs),
+        "loadtest": (loadtest, LoadtestArgs),
         "ship": (ship, ShipArgs),
         "timing": (timing, TimingArgs),
     }

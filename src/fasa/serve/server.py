@@ -161,7 +161,7 @@ class PolicyService:
                     denoiser(
                         torch.zeros(size, c.pred_horizon, c.act_dim),
                         torch.zeros(size, dtype=self.batch.kernel.timestep_dtype),
-                        encoding.condition.expand(size, -1),
+                        encoding.condition.repeat(size, 1),
                     )
 
     def metadata(self) -> dict:
