@@ -17,6 +17,7 @@ no torch.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -98,10 +99,16 @@ def unpack_array(obj: dict) -> Any:
         return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
     if _marker(obj, "__npgeneric__") is not None:
         dtype = _dtype(_marker(obj, "dtype"))
+        data = _marker(obj, "data")
         try:
-            return dtype.type(_marker(obj, "data"))
-        except (TypeError, ValueError, OverflowError) as error:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # numpy 1.x wraps an out-of-range integer with only a warning
+                value = dtype.type(data)
+        except (TypeError, ValueError, OverflowError, DeprecationWarning) as error:
             raise ProtocolError(f"an encoded numpy scalar does not fit its dtype {dtype.str} ({error})") from None
+        if dtype.kind in "iub" and value.item() != data:
+            raise ProtocolError(f"an encoded numpy scalar does not fit its dtype {dtype.str} ({data!r})")
+        return value
     return obj
 
 
