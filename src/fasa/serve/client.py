@@ -15,6 +15,7 @@ Needs numpy, msgpack and websockets; no torch.
 
 from __future__ import annotations
 
+import inspect
 import time
 from types import SimpleNamespace
 from typing import Any
@@ -23,6 +24,15 @@ import numpy as np
 import websockets.sync.client
 
 from fasa.serve.protocol import packb, unpackb
+
+# websockets 17 deprecates holding a connection outside a with-block unless legacy=True says so; older
+# versions hold it that way without the flag (and refuse it)
+_LEGACY = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
+
+
+def connect(uri: str, **kwargs: Any) -> websockets.sync.client.ClientConnection:
+    """A synchronous websocket connection kept open until closed (as openpi's client keeps it)."""
+    return websockets.sync.client.connect(uri, **kwargs, **_LEGACY)
 
 
 class ServerError(RuntimeError):
@@ -53,7 +63,7 @@ class WebsocketClientPolicy:
         deadline = time.monotonic() + connect_timeout
         while True:
             try:
-                self._ws = websockets.sync.client.connect(
+                self._ws = connect(
                     self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=connect_timeout
                 )
                 break
@@ -153,4 +163,4 @@ class RemoteRuntime:
         )
 
 
-__all__ = ["RemoteRuntime", "ServerError", "WebsocketClientPolicy"]
+__all__ = ["RemoteRuntime", "ServerError", "WebsocketClientPolicy", "connect"]
