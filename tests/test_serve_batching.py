@@ -19,6 +19,7 @@ from fasa.serve.batching import (
     FlowEulerKernel,
     SampleRequest,
     SchedulerKernel,
+    batching_for,
     kernel_for,
 )
 
@@ -103,6 +104,32 @@ def test_flow_euler_batched_at_mixed_steps_matches_the_flow_sampler_alone():
         assert (got - want).abs().max() <= 1e-5
     alone, _ = _batched(FlowEulerKernel(), velocity, [7], [conditions[4]])
     assert torch.equal(alone[0], _alone(sampler, velocity, [7], [conditions[4]], seeds=[0])[0])
+
+
+class TimeScaled:
+    """A flow objective's sampler: an Euler integrator over the denoiser called at t * 1000."""
+
+    def __init__(self) -> None:
+        self.integrator = FlowMatchingSampler()
+
+    @staticmethod
+    def velocity(denoiser):
+        return lambda x, t, cond: denoiser(x, t * 1000.0, cond)
+
+    def sample(self, denoiser, shape, num_steps, **kwargs):
+        return self.integrator.sample(self.velocity(denoiser), shape, num_steps, **kwargs)
+
+
+def test_a_sampler_wrapping_an_integrator_batches_as_its_integrator():
+    def denoiser(x, t, cond):
+        return torch.cos(x + (cond @ torch.ones(COND, SHAPE[1]))[:, None, :] * 0.1) * (t[:, None, None] / 1000.0)
+
+    sampler, conditions = TimeScaled(), _conditions(len(MIXED))
+    kernel, wrapped = batching_for(sampler, denoiser, torch.float32)
+    assert isinstance(kernel, FlowEulerKernel)
+    batched, _ = _batched(kernel, wrapped, MIXED, conditions)
+    for got, want in zip(batched, _alone(sampler, denoiser, MIXED, conditions), strict=True):
+        assert (got - want).abs().max() <= 1e-5
 
 
 @pytest.mark.parametrize("name", ["dpm", "ddpm"])

@@ -254,19 +254,43 @@ class SchedulerKernel:
         )
 
 
-def kernel_for(sampler: Any) -> Kernel:
-    """The kernel that batches what ``sampler`` (a DiffusersSampler or FlowMatchingSampler) computes."""
+def kernel_for(sampler: Any, timestep_dtype: torch.dtype | None = None) -> Kernel:
+    """The kernel that batches what ``sampler`` (a DiffusersSampler or FlowMatchingSampler) computes.
+
+    ``timestep_dtype``: what the denoiser takes its timesteps as (a policy objective's
+    ``timestep_dtype``); default the kernel's own (long for diffusers, float32 for flow).
+    """
     from diffusers import DDIMScheduler
 
     from fasa.sampling import DiffusersSampler, FlowMatchingSampler
 
     if isinstance(sampler, FlowMatchingSampler):
-        return FlowEulerKernel()
+        return FlowEulerKernel(timestep_dtype or torch.float32)
     if isinstance(sampler, DiffusersSampler):
         if sampler.scheduler_class is DDIMScheduler and not sampler.scheduler_config.get("thresholding"):
-            return DDIMKernel(sampler.scheduler_config)
-        return SchedulerKernel(sampler.scheduler_class, sampler.scheduler_config)
+            kernel = DDIMKernel(sampler.scheduler_config)
+        else:
+            kernel = SchedulerKernel(sampler.scheduler_class, sampler.scheduler_config)
+        if timestep_dtype is not None:
+            kernel.timestep_dtype = timestep_dtype
+        return kernel
     raise TypeError(f"no batching kernel for {type(sampler).__name__}")
+
+
+def batching_for(
+    sampler: Any, denoiser: Denoiser, timestep_dtype: torch.dtype | None = None
+) -> tuple[Kernel, Denoiser]:
+    """The kernel for ``sampler`` and the function it calls, from the policy's denoiser.
+
+    A sampler that wraps an integrator around a transform of the denoiser (an ``integrator``
+    attribute, a FlowMatchingSampler, and ``velocity(denoiser) -> velocity field``, as a flow
+    objective's time-scaling sampler does) is batched as its integrator over the transformed
+    denoiser.
+    """
+    integrator, velocity = getattr(sampler, "integrator", None), getattr(sampler, "velocity", None)
+    if integrator is not None and callable(velocity):
+        return kernel_for(integrator, timestep_dtype), velocity(denoiser)
+    return kernel_for(sampler, timestep_dtype), denoiser
 
 
 def _plain(timestep: Any) -> Any:
@@ -506,5 +530,6 @@ __all__ = [
     "SampleRequest",
     "SampleResult",
     "SchedulerKernel",
+    "batching_for",
     "kernel_for",
 ]

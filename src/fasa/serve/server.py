@@ -45,7 +45,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from fasa.config import FASAConfig
 from fasa.feedback import Feedback
 from fasa.runtime import FASARuntime
-from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, kernel_for
+from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
 from fasa.serve.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     FORCE_SHAPE,
@@ -114,8 +114,12 @@ class PolicyService:
         self.spec = request_spec(policy)
         FASARuntime(policy, config)  # refuses a config whose K is not the policy's, before anything starts
         c = policy.config
-        denoiser = getattr(policy, "_traced", None) or policy.denoiser
-        self.batch = ContinuousBatch(denoiser, kernel_for(policy.sampler), (c.pred_horizon, c.act_dim), max_batch)
+        kernel, denoiser = batching_for(
+            policy.sampler,
+            getattr(policy, "_traced", None) or policy.denoiser,
+            getattr(policy.objective, "timestep_dtype", None),
+        )
+        self.batch = ContinuousBatch(denoiser, kernel, (c.pred_horizon, c.act_dim), max_batch)
         self.worker = BatchWorker(self.batch)
         self._sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
