@@ -406,7 +406,8 @@ def test_closed_loop_episodes_through_the_server_equal_in_process_ones(maniskill
                     local.env_steps,
                     local.steps,
                 )
-                assert through.s_max == local.s_max and through.motion_index == local.motion_index
+                assert (through.s_min, through.s_max) == (local.s_min, local.s_max)
+                assert through.motion_index == local.motion_index
                 # the simulator went through the same states: the same contact forces at every request
                 assert through.delta_force == local.delta_force and through.force_norm == local.force_norm
                 assert len(set(local.steps)) > 1
