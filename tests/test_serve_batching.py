@@ -261,7 +261,7 @@ def test_with_max_batch_1_jobs_run_one_at_a_time():
         worker.close()
 
 
-def test_a_failing_job_fails_alone_and_an_abandoned_one_leaves_the_batch():
+def test_a_failing_job_fails_alone():
     worker = _worker()
     try:
 
@@ -269,20 +269,54 @@ def test_a_failing_job_fails_alone_and_an_abandoned_one_leaves_the_batch():
             raise ValueError("bad observation")
 
         gate = threading.Event()
-        conditions = _conditions(3)
+        conditions = _conditions(2)
         first = worker.submit(_job(conditions[0], 16, 0, gate))
         bad = worker.submit(broken)
-        dropped = worker.submit(_job(conditions[1], 16, 1))
-        good = worker.submit(_job(conditions[2], 4, 2))
+        good = worker.submit(_job(conditions[1], 4, 2))
         gate.set()
         with pytest.raises(ValueError, match="bad observation"):
             bad.future.result(timeout=30)
-        dropped.abandon()
         assert good.future.result(timeout=30).sample.shape == (1, *SHAPE)
         assert first.future.result(timeout=30).sample.shape == (1, *SHAPE)
-        if not dropped.future.cancelled():
-            with pytest.raises(Abandoned):
-                dropped.future.result(timeout=30)
+    finally:
+        worker.close()
+
+
+def test_a_job_abandoned_before_it_is_admitted_never_runs():
+    worker = _worker()
+    try:
+        gate = threading.Event()
+        first = worker.submit(_job(_conditions(1)[0], 4, 0, gate))
+        ran = []
+        dropped = worker.submit(lambda: ran.append(1) or (SampleRequest(_conditions(1)[0], 4), {}))
+        dropped.abandon()
+        gate.set()
+        assert first.future.result(timeout=30).sample.shape == (1, *SHAPE)
+        assert dropped.future.cancelled() and ran == []
+    finally:
+        worker.close()
+
+
+def test_a_job_abandoned_mid_denoising_leaves_the_batch_at_the_next_iteration():
+    toy, calls = ToyDenoiser(), []
+    reached, resume = threading.Event(), threading.Event()
+
+    def pausing(x, t, cond):
+        calls.append(x.shape[0])
+        if len(calls) == 2:
+            reached.set()
+            resume.wait(30)
+        return toy(x, t, cond)
+
+    worker = _worker(denoiser=pausing)
+    try:
+        job = worker.submit(_job(_conditions(1)[0], 16, 0))
+        assert reached.wait(30)
+        job.abandon()  # while its second denoiser call runs
+        resume.set()
+        with pytest.raises(Abandoned):
+            job.future.result(timeout=30)
+        assert calls == [1, 1] and not worker.batch.lanes  # dropped after 2 of its 16 steps
     finally:
         worker.close()
 
