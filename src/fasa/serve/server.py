@@ -39,8 +39,8 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import websockets
-from websockets.asyncio.server import Request as HttpRequest
 from websockets.asyncio.server import ServerConnection, serve
+from websockets.http11 import Request as HttpRequest
 
 from fasa.config import FASAConfig
 from fasa.feedback import Feedback
