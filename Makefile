@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup vulkan bench test lint timing
+.PHONY: setup vulkan bench test lint timing lerobot test-lerobot
 
 setup: vulkan $(STAMP)
 
@@ -31,3 +31,27 @@ lint: $(STAMP)
 
 timing: setup
 	$(BIN)/fasa timing --threads 1
+
+# LeRobot lives in its own venv: lerobot 0.4.4 (the newest that runs on Python 3.11) pins
+# torch<2.11 and torchvision, which pip takes from PyPI (a CUDA build), so it cannot share
+# .venv's torch 2.13. fasa goes in with --no-deps so that LeRobot's torch and numpy stay.
+LEROBOT_PYTHON ?= python3.11
+LEROBOT_VENV   := .venv-lerobot
+LEROBOT_BIN    := $(LEROBOT_VENV)/bin
+LEROBOT_STAMP  := $(LEROBOT_VENV)/.installed
+
+lerobot: $(LEROBOT_STAMP)
+
+$(LEROBOT_STAMP): pyproject.toml
+	$(LEROBOT_PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_BIN)/pip install -q --upgrade pip
+	$(LEROBOT_BIN)/pip install -q lerobot==0.4.4 "pytest>=7"
+	$(LEROBOT_BIN)/python -c "import torch; print(torch.__version__)" > $(LEROBOT_VENV)/.torch-version
+	$(LEROBOT_BIN)/pip install -q -e . --no-deps
+	@$(LEROBOT_BIN)/python -c "import torch, lerobot, fasa, sys; \
+		v = open('$(LEROBOT_VENV)/.torch-version').read().strip(); \
+		sys.exit(0 if torch.__version__ == v else 'installing fasa replaced torch ' + v)"
+	touch $@
+
+test-lerobot: $(LEROBOT_STAMP)
+	$(LEROBOT_BIN)/python -m pytest -q tests/test_adapter_lerobot.py
