@@ -34,9 +34,10 @@ timing: setup
 
 # LeRobot lives in its own venv: lerobot 0.4.4 (the newest that runs on Python 3.11) pins
 # torch<2.11 and torchvision, which pip takes from PyPI (a CUDA build), so it cannot share
-# .venv's torch 2.13. fasa goes in with --no-deps so that LeRobot's torch and numpy stay.
+# .venv's torch 2.13. The smolvla extra brings transformers for SmolVLA. fasa goes in with
+# --no-deps so that LeRobot's torch and numpy stay; the stamp checks that torch did.
 LEROBOT_PYTHON ?= python3.11
-LEROBOT_VENV   := .venv-lerobot
+LEROBOT_VENV   ?= .venv-lerobot
 LEROBOT_BIN    := $(LEROBOT_VENV)/bin
 LEROBOT_STAMP  := $(LEROBOT_VENV)/.installed
 
@@ -45,7 +46,7 @@ lerobot: $(LEROBOT_STAMP)
 $(LEROBOT_STAMP): pyproject.toml
 	$(LEROBOT_PYTHON) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_BIN)/pip install -q --upgrade pip
-	$(LEROBOT_BIN)/pip install -q lerobot==0.4.4 "pytest>=7"
+	$(LEROBOT_BIN)/pip install -q "lerobot[smolvla]==0.4.4" "pytest>=7"
 	$(LEROBOT_BIN)/python -c "import torch; print(torch.__version__)" > $(LEROBOT_VENV)/.torch-version
 	$(LEROBOT_BIN)/pip install -q -e . --no-deps
 	@$(LEROBOT_BIN)/python -c "import torch, lerobot, fasa, sys; \
@@ -53,5 +54,6 @@ $(LEROBOT_STAMP): pyproject.toml
 		sys.exit(0 if torch.__version__ == v else 'installing fasa replaced torch ' + v)"
 	touch $@
 
+# HF_HUB_OFFLINE: the tests build every policy from its config class and download nothing.
 test-lerobot: $(LEROBOT_STAMP)
-	$(LEROBOT_BIN)/python -m pytest -q tests/test_adapter_lerobot.py
+	HF_HUB_OFFLINE=1 $(LEROBOT_BIN)/python -m pytest -q tests/test_adapter_lerobot.py

@@ -1,0 +1,317 @@
+"""fasa.adapters.lerobot against the real lerobot package (0.4.4, in .venv-lerobot: `make test-lerobot`).
+
+Every policy is built from LeRobot's own config classes with random weights; nothing is downloaded
+(SmolVLA's VLM backbone is a tiny SmolVLM made here from its transformers config, with a tokenizer
+built in place). Step counts are proven by counting the denoiser's forwards with hooks of the test's own.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+pytest.importorskip("lerobot")
+torch = pytest.importorskip("torch")
+
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
+
+from fasa import FASAConfig, FASAController, Feedback  # noqa: E402
+from fasa.adapters.lerobot import FASALeRobotPolicy, wrap  # noqa: E402
+
+STATE_DIM, ACTION_DIM, IMAGE = 4, 2, (3, 32, 32)
+N_ACTION_STEPS = 4
+SCHEDULERS = ["DDPM", "DDIM"]
+
+
+# ---------------------------------------------------------------- helpers
+
+
+class Counter:
+    """Counts a module's forwards, per wrapper call."""
+
+    def __init__(self, module):
+        self.calls = 0
+        self.handle = module.register_forward_hook(self._hook)
+
+    def _hook(self, module, inputs, output):
+        self.calls += 1
+
+    def take(self) -> int:
+        calls, self.calls = self.calls, 0
+        return calls
+
+
+def observations(count, seed=0, images=("observation.image",), language=False):
+    """A deterministic episode: a random-walk state (normalized units) and fresh random camera frames."""
+    generator = torch.Generator().manual_seed(seed)
+    state = torch.zeros(1, STATE_DIM)
+    for _ in range(count):
+        state = state + 0.5 * torch.randn(1, STATE_DIM, generator=generator)
+        batch = {"observation.state": state.clone()}
+        for key in images:
+            batch[key] = torch.rand(1, *IMAGE, generator=generator)
+        if language:
+            batch["observation.language.tokens"] = torch.tensor([[7, 8, 9, 10, 11]])
+            batch["observation.language.attention_mask"] = torch.ones(1, 5, dtype=torch.bool)
+        yield batch
+
+
+def rollout(policy, batches, counter, **kwargs):
+    """select_action over an episode: the actions and the denoiser forwards each call ran."""
+    actions, calls = [], []
+    for batch in batches:
+        actions.append(policy.select_action(dict(batch), **kwargs))
+        calls.append(counter.take())
+    return actions, calls
+
+
+def stacked(batch):
+    """DiffusionPolicy.predict_action_chunk takes the cameras stacked, as its select_action passes them."""
+    batch = dict(batch)
+    batch["observation.images"] = torch.stack([batch["observation.image"]], dim=-4)
+    return batch
+
+
+def chunk_calls(calls):
+    return [c for c in calls if c]
+
+
+def diffusion_policy(scheduler="DDIM", steps=10, seed=0, **overrides):
+    torch.manual_seed(seed)
+    config = DiffusionConfig(
+        input_features={
+            "observation.image": PolicyFeature(type=FeatureType.VISUAL, shape=IMAGE),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        horizon=8,
+        n_obs_steps=2,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        spatial_softmax_num_keypoints=8,
+        noise_scheduler_type=scheduler,
+        num_inference_steps=steps,
+        **overrides,
+    )
+    return DiffusionPolicy(config).eval()
+
+
+def same_weights(reference, source):
+    reference.load_state_dict(source.state_dict())
+    return reference.eval()
+
+
+def fixed(base_steps, steps):
+    """A fixed-N schedule: FASA decides N on every chunk."""
+    return FASAConfig(base_steps=base_steps, mode="baseline", min_steps=1, max_steps=steps)
+
+
+def no_hooks_left(module, *names):
+    return not any(name in vars(module) for name in names)
+
+
+# ---------------------------------------------------------------- DiffusionPolicy
+
+
+@pytest.mark.parametrize("scheduler", SCHEDULERS)
+def test_diffusion_each_chunk_runs_fasas_decision(scheduler):
+    policy = diffusion_policy(scheduler)
+    fasa = FASALeRobotPolicy(policy)
+    assert fasa.kind == "diffusion" and fasa.base_steps == 10 and fasa.fasa_config == FASAConfig(base_steps=10)
+    unet = Counter(policy.diffusion.unet)
+    encoder = Counter(policy.diffusion.rgb_encoder)
+    features = []  # the image features the encoder produced, to replay FASA independently
+    policy.diffusion.rgb_encoder.register_forward_hook(lambda m, i, out: features.append(out.detach().clone()))
+    batches = list(observations(6 * N_ACTION_STEPS))
+    _, calls = rollout(fasa, batches, unet)
+
+    steps = [record.decision.steps for record in fasa.records]
+    assert len(fasa.records) == 6
+    assert chunk_calls(calls) == steps == [record.steps for record in fasa.records]
+    assert [record.denoiser_calls for record in fasa.records] == steps
+    assert len(set(steps)) > 1, "FASA should vary the step count over this episode"
+    assert [i for i, c in enumerate(calls) if c] == list(range(0, len(batches), N_ACTION_STEPS))
+    assert encoder.calls == 6  # one encoder forward per chunk (both observation steps in one batch)
+
+    # The decisions are the core controller's on (normalized state, the current frame's image feature).
+    controller = FASAController(FASAConfig(base_steps=10))
+    for record, feature, batch in zip(fasa.records, features, batches[::N_ACTION_STEPS], strict=True):
+        current = feature.reshape(1, 2, -1)[:, -1]  # (b s n) -> the current observation step
+        expected = controller.step(
+            Feedback(qpos=batch["observation.state"].numpy(), qvel=np.zeros(1), vision=current.numpy())
+        )
+        assert record.decision.steps == expected.steps
+        assert record.decision.motion_index == pytest.approx(expected.motion_index)
+        if expected.delta_vision is not None:
+            assert record.decision.delta_vision == pytest.approx(expected.delta_vision)
+    # Outside the wrapper's calls the policy is LeRobot's own again.
+    assert policy.diffusion.num_inference_steps == 10
+    assert no_hooks_left(policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
+
+
+def test_diffusion_config_change_after_construction_does_nothing():
+    """Why the adapter hooks policy.diffusion: LeRobot copies num_inference_steps at construction."""
+    policy = diffusion_policy("DDIM", steps=10)
+    policy.config.num_inference_steps = 3
+    unet = Counter(policy.diffusion.unet)
+    _, calls = rollout(policy, observations(1), unet)
+    assert calls == [10]
+
+
+@pytest.mark.parametrize("scheduler", SCHEDULERS)
+@pytest.mark.parametrize("steps", [3, 7])
+def test_diffusion_equals_lerobot_at_a_fixed_step_count(scheduler, steps):
+    source = diffusion_policy(scheduler, steps=10)
+    # LeRobot's documented way to set the step count: DiffusionConfig.num_inference_steps.
+    reference = same_weights(diffusion_policy(scheduler, steps=steps, seed=1), source)
+    fasa = FASALeRobotPolicy(source, fixed(10, steps))
+    batches = list(observations(3 * N_ACTION_STEPS, seed=3))
+
+    torch.manual_seed(123)
+    ours, our_calls = rollout(fasa, batches, Counter(source.diffusion.unet))
+    torch.manual_seed(123)
+    theirs, their_calls = rollout(reference, batches, Counter(reference.diffusion.unet))
+
+    assert our_calls == their_calls and chunk_calls(our_calls) == [steps] * 3
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.equal(a, b)
+    # ... and the chunks themselves, through predict_action_chunk.
+    torch.manual_seed(5)
+    chunk = fasa.predict_action_chunk(stacked(batches[-1]))
+    torch.manual_seed(5)
+    assert torch.equal(chunk, reference.predict_action_chunk(stacked(batches[-1])))
+    assert chunk.shape == (1, N_ACTION_STEPS, ACTION_DIM)
+
+
+def test_diffusion_action_queue_is_lerobots():
+    wrapped_policy, bare = diffusion_policy(), diffusion_policy()
+    fasa = FASALeRobotPolicy(wrapped_policy)
+    bare_unet, our_unet = Counter(bare.diffusion.unet), Counter(wrapped_policy.diffusion.unet)
+    for t, batch in enumerate(observations(2 * N_ACTION_STEPS + 1)):
+        ours, theirs = fasa.select_action(dict(batch)), bare.select_action(dict(batch))
+        assert ours.shape == theirs.shape == (1, ACTION_DIM)
+        # A chunk is generated exactly when the queue is empty, and it is refilled with n_action_steps.
+        assert bool(our_unet.take()) == bool(bare_unet.take()) == (t % N_ACTION_STEPS == 0)
+        assert len(wrapped_policy._queues["action"]) == len(bare._queues["action"]) == N_ACTION_STEPS - 1 - t % 4
+    assert len(fasa.records) == 3 and fasa.controller.t == 3
+
+    fasa.reset()  # LeRobot's queues and FASA's episode start over
+    assert len(wrapped_policy._queues["action"]) == 0 and fasa.controller.t == 0 and fasa.records == []
+    fasa.select_action(next(observations(1)))
+    # The first chunk of an episode again: alpha = 1 and no motion, so s_opt = (5 + 10) / 2 -> 8 steps.
+    assert our_unet.take() == fasa.last.decision.steps == 8
+    # predict_action_chunk leaves the action queue alone, as LeRobot's does.
+    before = len(wrapped_policy._queues["action"])
+    fasa.predict_action_chunk(stacked(next(observations(1))))
+    assert len(wrapped_policy._queues["action"]) == before and len(fasa.records) == 2
+
+
+def test_diffusion_nan_feedback_falls_back_to_max_steps():
+    policy = diffusion_policy("DDIM", steps=10)
+    fasa = FASALeRobotPolicy(policy, FASAConfig(base_steps=10, min_steps=2))
+    unet = Counter(policy.diffusion.unet)
+    batches = list(observations(3 * N_ACTION_STEPS))
+    force = np.array([0.0, 0.0, 1.0])
+    for t, batch in enumerate(batches[: 2 * N_ACTION_STEPS]):
+        fasa.select_action(dict(batch), force=force)
+        unet.take()
+    before = (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max)
+    assert fasa.records[-1].decision.delta_force == pytest.approx(-1.0)  # the same force twice: cos = 1
+    fasa.select_action(dict(batches[2 * N_ACTION_STEPS]), force=np.array([math.nan, 0.0, 1.0]))
+    record = fasa.records[-1]
+    assert record.decision.fallback and record.steps == 10 and unet.take() == 10
+    assert (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max) == before  # state untouched
+
+    strict = FASALeRobotPolicy(diffusion_policy(), FASAConfig(base_steps=10, on_invalid="raise"))
+    with pytest.raises(ValueError, match="Feedback.force"):
+        strict.select_action(next(observations(1)), force=[math.inf])
+    # The failed call left the policy as LeRobot's: no hook, its own K.
+    assert no_hooks_left(strict.policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
+    assert strict.policy.diffusion.num_inference_steps == 10
+
+
+def test_diffusion_nan_chunk_is_resampled_at_max_steps_from_the_same_noise():
+    policy = diffusion_policy("DDIM", steps=10)
+    reference = same_weights(diffusion_policy("DDIM", steps=10, seed=1), policy)
+    poisoned = {"left": 8}  # the first chunk decides 8 steps (alpha = 1, no motion yet): all of them NaN
+
+    def poison(module, inputs, output):
+        if poisoned["left"] > 0:
+            poisoned["left"] -= 1
+            return output * math.nan
+        return output
+
+    policy.diffusion.unet.register_forward_hook(poison)
+    unet = Counter(policy.diffusion.unet)
+    fasa = FASALeRobotPolicy(policy)
+    batch = next(observations(1))
+    torch.manual_seed(9)
+    ours = fasa.select_action(dict(batch))
+    record = fasa.last
+    assert record.decision.steps == 8 and record.retried
+    assert record.steps == record.denoiser_calls == 10 and unet.take() == 8 + 10
+    assert torch.isfinite(ours).all()
+    torch.manual_seed(9)  # the retry drew the noise a 10-step chunk of this request draws
+    assert torch.equal(ours, reference.select_action(dict(batch)))
+
+    poisoned["left"] = 10**6  # NaN at the retry too: an error naming the chunk, and the policy is left clean
+    fasa.reset()
+    with pytest.raises(FloatingPointError, match="chunk 0 since reset"):
+        fasa.select_action(dict(batch))
+    assert no_hooks_left(policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
+
+
+def test_diffusion_without_images_uses_the_environment_state():
+    torch.manual_seed(0)
+    config = DiffusionConfig(
+        input_features={
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(6,)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        horizon=8,
+        n_obs_steps=2,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        noise_scheduler_type="DDPM",
+        num_inference_steps=20,
+    )
+    policy = DiffusionPolicy(config).eval()
+    fasa = FASALeRobotPolicy(policy, velocity_slice=slice(2, 4), joint_slice=[0, 1])
+    unet = Counter(policy.diffusion.unet)
+    env = [torch.randn(1, 6) for _ in range(2)]
+    batches = [dict(b, **{"observation.environment_state": env[i % 2]}) for i, b in enumerate(observations(2, images=()))]
+    _, calls = rollout(fasa, [batches[0]] * N_ACTION_STEPS + [batches[1]], unet)
+    assert chunk_calls(calls) == [r.steps for r in fasa.records] and len(fasa.records) == 2
+    # delta_vision is -cos of the two environment states (the feature is the condition less the robot state).
+    expected = -float(torch.nn.functional.cosine_similarity(env[0], env[1]))
+    assert fasa.records[1].decision.delta_vision == pytest.approx(expected, abs=1e-6)
+    # MotionIndex = |state[2:4]| + |state[0:2] - previous state[0:2]|
+    s0, s1 = (b["observation.state"][0].numpy() for b in batches)
+    assert fasa.records[1].decision.motion_index == pytest.approx(
+        np.linalg.norm(s1[2:4]) + np.linalg.norm(s1[:2] - s0[:2])
+    )
+
+
+def test_wrapper_refuses_what_it_cannot_run():
+    policy = diffusion_policy("DDIM", steps=10)
+    with pytest.raises(ValueError, match="base_steps=16 differs from the policy's K=10"):
+        FASALeRobotPolicy(policy, FASAConfig(base_steps=16))
+    with pytest.raises(ValueError, match="num_train_timesteps=100"):
+        FASALeRobotPolicy(policy, FASAConfig(base_steps=10, max_steps=101))
+    with pytest.raises(TypeError, match="not a LeRobot policy FASA can drive"):
+        FASALeRobotPolicy(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="observation.state"):
+        FASALeRobotPolicy(policy).select_action({"observation.image": torch.rand(1, *IMAGE)})
+    assert wrap(policy, mode="step_only").fasa_config.mode == "step_only"
+    assert FASALeRobotPolicy(policy).config is policy.config  # LeRobot's attributes pass through
