@@ -221,7 +221,7 @@ def test_diffusion_nan_feedback_falls_back_to_max_steps():
     unet = Counter(policy.diffusion.unet)
     batches = list(observations(3 * N_ACTION_STEPS))
     force = np.array([0.0, 0.0, 1.0])
-    for t, batch in enumerate(batches[: 2 * N_ACTION_STEPS]):
+    for batch in batches[: 2 * N_ACTION_STEPS]:
         fasa.select_action(dict(batch), force=force)
         unet.take()
     before = (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max)
@@ -290,7 +290,7 @@ def test_diffusion_without_images_uses_the_environment_state():
     fasa = FASALeRobotPolicy(policy, velocity_slice=slice(2, 4), joint_slice=[0, 1])
     unet = Counter(policy.diffusion.unet)
     env = [torch.randn(1, 6) for _ in range(2)]
-    batches = [dict(b, **{"observation.environment_state": env[i % 2]}) for i, b in enumerate(observations(2, images=()))]
+    batches = [dict(b, **{"observation.environment_state": e}) for b, e in zip(observations(2, images=()), env, strict=True)]
     _, calls = rollout(fasa, [batches[0]] * N_ACTION_STEPS + [batches[1]], unet)
     assert chunk_calls(calls) == [r.steps for r in fasa.records] and len(fasa.records) == 2
     # delta_vision is -cos of the two environment states (the feature is the condition less the robot state).

@@ -284,7 +284,9 @@ def _driver_for(policy: Any) -> _DiffusionDriver | _FlowDriver:
         return _FlowDriver(policy, "smolvla")
     if names & {"PI0Policy", "PI05Policy"}:
         return _FlowDriver(policy, "pi0")
-    raise TypeError(f"{type(policy).__name__} is not a LeRobot policy FASA can drive (supported: {', '.join(SUPPORTED)})")
+    raise TypeError(
+        f"{type(policy).__name__} is not a LeRobot policy FASA can drive (supported: {', '.join(SUPPORTED)})"
+    )
 
 
 class FASALeRobotPolicy:
@@ -319,7 +321,7 @@ class FASALeRobotPolicy:
                 f"FASAConfig.base_steps={config.base_steps} differs from the policy's K={base} ({driver.where})"
             )
         if config.probe_tau is not None:
-            raise ValueError("FASAConfig.probe_tau: the denoiser-consistency probe is not available for LeRobot policies")
+            raise ValueError("FASAConfig.probe_tau: the denoiser-consistency probe is not offered for LeRobot policies")
         if driver.max_supported is not None and config.max_steps > driver.max_supported:
             raise ValueError(
                 f"FASAConfig.max_steps={config.max_steps} exceeds the scheduler's num_train_timesteps="
@@ -409,10 +411,8 @@ class FASALeRobotPolicy:
         if state.ndim != 2:
             raise ValueError(f"{self.state_key} must be (batch, dims), got shape {state.shape}")
         qpos = state[:, self.joint_slice].reshape(-1)
-        if self.velocity_slice is None:
-            qvel = np.zeros(1)
-        else:
-            qvel = state[:, self.velocity_slice].reshape(-1)
+        # Without a velocity slice qvel is a zero: the MotionIndex is then the displacement since the last chunk.
+        qvel = np.zeros(1) if self.velocity_slice is None else state[:, self.velocity_slice].reshape(-1)
         return Feedback(
             qpos=qpos,
             qvel=qvel,
