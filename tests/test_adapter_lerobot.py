@@ -290,7 +290,9 @@ def test_diffusion_without_images_uses_the_environment_state():
     fasa = FASALeRobotPolicy(policy, velocity_slice=slice(2, 4), joint_slice=[0, 1])
     unet = Counter(policy.diffusion.unet)
     env = [torch.randn(1, 6) for _ in range(2)]
-    batches = [dict(b, **{"observation.environment_state": e}) for b, e in zip(observations(2, images=()), env, strict=True)]
+    batches = [
+        dict(b, **{"observation.environment_state": e}) for b, e in zip(observations(2, images=()), env, strict=True)
+    ]
     _, calls = rollout(fasa, [batches[0]] * N_ACTION_STEPS + [batches[1]], unet)
     assert chunk_calls(calls) == [r.steps for r in fasa.records] and len(fasa.records) == 2
     # delta_vision is -cos of the two environment states (the feature is the condition less the robot state).
