@@ -317,3 +317,167 @@ def test_wrapper_refuses_what_it_cannot_run():
         FASALeRobotPolicy(policy).select_action({"observation.image": torch.rand(1, *IMAGE)})
     assert wrap(policy, mode="step_only").fasa_config.mode == "step_only"
     assert FASALeRobotPolicy(policy).config is policy.config  # LeRobot's attributes pass through
+
+
+# ---------------------------------------------------------------- SmolVLA (a flow-matching VLA)
+
+CAMERA = "observation.images.top"
+SMOL_CHUNK, SMOL_ACTION_STEPS = 6, 3
+
+
+def make_tiny_smolvlm(root):
+    """A SmolVLM backbone directory made here: transformers' SmolVLM config at a tiny size and a word-level
+    tokenizer with SmolVLM's special tokens. SmolVLA builds its VLM from this with random weights (it reads
+    the config and the processor by name, which is all a hub download would have given it)."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
+    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+
+    special = ["<pad>", "<unk>", "<fake_token_around_image>", "<image>", "<global-img>", "<end_of_utterance>"]
+    vocab = {token: i for i, token in enumerate(special + [f"w{i}" for i in range(58)])}
+    backend = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=backend,
+        pad_token="<pad>",
+        unk_token="<unk>",
+        extra_special_tokens={
+            "fake_image_token": "<fake_token_around_image>",
+            "image_token": "<image>",
+            "global_image_token": "<global-img>",
+            "end_of_utterance_token": "<end_of_utterance>",
+        },
+    )
+    processor = SmolVLMProcessor(
+        image_processor=SmolVLMImageProcessor(),
+        tokenizer=tokenizer,
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=4,
+    )
+    config = SmolVLMConfig(
+        image_token_id=vocab["<image>"],
+        scale_factor=2,
+        text_config={
+            "model_type": "llama",
+            "vocab_size": len(vocab),
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "head_dim": 8,
+        },
+        vision_config={
+            "hidden_size": 16,
+            "intermediate_size": 32,
+            "num_hidden_layers": 1,
+            "num_attention_heads": 2,
+            "image_size": IMAGE[1],
+            "patch_size": 8,
+        },
+    )
+    processor.save_pretrained(root)
+    config.save_pretrained(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def smolvlm(tmp_path_factory):
+    return str(make_tiny_smolvlm(tmp_path_factory.mktemp("smolvlm")))
+
+
+def smolvla_policy(backbone, steps=10, seed=0):
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    torch.manual_seed(seed)
+    config = SmolVLAConfig(
+        vlm_model_name=backbone,
+        load_vlm_weights=False,
+        input_features={
+            CAMERA: PolicyFeature(type=FeatureType.VISUAL, shape=IMAGE),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        chunk_size=SMOL_CHUNK,
+        n_action_steps=SMOL_ACTION_STEPS,
+        max_state_dim=8,
+        max_action_dim=8,
+        resize_imgs_with_padding=IMAGE[1:],
+        num_vlm_layers=2,
+        num_steps=steps,
+    )
+    return SmolVLAPolicy(config).eval()
+
+
+def smol_episode(count, seed=0):
+    return list(observations(count, seed=seed, images=(CAMERA,), language=True))
+
+
+def test_smolvla_each_chunk_runs_fasas_decision(smolvlm):
+    policy = smolvla_policy(smolvlm)
+    fasa = FASALeRobotPolicy(policy)
+    assert fasa.kind == "smolvla" and fasa.base_steps == 10
+    euler = Counter(policy.model.action_out_proj)  # one velocity per Euler step
+    vlm = policy.model.vlm_with_expert.get_vlm_model()
+    vision = Counter(vlm.vision_model)
+    tokens = []  # the image tokens the VLM produced, to replay FASA independently
+    vlm.connector.register_forward_hook(lambda m, i, out: tokens.append(out.detach().float().mean(dim=1)))
+    batches = smol_episode(6 * SMOL_ACTION_STEPS)
+    _, calls = rollout(fasa, batches, euler)
+
+    steps = [record.decision.steps for record in fasa.records]
+    assert len(steps) == 6 and chunk_calls(calls) == steps == [r.denoiser_calls for r in fasa.records]
+    assert len(set(steps)) > 1, "FASA should vary the step count over this episode"
+    assert [i for i, c in enumerate(calls) if c] == list(range(0, len(batches), SMOL_ACTION_STEPS))
+    assert vision.calls == 6  # one vision-encoder forward per chunk, none for FASA
+
+    controller = FASAController(FASAConfig(base_steps=10))
+    for record, feature, batch in zip(fasa.records, tokens, batches[::SMOL_ACTION_STEPS], strict=True):
+        expected = controller.step(
+            Feedback(qpos=batch["observation.state"].numpy(), qvel=np.zeros(1), vision=feature.numpy())
+        )
+        assert record.decision.steps == expected.steps
+        if expected.delta_vision is not None:
+            assert record.decision.delta_vision == pytest.approx(expected.delta_vision)
+    assert policy.config.num_steps == 10  # LeRobot's own setting again outside the wrapper's calls
+    assert no_hooks_left(policy.model, "embed_prefix", "sample_actions", "denoise_step")
+
+
+@pytest.mark.parametrize("steps", [3])
+def test_smolvla_equals_lerobot_at_a_fixed_step_count(smolvlm, steps):
+    source = smolvla_policy(smolvlm, steps=10)
+    reference = same_weights(smolvla_policy(smolvlm, steps=steps, seed=1), source)  # config.num_steps: documented
+    fasa = FASALeRobotPolicy(source, fixed(10, steps))
+    batches = smol_episode(2 * SMOL_ACTION_STEPS, seed=4)
+
+    torch.manual_seed(321)
+    ours, our_calls = rollout(fasa, batches, Counter(source.model.action_out_proj))
+    torch.manual_seed(321)
+    theirs, their_calls = rollout(reference, batches, Counter(reference.model.action_out_proj))
+    assert our_calls == their_calls and chunk_calls(our_calls) == [steps] * 2
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.equal(a, b)
+    torch.manual_seed(8)
+    chunk = fasa.predict_action_chunk(dict(batches[0]))
+    torch.manual_seed(8)
+    assert torch.equal(chunk, reference.predict_action_chunk(dict(batches[0])))
+    assert chunk.shape == (1, SMOL_CHUNK, ACTION_DIM)
+
+
+def test_smolvla_action_queue_and_fallback(smolvlm):
+    wrapped_policy, bare = smolvla_policy(smolvlm), smolvla_policy(smolvlm)
+    fasa = FASALeRobotPolicy(wrapped_policy)
+    ours, theirs = Counter(wrapped_policy.model.action_out_proj), Counter(bare.model.action_out_proj)
+    for t, batch in enumerate(smol_episode(2 * SMOL_ACTION_STEPS)):
+        fasa.select_action(dict(batch), force=np.ones(3))
+        bare.select_action(dict(batch))
+        assert bool(ours.take()) == bool(theirs.take()) == (t % SMOL_ACTION_STEPS == 0)
+        expected = SMOL_ACTION_STEPS - 1 - t % SMOL_ACTION_STEPS
+        assert len(wrapped_policy._queues["action"]) == len(bare._queues["action"]) == expected
+    before = (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max)
+    fasa.select_action(smol_episode(1)[0], force=np.array([1.0, math.nan, 1.0]))
+    assert fasa.last.decision.fallback and ours.take() == fasa.last.steps == 10
+    assert (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max) == before
+    fasa.reset()
+    assert len(wrapped_policy._queues["action"]) == 0 and fasa.controller.t == 0
