@@ -481,3 +481,104 @@ def test_smolvla_action_queue_and_fallback(smolvlm):
     assert (fasa.controller.t, fasa.controller.s_min, fasa.controller.s_max) == before
     fasa.reset()
     assert len(wrapped_policy._queues["action"]) == 0 and fasa.controller.t == 0
+
+
+# ---------------------------------------------------------------- pi0 / pi0.5, with a stand-in backbone
+# LeRobot 0.4.4 builds pi0's and pi0.5's PaliGemma (2B + 300M parameters, no smaller variant) only with its
+# own transformers fork (`lerobot[pi]`, a git branch: not on PyPI), which PI0Pytorch checks for. These tests
+# put a small stand-in where PaliGemma goes and keep the rest LeRobot's own: PI0Policy / PI05Policy with
+# their queues, image preprocessing, embed_prefix, embed_suffix, denoise_step and sample_actions' Euler loop.
+
+
+class StandInPaliGemma(torch.nn.Module):
+    """Stands where PaliGemmaWithExpertModel goes: patch embedding, token embedding, prefix-to-suffix mixing."""
+
+    def __init__(self, vlm_config, action_expert_config, *args, **kwargs):
+        from types import SimpleNamespace
+
+        super().__init__()
+        width, expert = vlm_config.width, action_expert_config.width
+        self.patches = torch.nn.Conv2d(3, width, kernel_size=8, stride=8)
+        self.tokens = torch.nn.Embedding(64, width)
+        self.mix, self.out = torch.nn.Linear(width, expert), torch.nn.Linear(expert, expert)
+        self.paligemma = SimpleNamespace(language_model=SimpleNamespace(config=SimpleNamespace()))
+        self.gemma_expert = SimpleNamespace(model=SimpleNamespace(config=SimpleNamespace()))
+
+    def embed_image(self, image):
+        return self.patches(image).flatten(2).transpose(1, 2)
+
+    def embed_language_tokens(self, tokens):
+        return self.tokens(tokens)
+
+    def forward(self, attention_mask=None, position_ids=None, past_key_values=None, inputs_embeds=None, **kwargs):
+        prefix, suffix = inputs_embeds
+        if suffix is None:  # the prefix pass: its 'KV cache' is the pooled prefix
+            return [prefix, None], self.mix(prefix.mean(dim=1, keepdim=True))
+        return [None, torch.tanh(self.out(suffix + past_key_values))], None
+
+
+@pytest.fixture
+def stand_in_pi(monkeypatch):
+    import sys
+    import types
+
+    from lerobot.policies.pi0 import modeling_pi0
+    from lerobot.policies.pi05 import modeling_pi05
+
+    check = types.ModuleType("transformers.models.siglip.check")
+    check.check_whether_transformers_replace_is_installed_correctly = lambda: True
+    monkeypatch.setitem(sys.modules, "transformers.models.siglip.check", check)
+    for module in (modeling_pi0, modeling_pi05):
+        tiny = module.GemmaConfig(width=16, depth=1, mlp_dim=32, num_heads=1, num_kv_heads=1, head_dim=16)
+        monkeypatch.setattr(module, "PaliGemmaWithExpertModel", StandInPaliGemma)
+        monkeypatch.setattr(module, "get_gemma_config", lambda variant, tiny=tiny: tiny)
+
+
+def pi_policy(variant, steps=10, seed=0):
+    if variant == "pi0":
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config as Config
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy
+    else:
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config as Config
+        from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy
+    torch.manual_seed(seed)
+    config = Config(
+        input_features={
+            CAMERA: PolicyFeature(type=FeatureType.VISUAL, shape=IMAGE),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        chunk_size=SMOL_CHUNK,
+        n_action_steps=SMOL_ACTION_STEPS,
+        max_state_dim=8,
+        max_action_dim=8,
+        image_resolution=IMAGE[1:],
+        num_inference_steps=steps,
+    )
+    return Policy(config).eval()
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+def test_pi_flow_steps_follow_fasa_and_equal_lerobot(stand_in_pi, variant):
+    policy = pi_policy(variant)
+    fasa = FASALeRobotPolicy(policy)
+    assert fasa.kind == "pi0" and fasa.base_steps == 10
+    euler, images = Counter(policy.model.action_out_proj), Counter(policy.model.paligemma_with_expert.patches)
+    batches = smol_episode(5 * SMOL_ACTION_STEPS)
+    _, calls = rollout(fasa, batches, euler)
+    steps = [record.decision.steps for record in fasa.records]
+    assert len(steps) == 5 and chunk_calls(calls) == steps == [r.denoiser_calls for r in fasa.records]
+    assert len(set(steps)) > 1 and images.calls == 5  # one image embedding per chunk
+    assert no_hooks_left(policy.model, "embed_prefix", "sample_actions", "denoise_step")
+
+    # At a fixed step count: LeRobot's own select_action with config.num_inference_steps (documented) set.
+    reference = same_weights(pi_policy(variant, steps=4, seed=1), policy)
+    fixed_fasa = FASALeRobotPolicy(policy, fixed(10, 4))
+    fixed_fasa.reset()
+    torch.manual_seed(11)
+    ours, our_calls = rollout(fixed_fasa, batches[:6], euler)
+    torch.manual_seed(11)
+    theirs, their_calls = rollout(reference, batches[:6], Counter(reference.model.action_out_proj))
+    assert our_calls == their_calls and chunk_calls(our_calls) == [4, 4]
+    for a, b in zip(ours, theirs, strict=True):
+        assert torch.equal(a, b)
