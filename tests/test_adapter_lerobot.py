@@ -7,9 +7,11 @@ built in place). Step counts are proven by counting the denoiser's forwards with
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+if importlib.util.find_spec("lerobot") is not None:  # only in LeRobot's venv: the main suite keeps its env
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before lerobot loads huggingface_hub
 
 import math  # noqa: E402
 
