@@ -160,11 +160,8 @@ class _DeferredSteps:
 
     __int__ = __index__
 
-    def __rtruediv__(self, other: float) -> float:
+    def __rtruediv__(self, other: float) -> float:  # dt = -1.0 / num_steps
         return other / self.__index__()
-
-    def __truediv__(self, other: float) -> float:
-        return self.__index__() / other
 
 
 class _DiffusionDriver:
