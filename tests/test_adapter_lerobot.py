@@ -307,6 +307,38 @@ def test_diffusion_without_images_uses_the_environment_state():
     )
 
 
+def test_diffusion_two_cameras_with_their_own_encoders():
+    cameras = ("observation.images.left", "observation.images.right")
+    torch.manual_seed(0)
+    config = DiffusionConfig(
+        input_features={
+            **{key: PolicyFeature(type=FeatureType.VISUAL, shape=IMAGE) for key in cameras},
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        horizon=8,
+        n_obs_steps=2,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        spatial_softmax_num_keypoints=8,
+        use_separate_rgb_encoder_per_camera=True,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=10,
+    )
+    policy = DiffusionPolicy(config).eval()
+    fasa = FASALeRobotPolicy(policy)
+    outputs = {key: [] for key in cameras}  # each encoder sees (batch x observation steps) frames of its camera
+    for key, encoder in zip(cameras, policy.diffusion.rgb_encoder, strict=True):
+        encoder.register_forward_hook(lambda m, i, out, key=key: outputs[key].append(out[-1].clone()))
+    _, calls = rollout(fasa, observations(2 * N_ACTION_STEPS, images=cameras), Counter(policy.diffusion.unet))
+    assert chunk_calls(calls) == [r.steps for r in fasa.records] and len(fasa.records) == 2
+    # The feature is both cameras' current frames, concatenated: delta_vision is their cosine between chunks.
+    current = [torch.cat([outputs[key][i] for key in cameras]) for i in range(2)]
+    expected = -float(torch.nn.functional.cosine_similarity(current[0], current[1], dim=0))
+    assert fasa.records[1].decision.delta_vision == pytest.approx(expected, abs=1e-6)
+
+
 def test_wrapper_refuses_what_it_cannot_run():
     policy = diffusion_policy("DDIM", steps=10)
     with pytest.raises(ValueError, match="base_steps=16 differs from the policy's K=10"):
