@@ -19,3 +19,4 @@ for task in ${TASKS[@]}; do
   $FASA eval --task "$task" --policy "checkpoints/$task" --sampler ddim --base-steps 16 --episodes "$episodes" \
     --workers "$WORKERS" --modes "${MODES[@]}" --out "$OUT/$task-ddim-16-probe"
 done
+$FASA report results/eval/*/ "$OUT"/*/ --out results/report --readme README.md --doc docs/reproduction.md

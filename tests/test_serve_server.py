@@ -358,6 +358,7 @@ def test_loadtest_drives_robots_and_writes_its_report(served, tmp_path):
         (["serve", "--policy", "/nonexistent/policy"], "no policy checkpoint"),
         (["serve", "--policy", str(POLICY), "--mode", "turbo"], "unknown mode 'turbo'"),
         (["serve", "--policy", str(POLICY), "--mode", "static-match"], "static-N instead"),
+        (["serve", "--policy", str(POLICY), "--mode", "probe[min=4]"], "does not run the denoiser-consistency probe"),
         (["serve", "--policy", str(POLICY), "--max-batch", "0"], "--max-batch and --max-message-bytes must be >= 1"),
         (["serve", "--policy", str(POLICY), "--base-steps", "200"], "exceeds the policy's 100 train timesteps"),
         (["loadtest", "--clients", "0"], "need --clients >= 1"),

@@ -134,6 +134,23 @@ class FASARuntime:
         self.controller.reset()
         self.requests = 0
 
+    def decide(self, observation: Any, force: np.ndarray | None = None) -> tuple[Encoding, Decision, dict[str, float]]:
+        """A request's first half: the policy's encoder once, then the controller's decision; counts the request.
+
+        Returns the encoding, the decision and the milliseconds in ``encode`` and ``controller``.
+        :meth:`act` samples next; a server that batches requests samples elsewhere.
+        """
+        clock = time.perf_counter
+        self.requests += 1
+        start = clock()
+        encoding = self.policy.encode(observation)
+        encoded = clock()
+        decision = self.controller.step(
+            Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
+        )
+        timing = {"encode": (encoded - start) * 1e3, "controller": (clock() - encoded) * 1e3}
+        return encoding, decision, timing
+
     def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None) -> ActionResult:
         """One action request: encode, decide the step count, denoise.
 
@@ -146,13 +163,8 @@ class FASARuntime:
         """
         clock = time.perf_counter
         request = self.requests
-        self.requests += 1
         start = clock()
-        encoding = self.policy.encode(observation)
-        encoded = clock()
-        decision = self.controller.step(
-            Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
-        )
+        encoding, decision, timing = self.decide(observation, force)
         decided = clock()
         rewind = _rewinder(generator)
         probe = None
@@ -177,8 +189,7 @@ class FASARuntime:
                 )
         done = clock()
         timing = {
-            "encode": (encoded - start) * 1e3,
-            "controller": (decided - encoded) * 1e3,
+            **timing,
             "denoise": (denoised - decided) * 1e3,
             "retry": (done - denoised) * 1e3,
             "total": (done - start) * 1e3,

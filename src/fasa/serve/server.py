@@ -43,7 +43,6 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.http11 import Request as HttpRequest
 
 from fasa.config import FASAConfig
-from fasa.feedback import Feedback
 from fasa.runtime import FASARuntime
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
 from fasa.serve.protocol import (
@@ -206,25 +205,17 @@ class PolicyService:
         runtime = session.runtime
 
         def prepare() -> tuple[SampleRequest, dict]:
-            clock = time.perf_counter
-            start = clock()
             if request.reset:
                 runtime.reset()
-            encoding = self.policy.encode(self._observation(request))
-            encoded = clock()
-            force = request.force if self.use_force else None
-            decision = runtime.controller.step(
-                Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
-            )
-            decided = clock()
             index = runtime.requests
-            runtime.requests += 1
+            force = request.force if self.use_force else None
+            encoding, decision, timing = runtime.decide(self._observation(request), force)
             context = {
                 "encoding": encoding,
                 "decision": decision,
                 "request": index,
-                "encode_ms": (encoded - start) * 1e3,
-                "controller_ms": (decided - encoded) * 1e3,
+                "encode_ms": timing["encode"],
+                "controller_ms": timing["controller"],
             }
             return SampleRequest(encoding.condition, decision.steps, torch.Generator().manual_seed(seed)), context
 
@@ -482,6 +473,9 @@ def load_service(
     config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), meta["config"].get("num_train_timesteps"))[
         mode
     ]
+    if config.probe_tau is not None:
+        # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
+        raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
     policy = DiffusionPolicy.load(folder)
     policy.use_sampler(sampler, base_steps)
     if trace:
