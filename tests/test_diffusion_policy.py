@@ -153,9 +153,10 @@ def test_a_new_denoiser_is_a_registry_entry(monkeypatch):
     monkeypatch.setitem(registry.DENOISERS, "zero", Zero)
     config = DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, denoiser="zero", num_inference_steps=5)
     policy = DiffusionPolicy(config).eval()
-    assert isinstance(policy.denoiser, Zero) and set(policy.state_dict()) == {"unet.scale", "obs_mean", "obs_std"}
+    # only the U-Net keeps the shipped layout's unet.* names; another denoiser's weights say what they are
+    assert isinstance(policy.denoiser, Zero) and set(policy.state_dict()) == {"denoiser.scale", "obs_mean", "obs_std"}
     assert policy.generate(policy.encode(observation()), 5, torch.Generator().manual_seed(0)).shape == (8, ACT_DIM)
-    with pytest.raises(ValueError, match=r"unknown denoiser 'transformer'; choose one of \['unet1d', 'zero'\]"):
+    with pytest.raises(ValueError, match=r"unknown denoiser 'transformer'; choose one of \['dit', 'unet1d', 'zero'\]"):
         DiffusionPolicy(DiffusionPolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, denoiser="transformer"))
 
 
@@ -163,9 +164,9 @@ def test_an_unknown_objective_in_a_checkpoint_is_a_clear_error(tmp_path):
     small_policy().save(tmp_path / "ck")
     config = tmp_path / "ck" / "config.json"
     meta = json.loads(config.read_text())
-    meta["config"]["objective"] = "flow"
+    meta["config"]["objective"] = "consistency"
     config.write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="unknown objective 'flow'"):
+    with pytest.raises(CheckpointError, match="unknown objective 'consistency'"):
         DiffusionPolicy.load(tmp_path / "ck")
 
 

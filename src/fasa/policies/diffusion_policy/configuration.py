@@ -1,4 +1,4 @@
-"""Configuration of the reference Diffusion Policy (pure Python, no torch)."""
+"""Configuration of a Diffusion Policy family member (pure Python, no torch)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,28 @@ from dataclasses import asdict, dataclass, field
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 """Noise schedules the diffusers schedulers share."""
+
+
+@dataclass(frozen=True)
+class ObjectiveKind:
+    """What the command line needs to know of an objective without loading torch."""
+
+    samplers: tuple[str, ...]
+    """The sampler names its ``sampler()`` takes."""
+    bounded_steps: bool
+    """True where a sampler's step count is bounded by ``num_train_timesteps`` (a discrete noise
+    schedule); False for a continuous-time objective, which any step count integrates."""
+
+
+OBJECTIVE_KINDS: dict[str, ObjectiveKind] = {
+    "ddpm": ObjectiveKind(samplers=("ddpm", "ddim", "dpm"), bounded_steps=True),
+    "flow": ObjectiveKind(samplers=("euler",), bounded_steps=False),
+}
+"""The built-in objectives by their registry names (the objective classes read their sampler
+names from here: one table, which `fasa eval` checks a policy's sampler against before torch loads)."""
+
+SAMPLERS: tuple[str, ...] = tuple(dict.fromkeys(name for kind in OBJECTIVE_KINDS.values() for name in kind.samplers))
+"""Every sampler name some built-in objective takes."""
 
 
 @dataclass
@@ -27,18 +49,38 @@ class DiffusionPolicyConfig:
     num_joints: int = 9
     """Joint positions ``obs[:num_joints]`` and velocities ``obs[num_joints:2*num_joints]``."""
     denoiser: str = "unet1d"
-    """The network, by its name in :data:`fasa.policies.diffusion_policy.registry.DENOISERS`."""
+    """The network, by its name in :data:`fasa.policies.diffusion_policy.registry.DENOISERS`:
+    ``unet1d`` (Chi et al.'s ConditionalUnet1D) or ``dit`` (an RDT-style diffusion transformer)."""
     down_dims: tuple[int, ...] = (64, 128, 256)
+    """unet1d only (as are kernel_size and n_groups)."""
     diffusion_step_embed_dim: int = 64
+    """Width of the sinusoidal step embedding (both denoisers)."""
     kernel_size: int = 5
     n_groups: int = 8
+    dit_width: int = 128
+    """dit only: the token width (as are dit_depth, dit_heads and dit_mlp_ratio)."""
+    dit_depth: int = 4
+    """dit: transformer blocks."""
+    dit_heads: int = 4
+    """dit: attention heads (dit_width must be divisible by them)."""
+    dit_mlp_ratio: int = 4
+    """dit: the MLP's hidden width over dit_width."""
     objective: str = "ddpm"
     """What the network learns and how it is sampled, by its name in
-    :data:`fasa.policies.diffusion_policy.registry.OBJECTIVES`."""
+    :data:`fasa.policies.diffusion_policy.registry.OBJECTIVES`: ``ddpm`` (denoising diffusion)
+    or ``flow`` (flow matching)."""
     num_train_timesteps: int = 100
+    """ddpm only (as are beta_schedule and prediction_type): the noise schedule's levels."""
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
     clip_sample: bool = True
+    """Clamp the sampled chunk to [-1, 1], the range of the controller's actions (the ddpm
+    samplers also clip their x0 estimates in the loop)."""
+    flow_time_alpha: float = 1.5
+    """flow only: training times are t = 0.001 + 0.999 * Beta(flow_time_alpha, 1), as pi0 draws
+    them (1.5: weighted toward the noisy end, t = 1); 1.0 draws t uniformly."""
+    sampler: str = "ddpm"
+    """The policy's own sampler (one of its objective's), with which ``num_inference_steps`` is its baseline."""
     num_inference_steps: int = 100
     """K: the policy's own fixed step count (the baseline FASA is compared with)."""
     delta_action_dims: int = 3
@@ -75,11 +117,17 @@ class DiffusionPolicyConfig:
                 raise ValueError(f"{name} must be a registry name, got {getattr(self, name)!r}")
         if self.num_joints < 1:
             raise ValueError(f"num_joints must be >= 1, got {self.num_joints=}")
-        if not self.down_dims or min(self.down_dims) < 1:
-            raise ValueError(f"down_dims must be positive channel widths, got {self.down_dims=}")
-        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
-            # an odd kernel with padding kernel_size // 2 keeps the horizon's length
-            raise ValueError(f"kernel_size must be odd and >= 1, got {self.kernel_size=}")
+        if self.denoiser == "unet1d":
+            self._check_unet()
+        elif self.denoiser == "dit":
+            self._check_dit()
+        kind = OBJECTIVE_KINDS.get(self.objective)
+        if kind is not None and self.sampler not in kind.samplers:
+            raise ValueError(
+                f"sampler must be one of {kind.samplers} for the {self.objective!r} objective, got {self.sampler=}"
+            )
+        if not self.flow_time_alpha > 0:
+            raise ValueError(f"flow_time_alpha must be > 0 (1.0: uniform times), got {self.flow_time_alpha=}")
         if self.diffusion_step_embed_dim < 4 or self.diffusion_step_embed_dim % 2:
             raise ValueError(f"diffusion_step_embed_dim must be even and >= 4, got {self.diffusion_step_embed_dim=}")
         if self.num_train_timesteps < 1:
@@ -136,21 +184,47 @@ class DiffusionPolicyConfig:
                 f"act_horizon must fit after the observed steps, got {self.act_horizon=} "
                 f"with {self.obs_horizon=}, {self.pred_horizon=}"
             )
-        # Three down blocks halve the horizon twice (the last block does not downsample).
-        factor = 2 ** (len(self.down_dims) - 1)
-        if self.pred_horizon % factor:
-            raise ValueError(
-                f"pred_horizon must be divisible by {factor} for {self.down_dims=}, got {self.pred_horizon=}"
-            )
-        if any(d % self.n_groups for d in self.down_dims):
-            raise ValueError(f"every down_dim must be divisible by n_groups, got {self.down_dims=}, {self.n_groups=}")
+        if self.denoiser == "unet1d":
+            # Three down blocks halve the horizon twice (the last block does not downsample).
+            factor = 2 ** (len(self.down_dims) - 1)
+            if self.pred_horizon % factor:
+                raise ValueError(
+                    f"pred_horizon must be divisible by {factor} for {self.down_dims=}, got {self.pred_horizon=}"
+                )
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type=}")
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps=}")
+        if self.max_steps is not None and self.num_inference_steps > self.max_steps:
             raise ValueError(
                 f"need 1 <= num_inference_steps <= num_train_timesteps, got {self.num_inference_steps=}, "
                 f"{self.num_train_timesteps=}"
             )
+
+    def _check_unet(self) -> None:
+        if not self.down_dims or min(self.down_dims) < 1:
+            raise ValueError(f"down_dims must be positive channel widths, got {self.down_dims=}")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            # an odd kernel with padding kernel_size // 2 keeps the horizon's length
+            raise ValueError(f"kernel_size must be odd and >= 1, got {self.kernel_size=}")
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(f"every down_dim must be divisible by n_groups, got {self.down_dims=}, {self.n_groups=}")
+
+    def _check_dit(self) -> None:
+        if self.dit_depth < 1 or self.dit_heads < 1 or self.dit_mlp_ratio < 1:
+            raise ValueError(
+                f"dit_depth, dit_heads and dit_mlp_ratio must be >= 1, got {self.dit_depth=}, {self.dit_heads=}, "
+                f"{self.dit_mlp_ratio=}"
+            )
+        if self.dit_width < 1 or self.dit_width % self.dit_heads:
+            raise ValueError(f"dit_width must be a multiple of dit_heads, got {self.dit_width=}, {self.dit_heads=}")
+
+    @property
+    def max_steps(self) -> int | None:
+        """The most steps a sampler may take: num_train_timesteps for a discrete noise schedule,
+        None (no bound) for a continuous-time objective such as flow matching."""
+        kind = OBJECTIVE_KINDS.get(self.objective)
+        return None if kind is not None and not kind.bounded_steps else self.num_train_timesteps
 
     @property
     def uses_images(self) -> bool:

@@ -1,6 +1,9 @@
-"""The reference Diffusion Policy, implementing :class:`fasa.runtime.FASAPolicy`.
+"""The Diffusion Policy family, implementing :class:`fasa.runtime.FASAPolicy`.
 
-The policy composes its parts and conditions the denoiser; each part is its own module:
+The policy composes its parts and conditions the denoiser; each part is its own module, and
+the three policy classes differ only in the two parts the config names: Chi et al.'s Diffusion
+Policy (``unet1d`` + ``ddpm``), the RDT-style transformer (``dit`` + ``ddpm`` predicting the
+clean sample) and the flow-matching policy (``dit`` + ``flow``):
 
 * :mod:`~fasa.policies.normalization`: the observation's normalization;
 * :mod:`~fasa.policies.diffusion_policy.vision`: the image encoder of a visuomotor policy;
@@ -48,7 +51,6 @@ POLICY_NAME = "diffusion_policy"
 """The ``policy`` entry of this policy's config.json."""
 
 STORED_NAMES = {
-    "denoiser.": "unet.",
     "normalizer.mean": "obs_mean",
     "normalizer.std": "obs_std",
     "completion.head.": "state_head.",
@@ -58,6 +60,8 @@ STORED_NAMES = {
 }
 """How the parts' tensors are named in model.safetensors: the layout of the checkpoints
 shipped before the policy was split into parts, which must keep loading as they are."""
+UNET_STORED_NAMES = STORED_NAMES | {"denoiser.": "unet."}
+"""A U-Net's weights are stored as ``unet.*`` (that layout); another denoiser's as ``denoiser.*``."""
 
 
 class Conditioning(NamedTuple):
@@ -108,17 +112,19 @@ class DiffusionPolicy(nn.Module):
             if config.state_completion is not None
             else None
         )
-        keep_key_names(self, STORED_NAMES)
+        keep_key_names(self, UNET_STORED_NAMES if config.denoiser == "unet1d" else STORED_NAMES)
         # a loaded checkpoint's config.json entries besides the config (training record, fasa_stats)
         self.extra: dict = {}
-        self.use_sampler("ddpm", config.num_inference_steps)
+        self.use_sampler(config.sampler, config.num_inference_steps)
         self._traced = None
 
     # -- sampling ---------------------------------------------------------------------
     def use_sampler(self, name: str, base_steps: int) -> None:
-        """Sample with scheduler ``name`` (ddpm, ddim, dpm) at ``base_steps`` by default."""
-        if not 1 <= base_steps <= self.config.num_train_timesteps:
-            raise ValueError(f"base_steps must be in [1, {self.config.num_train_timesteps}], got {base_steps=}")
+        """Sample with sampler ``name`` at ``base_steps`` by default: one of the objective's
+        (ddpm, ddim, dpm for the ddpm objective; euler for flow)."""
+        limit = self.objective.max_steps
+        if base_steps < 1 or (limit is not None and base_steps > limit):
+            raise ValueError(f"base_steps must be in [1, {limit if limit is not None else 'any'}], got {base_steps=}")
         self.sampler_name = name
         self.sampler = self.objective.sampler(name)
         self.base_steps = base_steps
