@@ -2,8 +2,9 @@
 
 The manifest records how the policy was made (the data and training commands, the
 demonstrations, iterations and wall time on the training machine) and its baseline success
-rate: success_once over EPISODES episodes at the policy's own 100 DDPM steps, on env seeds
-from 1000 on, which training never used (demonstrations are planned from seed 0 upward).
+rate: success_once over EPISODES episodes with the policy's own sampler and K (the U-Net's 100
+DDPM steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps), on env seeds from 1000 on,
+which training never used (demonstrations are planned from seed 0 upward).
 """
 
 from __future__ import annotations
@@ -29,8 +30,10 @@ class ShipArgs:
     """state, or rgb for a visuomotor policy (as given to `fasa train`)."""
     image_size: int = 64
     """Camera size of an rgb policy."""
+    policy_class: str = "unet"
+    """unet, dit or flow (as given to `fasa train`): a class other than unet ships as TASK-CLASS."""
     run: Path | None = None
-    """Training run folder; default that of `fasa train` with the same task and obs mode."""
+    """Training run folder; default that of `fasa train` with the same task, obs mode and policy class."""
     dest: Path = Path("checkpoints")
     episodes: int = 100
     seed: int = 1000
@@ -48,11 +51,25 @@ class ShipArgs:
             raise UsageError(f"--image-size must be >= 16, got {self.image_size}")
         if self.episodes < 1 or self.workers < 1:
             raise UsageError(f"--episodes and --workers must be >= 1, got {self.episodes}, {self.workers}")
+        from fasa.train import POLICY_CLASSES
+
+        if self.policy_class not in POLICY_CLASSES:
+            raise UsageError(f"--policy-class must be one of {tuple(POLICY_CLASSES)}, got {self.policy_class!r}")
 
 
 RGB_TRAIN_FLAGS = ("vision_feature_dim", "random_shift", "privileged_weight")
 """TrainArgs of an rgb run that its manifest's train command always repeats (older runs lack some)."""
-STATED_TRAIN_FLAGS = ("task", "obs_mode", "image_size", "iterations", "batch_size", "threads", "demos", "out")
+STATED_TRAIN_FLAGS = (
+    "task",
+    "obs_mode",
+    "image_size",
+    "policy_class",
+    "iterations",
+    "batch_size",
+    "threads",
+    "demos",
+    "out",
+)
 """TrainArgs the train command states anyway, or that name this machine's folders."""
 
 
@@ -75,10 +92,32 @@ def train_flags(train_args: dict, rgb: bool) -> str:
     return "".join(flags)
 
 
+def describe_denoiser(config: dict) -> str:
+    """The denoiser and, for a class other than the reference U-Net, its objective."""
+    if config.get("denoiser", "unet1d") == "unet1d" and config.get("objective", "ddpm") == "ddpm":
+        return "ConditionalUnet1D"
+    if config.get("denoiser") == "dit":
+        network = (
+            f"DiT ({config.get('dit_depth', 4)} blocks, width {config.get('dit_width', 128)}, "
+            f"{config.get('dit_heads', 4)} heads; adaLN-Zero + cross-attention to the frames, RMSNorm, QK-norm)"
+        )
+    else:
+        network = "ConditionalUnet1D"
+    if config.get("objective", "ddpm") == "flow":
+        alpha = config.get("flow_time_alpha", 1.5)
+        times = "t uniform" if alpha == 1 else f"t = 0.001 + 0.999 Beta({alpha}, 1) as pi0"
+        objective = f"flow matching (velocity noise - actions, {times})"
+    else:
+        objective = f"DDPM predicting the {'noise' if config.get('prediction_type') == 'epsilon' else 'clean sample'}"
+        objective += f", {config.get('beta_schedule')}"
+    return f"{network}, {objective}"
+
+
 def describe_policy(config: dict, training: dict) -> str:
     """One line for the manifest: what the policy sees and how its parts were made."""
+    denoiser = describe_denoiser(config)
     if not config.get("image_size"):
-        return "diffusion_policy (state), ConditionalUnet1D, EMA weights, fp16 storage"
+        return f"diffusion_policy (state), {denoiser}, EMA weights, fp16 storage"
     side = config["image_size"]
     pooling = (
         f"{config['encoder_keypoints']} spatial-softmax keypoints" if config.get("encoder_keypoints") else "flatten"
@@ -89,20 +128,23 @@ def describe_policy(config: dict, training: dict) -> str:
         return (
             f"diffusion_policy (rgb {side}x{side} + state), {encoder}; a linear head estimates the "
             f"{completion.count(-1)} state dims only the camera shows ({completion.count(-2)} more follow from them) "
-            f"for the frozen ConditionalUnet1D of {training.get('state_policy')}; EMA weights, fp16 storage"
+            f"for the frozen {denoiser} of {training.get('state_policy')}; EMA weights, fp16 storage"
         )
-    return f"diffusion_policy (rgb {side}x{side} + state), {encoder}, ConditionalUnet1D, EMA weights, fp16 storage"
+    return f"diffusion_policy (rgb {side}x{side} + state), {encoder}, {denoiser}, EMA weights, fp16 storage"
 
 
 def ship(args: ShipArgs) -> Path:
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
 
-    trained = TrainArgs(task=args.task, obs_mode=args.obs_mode, image_size=args.image_size)
+    trained = TrainArgs(
+        task=args.task, obs_mode=args.obs_mode, image_size=args.image_size, policy_class=args.policy_class
+    )
     run = Path(args.run) if args.run is not None else trained.run_dir
     rgb = args.obs_mode == "rgb"
-    name = f"{args.task}-rgb{args.image_size}" if rgb else args.task
+    name = trained.name
     mode_flags = f" --obs-mode rgb --image-size {args.image_size}" if rgb else ""
+    class_flag = f" --policy-class {args.policy_class}" if args.policy_class != "unet" else ""
     exported = run / "policy"
     if not (exported / WEIGHTS_FILE).is_file():
         hint = "check --run" if args.run is not None else f"run `fasa train --task {args.task}` first, or pass --run"
@@ -113,6 +155,12 @@ def ship(args: ShipArgs) -> Path:
         raise UsageError(f"{exported} was trained on {training.get('task')!r}, not {args.task!r}")
     if training.get("obs_mode", "state") != args.obs_mode:
         raise UsageError(f"{exported} is a {training.get('obs_mode', 'state')} policy, not {args.obs_mode}")
+    if training.get("policy_class", "unet") != args.policy_class:
+        raise UsageError(
+            f"{exported} is a {training.get('policy_class', 'unet')} policy, not {args.policy_class} "
+            "(pass its own --policy-class)"
+        )
+    sampler, steps = meta["config"].get("sampler", "ddpm"), meta["config"].get("num_inference_steps", 100)
     size = (exported / WEIGHTS_FILE).stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
         raise UsageError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")
@@ -122,10 +170,10 @@ def ship(args: ShipArgs) -> Path:
     for file in (WEIGHTS_FILE, CONFIG_FILE):
         shutil.copyfile(exported / file, target / file)
 
-    out = Path(args.results) / f"{name}-ddpm-100"
+    out = Path(args.results) / f"{name}-{sampler}-{steps}"
     eval_command = (
         f"fasa eval --task {args.task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
-        f"--sampler ddpm --base-steps 100 --policy {target} --out {out}"
+        f"--sampler {sampler} --base-steps {steps} --policy {target} --out {out}"
     )
     summary = evaluate(
         EvalArgs(
@@ -133,8 +181,8 @@ def ship(args: ShipArgs) -> Path:
             modes=("baseline",),
             episodes=args.episodes,
             seed=args.seed,
-            sampler="ddpm",
-            base_steps=100,
+            sampler=sampler,
+            base_steps=steps,
             policy=target,
             out=out,
             workers=args.workers,
@@ -154,11 +202,13 @@ def ship(args: ShipArgs) -> Path:
                 f"{planning.get('request', {}).get('num_demos', 100)}{mode_flags}"
             ),
             "train": (
-                f"fasa train --task {args.task}{mode_flags} --iterations {train_args['iterations']} "
+                f"fasa train --task {args.task}{mode_flags}{class_flag} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
                 + train_flags(train_args, rgb)
             ),
-            "ship": f"fasa ship --task {args.task}{mode_flags} --episodes {args.episodes} --seed {args.seed}",
+            "ship": (
+                f"fasa ship --task {args.task}{mode_flags}{class_flag} --episodes {args.episodes} --seed {args.seed}"
+            ),
             "baseline_eval": eval_command,
         },
         "demonstrations": training.get("demonstrations"),
@@ -174,8 +224,8 @@ def ship(args: ShipArgs) -> Path:
         "train_machine": "2-core x86-64 CPU, no GPU",
         "weights_bytes": size,
         "baseline": {
-            "sampler": "ddpm",
-            "steps": 100,
+            "sampler": sampler,
+            "steps": steps,
             "episodes": baseline["episodes"],
             "env_seeds": [args.seed, args.seed + args.episodes - 1],
             "success_once": baseline["success_rate"],

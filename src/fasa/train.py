@@ -1,4 +1,10 @@
-"""`fasa train`: train the reference Diffusion Policy on motion-planned demonstrations, on a CPU.
+"""`fasa train`: train a Diffusion Policy on motion-planned demonstrations, on a CPU.
+
+``--policy-class`` picks one of the family (:data:`POLICY_CLASSES`): ``unet``, the reference
+Diffusion Policy; ``dit``, an RDT-style diffusion transformer; ``flow``, the same transformer
+trained by flow matching. The three share everything else (windows, normalization, encoders,
+checkpoint format, tracing, the FASA policy); the options after ``--policy-class`` override
+its preset.
 
 :func:`train` runs the steps of :mod:`fasa.policies.diffusion_policy.training` in order:
 load the demonstrations, build the model variant the arguments ask for, optimize (with
@@ -22,6 +28,24 @@ from fasa.data.demos import demo_dir, rgb_demo_dir
 from fasa.errors import UsageError
 
 STATE_FILE = "state.safetensors"
+
+POLICY_CLASSES: dict[str, dict] = {
+    "unet": {},
+    "dit": {
+        "denoiser": "dit",
+        "objective": "ddpm",
+        "prediction_type": "sample",
+        "beta_schedule": "squaredcos_cap_v2",
+        "sampler": "dpm",
+        "num_inference_steps": 5,
+    },
+    "flow": {"denoiser": "dit", "objective": "flow", "sampler": "euler", "num_inference_steps": 10},
+}
+"""The DiffusionPolicyConfig fields each ``--policy-class`` sets (``unet``: the defaults, Chi et
+al.'s U-Net predicting the noise, 100 DDPM steps). ``dit`` follows RDT's diffusion recipe: the
+clean sample predicted, the squaredcos_cap_v2 schedule, DPM-Solver++ at RDT's own 5 steps.
+``flow`` follows pi0 / Evo-1: the transformer as the action head, velocity predicted, Euler
+steps (K = 10)."""
 
 
 @dataclass(frozen=True)
@@ -47,8 +71,29 @@ class TrainArgs:
     ema_power: float = 0.75
     """EMA decay after n steps: min(ema_max, 1 - (1 + n) ** -ema_power)."""
     ema_max: float = 0.9999
+    policy_class: str = "unet"
+    """unet (Diffusion Policy: ConditionalUnet1D, DDPM, K = 100), dit (RDT-style diffusion
+    transformer: DDPM predicting the clean sample, DPM-Solver++, K = 5) or flow (the transformer
+    trained by flow matching, Euler, K = 10); the options below override the class's preset."""
+    denoiser: str | None = None
+    """unet1d or dit; default the policy class's (flow on the U-Net: --policy-class flow --denoiser unet1d)."""
+    sampler: str | None = None
+    """The policy's own sampler (its baseline's): ddpm, ddim or dpm for a diffusion class, euler for flow;
+    default the class's."""
+    base_steps: int | None = None
+    """K, the policy's own step count with its sampler; default the class's (100, 5, 10)."""
+    prediction_type: str | None = None
+    """Diffusion classes: epsilon or sample; default the class's (unet: epsilon, dit: sample)."""
     down_dims: tuple[int, ...] = (64, 128, 256)
     """U-Net channel widths (64, 128, 256 is ManiSkill3's baseline)."""
+    dit_width: int = 128
+    """Transformer token width (dit and flow)."""
+    dit_depth: int = 4
+    """Transformer blocks."""
+    dit_heads: int = 4
+    """Attention heads."""
+    flow_time_alpha: float = 1.5
+    """flow: training times t = 0.001 + 0.999 * Beta(ALPHA, 1) (pi0's 1.5 weights the noisy end; 1.0: uniform)."""
     obs_mode: str = "state"
     """state, or rgb: a visuomotor policy on the camera frames of `fasa data --obs-mode rgb`
     (its conv encoder trains with the denoiser; use a smaller --batch-size, e.g. 64)."""
@@ -107,16 +152,60 @@ class TrainArgs:
             raise UsageError(f"TrainArgs.from_state_policy builds an rgb policy; got {self.obs_mode=}")
         if self.threads is not None and self.threads < 1:
             raise UsageError(f"TrainArgs.threads must be >= 1 (or unset), got {self.threads=}")
+        if self.policy_class not in POLICY_CLASSES:
+            raise UsageError(f"TrainArgs.policy_class must be one of {tuple(POLICY_CLASSES)}, got {self.policy_class=}")
+        if self.denoiser is not None and self.denoiser not in ("unet1d", "dit"):
+            raise UsageError(f"TrainArgs.denoiser must be 'unet1d' or 'dit', got {self.denoiser=}")
+        if self.prediction_type is not None and POLICY_CLASSES[self.policy_class].get("objective") == "flow":
+            raise UsageError(
+                f"TrainArgs.prediction_type is for diffusion (flow predicts a velocity), got {self.prediction_type=}"
+            )
+        self._check_policy_fields()
+
+    def _check_policy_fields(self) -> None:
+        """The policy fields, checked by the config itself on placeholder shapes (before any data loads)."""
+        from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
+
+        try:
+            DiffusionPolicyConfig(obs_dim=64, act_dim=4, down_dims=self.down_dims, **self.policy_fields())
+        except ValueError as error:
+            raise UsageError(f"TrainArgs (--policy-class {self.policy_class}): {error}") from None
+
+    def policy_fields(self) -> dict:
+        """The DiffusionPolicyConfig fields of the policy class, with the overrides given.
+
+        The transformer's and flow's own fields are set only where they are used, so a U-Net's
+        config is the one the unet class has always written."""
+        fields = dict(POLICY_CLASSES[self.policy_class])
+        overrides = {
+            "denoiser": self.denoiser,
+            "sampler": self.sampler,
+            "num_inference_steps": self.base_steps,
+            "prediction_type": self.prediction_type,
+        }
+        fields |= {key: value for key, value in overrides.items() if value is not None}
+        if fields.get("denoiser") == "dit":
+            fields |= {"dit_width": self.dit_width, "dit_depth": self.dit_depth, "dit_heads": self.dit_heads}
+        if fields.get("objective") == "flow":
+            fields["flow_time_alpha"] = self.flow_time_alpha
+        return fields
 
     def to_json(self) -> dict:
         """The args as args.json stores them (paths as strings, tuples as lists)."""
         return json.loads(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}))
 
     @property
+    def name(self) -> str:
+        """TASK, with -rgbSIZE for a visuomotor policy and -CLASS for a class other than unet:
+        the run folder's name and the shipped checkpoint's."""
+        name = self.task if self.obs_mode == "state" else f"{self.task}-rgb{self.image_size}"
+        return name if self.policy_class == "unet" else f"{name}-{self.policy_class}"
+
+    @property
     def run_dir(self) -> Path:
         if self.out is not None:
             return Path(self.out)
-        return Path("runs/train") / (self.task if self.obs_mode == "state" else f"{self.task}-rgb{self.image_size}")
+        return Path("runs/train") / self.name
 
     @property
     def demo_folder(self) -> Path:

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.evaluate import SAMPLERS, default_base_steps
+from fasa.eval.evaluate import SAMPLERS, check_sampler, default_base_steps, policy_config
 from fasa.eval.modes import is_adaptive, parse_mode
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
@@ -75,7 +75,7 @@ class CalibrateArgs:
     """Recorded episodes: a folder made by `fasa data` (meta.json and the converted .h5/.json), or
     episodes recorded in the same format; default data/demos/TASK."""
     sampler: str = "ddim"
-    """ddpm, ddim or dpm (DPM-Solver++)."""
+    """ddpm, ddim or dpm (DPM-Solver++); euler for a flow policy."""
     base_steps: int | None = None
     """K, the reference's steps; default 100 for ddpm, 16 for ddim and dpm (as `fasa eval`)."""
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
@@ -118,6 +118,7 @@ class CalibrateArgs:
                 f"{'' if folder.parent == DEFAULT_DEMOS_ROOT else f' --root {folder.parent}'}` first"
             )
         require_policy(self.policy_dir)
+        check_sampler(self.policy_dir, policy_config(self.policy_dir), self.sampler)
 
     def _recorded_task(self) -> str | None:
         """The task of the --demos folder: its meta.json's, else its name (`fasa data` writes ROOT/TASK)."""

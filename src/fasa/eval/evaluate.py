@@ -21,13 +21,49 @@ from fasa.errors import UsageError
 from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
 from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
+from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS, SAMPLERS, DiffusionPolicyConfig
 
-SAMPLERS = ("ddpm", "ddim", "dpm")
 
-
-def default_base_steps(sampler: str) -> int:
-    """K when none is given: the policy's trained 100 steps for DDPM, 16 for the fast samplers."""
+def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
+    """K when none is given: the policy's own K with its own sampler (``own``: its sampler and
+    K); otherwise 100 for DDPM (the U-Net's trained steps) and 16 for the fast samplers."""
+    if own is not None and own[0] == sampler:
+        return own[1]
     return 100 if sampler == "ddpm" else 16
+
+
+def policy_config(folder: Path) -> DiffusionPolicyConfig:
+    """The config of the checkpoint in ``folder`` (read without torch), or a UsageError naming the folder."""
+    from fasa.io import read_json_object
+
+    meta = read_json_object(Path(folder) / "config.json")
+    if "policy" not in meta or "config" not in meta:
+        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
+    try:
+        return DiffusionPolicyConfig.from_dict(meta["config"])
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"{folder}/config.json: invalid policy config ({error})") from None
+
+
+def own_sampling(folder: Path) -> tuple[str, int] | None:
+    """The sampler and K a checkpoint names as its own baseline, or None where its config cannot be read
+    (the command then reports the folder when it loads it)."""
+    try:
+        config = policy_config(folder)
+    except Exception:
+        return None
+    return config.sampler, config.num_inference_steps
+
+
+def check_sampler(folder: Path, config: DiffusionPolicyConfig, sampler: str) -> None:
+    """Refuse a sampler the policy's objective does not take (a diffusers scheduler for a flow
+    policy, euler for a diffusion one) in one line, before anything runs."""
+    kind = OBJECTIVE_KINDS.get(config.objective)
+    if kind is not None and sampler not in kind.samplers:
+        raise UsageError(
+            f"--sampler {sampler}: {folder} is a {config.objective} policy, which samples with "
+            f"{', '.join(kind.samplers)}"
+        )
 
 
 @dataclass(frozen=True)
@@ -43,10 +79,13 @@ class EvalArgs:
     """Episode i uses env seed SEED + i (training demonstrations use seeds below 1000)."""
     out: Path | None = None
     """Result folder; default runs/eval/TASK-SAMPLER-K."""
-    sampler: str = "ddpm"
-    """ddpm, ddim or dpm (DPM-Solver++)."""
+    sampler: str | None = None
+    """ddpm, ddim or dpm (DPM-Solver++) for a diffusion policy, euler for a flow policy; default
+    the policy's own (the U-Net's: ddpm)."""
     base_steps: int | None = None
-    """K of the baseline; default 100 (the policy's own) for ddpm, 16 for ddim and dpm."""
+    """K of the baseline; default the policy's own K with its own sampler (the U-Net's 100 DDPM
+    steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps), else 100 for ddpm and 16 for
+    the others."""
     policy: Path | None = None
     """Policy checkpoint folder; default the shipped checkpoints/TASK."""
     workers: int = 1
@@ -54,7 +93,7 @@ class EvalArgs:
     threads: int = 1
     """torch threads per worker."""
     trace: bool | None = None
-    """Sample through a traced, frozen U-Net (same actions, faster), or eagerly (False).
+    """Sample through a traced, frozen denoiser (same actions, faster), or eagerly (False).
     Default: traced for a new run; a resumed run keeps what its run.json records, so the
     latencies inside one run are never mixed."""
 
@@ -64,10 +103,13 @@ class EvalArgs:
         task_spec(self.task)
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
+        own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
+        if self.sampler is None:
+            object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
         if self.sampler not in SAMPLERS:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.base_steps is None:
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler))
+            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         if self.workers < 1 or self.threads < 1:
@@ -103,19 +145,19 @@ EvalArgs.__doc__ = (EvalArgs.__doc__ or "").rstrip() + "\n\nModes (--modes): " +
 
 
 def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
-    """The policy's config.json and its number of train timesteps, checked against the task."""
+    """The policy's config.json and the most steps its sampler may take (None: any), checked
+    against the task and the sampler."""
     from fasa.io import read_json_object
     from fasa.paths import require_policy, where_looked
 
     folder = require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task))
+    config = policy_config(folder)
     meta = read_json_object(folder / "config.json")
-    if "policy" not in meta or "config" not in meta:
-        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
     trained_on = meta.get("training", {}).get("task")
     if trained_on is not None and trained_on != args.task:
         raise UsageError(f"{folder} is a policy for {trained_on}, not {args.task} (pass its own --task)")
-    timesteps = meta["config"].get("num_train_timesteps")
-    return meta, timesteps
+    check_sampler(folder, config, args.sampler)
+    return meta, config.max_steps
 
 
 def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, matched: dict[str, int]) -> list[dict]:
@@ -217,4 +259,13 @@ def evaluate(args: EvalArgs) -> dict:
     return summary
 
 
-__all__ = ["SAMPLERS", "EvalArgs", "default_base_steps", "evaluate", "matched_steps"]
+__all__ = [
+    "SAMPLERS",
+    "EvalArgs",
+    "check_sampler",
+    "default_base_steps",
+    "evaluate",
+    "matched_steps",
+    "own_sampling",
+    "policy_config",
+]

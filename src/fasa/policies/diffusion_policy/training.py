@@ -113,6 +113,7 @@ def build_model(args: TrainArgs, demos: Demonstrations) -> tuple[DiffusionPolicy
         obs_dim=demos.observations[0].shape[1],
         act_dim=demos.actions[0].shape[1],
         down_dims=args.down_dims,
+        **args.policy_fields(),
         image_size=args.image_size if rgb else None,
         vision_feature_dim=args.vision_feature_dim,
         encoder_keypoints=args.encoder_keypoints if rgb else 0,
@@ -309,6 +310,7 @@ def export_policy(
         "training": {
             "task": args.task,
             "obs_mode": args.obs_mode,
+            "policy_class": args.policy_class,
             "demonstrations": len(demos.observations),
             "windows": windows,
             "iterations": args.iterations,
