@@ -180,3 +180,69 @@ def test_dpm_solver_clips_its_x0_prediction_like_ddim():
     x0 = torch.tensor([[[3.0, -0.5, 0.25, -7.0]]])
     clipped = scheduler._threshold_sample(x0)
     torch.testing.assert_close(clipped, x0.clamp(-1.0, 1.0))
+
+
+# -- the other classes of the family: the same policy with another denoiser and objective --------------
+CLASSES = {
+    "dit": dict(denoiser="dit", prediction_type="sample", sampler="dpm", num_inference_steps=5),
+    "flow": dict(denoiser="dit", objective="flow", sampler="euler", num_inference_steps=10),
+    "flow-unet": dict(objective="flow", sampler="euler", num_inference_steps=10, down_dims=(16, 32, 64)),
+}
+
+
+def class_policy(name, seed=0):
+    """A policy of class ``name`` with random (not zero-initialized) weights, as fp16 stores them."""
+    torch.manual_seed(seed)
+    fields = dict(obs_dim=OBS_DIM, act_dim=ACT_DIM, dit_width=32, dit_depth=2) | CLASSES[name]
+    policy = DiffusionPolicy(DiffusionPolicyConfig(**fields), obs_mean=np.zeros(OBS_DIM), obs_std=np.ones(OBS_DIM))
+    with torch.no_grad():
+        for parameter in policy.denoiser.parameters():
+            parameter.copy_(torch.randn_like(parameter).mul(0.2).half().float())
+    return policy.eval()
+
+
+@pytest.mark.parametrize("name", sorted(CLASSES))
+def test_a_class_checkpoint_rebuilds_its_network_and_samples_bit_identical_actions(name, tmp_path):
+    from fasa.policies.diffusion_policy.dit import DiT
+    from fasa.policies.diffusion_policy.objective import DDPMObjective, FlowMatchingObjective
+    from fasa.policies.diffusion_policy.unet import ConditionalUnet1D
+
+    policy = class_policy(name)
+    policy.save(tmp_path / "ck")
+    stored = json.loads((tmp_path / "ck" / "config.json").read_text())["config"]
+    assert {k: stored[k] for k in CLASSES[name] if k != "down_dims"} == {
+        k: v for k, v in CLASSES[name].items() if k != "down_dims"
+    }
+    loaded = DiffusionPolicy.load(tmp_path / "ck")
+    network = DiT if loaded.config.denoiser == "dit" else ConditionalUnet1D
+    objective = FlowMatchingObjective if loaded.config.objective == "flow" else DDPMObjective
+    assert type(loaded.denoiser) is network and type(loaded.objective) is objective
+    assert (loaded.sampler_name, loaded.base_steps) == (CLASSES[name]["sampler"], CLASSES[name]["num_inference_steps"])
+    if network is DiT:  # weights named for what they are
+        assert all(k.startswith("denoiser.") for k in loaded.state_dict() if k not in ("obs_mean", "obs_std"))
+    encoding = policy.encode(observation())
+    for steps in (1, 5, 12):
+        a = policy.generate(encoding, steps, torch.Generator().manual_seed(2))
+        b = loaded.generate(loaded.encode(observation()), steps, torch.Generator().manual_seed(2))
+        np.testing.assert_array_equal(a, b)
+        assert a.shape == (8, ACT_DIM) and np.all(np.abs(a) <= 1.0)
+    traced = loaded.trace_for_inference()
+    assert traced.traced
+    np.testing.assert_allclose(
+        traced.generate(encoding, 5, torch.Generator().manual_seed(2)),
+        policy.generate(encoding, 5, torch.Generator().manual_seed(2)),
+        atol=1e-5,
+    )
+
+
+def test_a_flow_policy_takes_euler_at_any_step_count_and_a_ddpm_one_refuses_it():
+    flow_policy = class_policy("flow")
+    with pytest.raises(ValueError, match="the flow objective samples with"):
+        flow_policy.use_sampler("ddim", 10)
+    flow_policy.use_sampler("euler", 500)  # no noise schedule bounds a flow's steps
+    assert flow_policy.generate(flow_policy.encode(observation()), 32).shape == (8, ACT_DIM)
+    with pytest.raises(ValueError, match="the ddpm objective samples with"):
+        small_policy().use_sampler("euler", 10)
+    with pytest.raises(ValueError, match=r"base_steps must be in \[1, 100\]"):
+        small_policy().use_sampler("ddim", 101)
+
