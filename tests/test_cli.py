@@ -163,3 +163,56 @@ def test_report_refuses_an_unknown_mode_and_a_document_without_markers(tmp_path,
     with pytest.raises(SystemExit):
         main(["report", str(fixture), "--out", str(tmp_path / "r"), "--doc", str(tmp_path / "doc.md")])
     assert "block to fill" in capsys.readouterr().err and not (tmp_path / "r").exists()
+
+
+@pytest.fixture(scope="module")
+def class_checkpoints(tmp_path_factory):
+    """Untrained dit and flow checkpoints for PickCube-v1's shapes (no simulator needed to refuse them)."""
+    import torch
+
+    from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from fasa.train import TrainArgs
+
+    root = tmp_path_factory.mktemp("classes")
+    folders = {}
+    for name in ("dit", "flow"):
+        torch.manual_seed(0)
+        fields = TrainArgs(policy_class=name, dit_width=16, dit_depth=1, dit_heads=2).policy_fields()
+        policy = DiffusionPolicy(DiffusionPolicyConfig(obs_dim=42, act_dim=4, **fields))
+        policy.save(root / name, extra={"training": {"task": "PickCube-v1", "policy_class": name}})
+        folders[name] = root / name
+    return folders
+
+
+def test_eval_defaults_to_the_policys_own_sampler_and_k(class_checkpoints):
+    from fasa.eval.evaluate import EvalArgs
+
+    assert (EvalArgs().sampler, EvalArgs().base_steps) == ("ddpm", 100)  # the shipped U-Net's, as before
+    assert (EvalArgs(sampler="dpm").base_steps, EvalArgs(sampler="ddim").base_steps) == (16, 16)
+    dit, flow = (EvalArgs(policy=class_checkpoints[name]) for name in ("dit", "flow"))
+    assert (dit.sampler, dit.base_steps, flow.sampler, flow.base_steps) == ("dpm", 5, "euler", 10)
+    assert EvalArgs(policy=class_checkpoints["flow"], base_steps=32).out_dir.name == "PickCube-v1-euler-32"
+    assert EvalArgs(policy=class_checkpoints["dit"], sampler="ddim").base_steps == 16
+
+
+@pytest.mark.parametrize(
+    ("policy", "sampler", "message"),
+    [
+        ("flow", "ddim", "is a flow policy, which samples with euler"),
+        ("flow", "dpm", "is a flow policy, which samples with euler"),
+        ("dit", "euler", "is a ddpm policy, which samples with ddpm, ddim, dpm"),
+        ("shipped", "euler", "is a ddpm policy, which samples with ddpm, ddim, dpm"),
+    ],
+)
+def test_eval_refuses_a_sampler_the_policys_objective_lacks(
+    class_checkpoints, policy, sampler, message, tmp_path, capsys
+):
+    from pathlib import Path
+
+    folder = class_checkpoints.get(policy, Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1")
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["eval", "--policy", str(folder), "--sampler", sampler, "--episodes", "1", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and f"--sampler {sampler}: " in err and message in err
+    assert len(err.splitlines()) == 1 and not out.exists()

@@ -41,3 +41,19 @@ def test_the_manifest_says_what_an_rgb_policy_is_made_of():
     text = describe_policy(completing, {"state_policy": "checkpoints/PickCube-v1"})
     assert "32 spatial-softmax keypoints" in text and "estimates the 2 state dims only the camera shows" in text
     assert "(1 more follow from them) for the frozen ConditionalUnet1D of checkpoints/PickCube-v1" in text
+
+
+def test_the_manifest_names_a_new_class_by_its_network_and_objective():
+    from fasa.ship import describe_policy
+    from fasa.train import TrainArgs
+
+    dit = {"image_size": None, **TrainArgs(policy_class="dit").policy_fields()}
+    text = describe_policy(dit, {})
+    assert "DiT (4 blocks, width 128, 4 heads; adaLN-Zero + cross-attention" in text
+    assert "DDPM predicting the clean sample, squaredcos_cap_v2" in text and "ConditionalUnet1D" not in text
+    flow = describe_policy({"image_size": None, **TrainArgs(policy_class="flow").policy_fields()}, {})
+    assert "flow matching (velocity noise - actions, t = 0.001 + 0.999 Beta(1.5, 1) as pi0)" in flow
+    uniform = TrainArgs(policy_class="flow", denoiser="unet1d", flow_time_alpha=1.0).policy_fields()
+    assert "ConditionalUnet1D, flow matching (velocity noise - actions, t uniform)" in describe_policy(uniform, {})
+    # the class is stated in the train command once, not repeated among the changed flags
+    assert train_flags(as_json(TrainArgs(policy_class="flow", base_steps=32)), rgb=False) == " --base-steps 32"

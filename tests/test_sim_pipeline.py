@@ -303,3 +303,27 @@ def test_an_rgb_policy_builds_on_the_state_policy(demos, tiny_policy, rgb_policy
     with pytest.raises(UsageError, match="not a state policy"):
         rgb_args = TrainArgs(task=TASK, demos=demos, obs_mode="rgb", image_size=RGB_SIDE, out=tmp_path / "bad")
         train(dataclasses.replace(rgb_args, from_state_policy=exported))
+
+
+@pytest.mark.parametrize(("policy_class", "sampler", "steps"), [("dit", "dpm", 5), ("flow", "euler", 10)])
+def test_a_new_class_trains_and_runs_fasa_from_the_command_line(demos, tmp_path, policy_class, sampler, steps):
+    """`fasa train --policy-class CLASS` then `fasa eval --policy RUN/policy`, at the class's own sampler and K."""
+    from fasa.cli import main
+    from fasa.policies.diffusion_policy.dit import DiT
+
+    run = tmp_path / "run"
+    small = ["--dit-width", "32", "--dit-depth", "2", "--batch-size", "8", "--warmup", "1", "--threads", "1"]
+    main(
+        ["train", "--task", TASK, "--demos", str(demos), "--out", str(run), "--policy-class", policy_class]
+        + ["--iterations", "3", *small]
+    )
+    policy = DiffusionPolicy.load(run / "policy")
+    assert isinstance(policy.denoiser, DiT) and policy.extra["training"]["policy_class"] == policy_class
+    out = tmp_path / "eval"
+    main(
+        ["eval", "--task", TASK, "--policy", str(run / "policy"), "--modes", "baseline", "fasa"]
+        + ["--episodes", "1", "--out", str(out)]
+    )
+    summary = json.loads((out / SUMMARY_FILE).read_text())
+    assert (summary["sampler"], summary["base_steps"], summary["unet"]) == (sampler, steps, "traced")
+    assert summary["modes"]["baseline"]["mean_steps"] == steps and summary["modes"]["fasa"]["requests"] > 0

@@ -1,6 +1,7 @@
 """Training without a simulator: resuming only what can be resumed, and bit for bit."""
 
 import json
+import re
 from pathlib import Path
 
 import h5py
@@ -91,6 +92,7 @@ def tiny(demos: Path, out: Path, **overrides) -> TrainArgs:
 
 
 RGB = dict(obs_mode="rgb", image_size=SIDE, vision_feature_dim=8, random_shift=2)
+SMALL_DIT = dict(dit_width=16, dit_depth=1, dit_heads=2)
 
 
 def saved_tensors(run: Path) -> dict:
@@ -99,7 +101,7 @@ def saved_tensors(run: Path) -> dict:
     }
 
 
-@pytest.mark.parametrize("variant", [{}, RGB], ids=["state", "rgb"])
+@pytest.mark.parametrize("variant", [{}, RGB, {"policy_class": "flow", **SMALL_DIT}], ids=["state", "rgb", "flow"])
 @pytest.mark.parametrize("stop", ["killed", "shorter run"])
 def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(demos, tmp_path, variant, stop):
     # a run of its own length: a shorter run's cosine would differ, unless the warm-up covers all steps
@@ -148,3 +150,57 @@ def test_train_args_name_the_bad_value():
         TrainArgs(obs_mode="depth")
     with pytest.raises(UsageError, match=r"self.threads=0"):
         TrainArgs(threads=0)
+
+
+# -- the policy classes ---------------------------------------------------------------------------
+def test_a_policy_class_is_a_preset_of_config_fields_each_overridable():
+    assert TrainArgs().policy_fields() == {}  # a U-Net's config is the one it has always been
+    dit = TrainArgs(policy_class="dit").policy_fields()
+    assert dit == {
+        "denoiser": "dit",
+        "objective": "ddpm",
+        "prediction_type": "sample",
+        "beta_schedule": "squaredcos_cap_v2",
+        "sampler": "dpm",
+        "num_inference_steps": 5,
+        "dit_width": 128,
+        "dit_depth": 4,
+        "dit_heads": 4,
+    }
+    flow = TrainArgs(policy_class="flow", base_steps=32, flow_time_alpha=1.0, dit_width=192).policy_fields()
+    assert flow["objective"] == "flow" and flow["sampler"] == "euler" and flow["num_inference_steps"] == 32
+    assert flow["flow_time_alpha"] == 1.0 and flow["dit_width"] == 192
+    on_unet = TrainArgs(policy_class="flow", denoiser="unet1d").policy_fields()
+    assert on_unet["denoiser"] == "unet1d" and "dit_width" not in on_unet
+    assert TrainArgs(policy_class="dit", sampler="ddim", base_steps=10).policy_fields()["sampler"] == "ddim"
+    assert TrainArgs(policy_class="flow").run_dir == Path("runs/train/PickCube-v1-flow")
+    assert TrainArgs(policy_class="dit", obs_mode="rgb").run_dir == Path("runs/train/PickCube-v1-rgb64-dit")
+    assert TrainArgs().run_dir == Path("runs/train/PickCube-v1")
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"policy_class": "vit"}, "self.policy_class='vit'"),
+        ({"policy_class": "flow", "sampler": "dpm"}, "sampler must be one of ('euler',) for the 'flow' objective"),
+        ({"policy_class": "dit", "sampler": "euler"}, "sampler must be one of ('ddpm', 'ddim', 'dpm')"),
+        ({"policy_class": "dit", "base_steps": 101}, "self.num_inference_steps=101"),
+        ({"policy_class": "flow", "prediction_type": "sample"}, "flow predicts a velocity"),
+        ({"policy_class": "dit", "dit_width": 30}, "self.dit_width=30, self.dit_heads=4"),
+        ({"denoiser": "mlp"}, "self.denoiser='mlp'"),
+    ],
+)
+def test_a_class_setting_that_cannot_work_is_a_usage_error(options, message):
+    with pytest.raises(UsageError, match=re.escape(message)):
+        TrainArgs(**options)
+
+
+@pytest.mark.parametrize("policy_class", ["dit", "flow"])
+def test_the_new_classes_train_and_export_what_they_are(demos, tmp_path, policy_class):
+    from fasa.policies.diffusion_policy.dit import DiT
+
+    policy = DiffusionPolicy.load(train(tiny(demos, tmp_path / policy_class, policy_class=policy_class, **SMALL_DIT)))
+    assert isinstance(policy.denoiser, DiT) and policy.extra["training"]["policy_class"] == policy_class
+    assert policy.config.objective == {"dit": "ddpm", "flow": "flow"}[policy_class]
+    assert (policy.sampler_name, policy.base_steps) == {"dit": ("dpm", 5), "flow": ("euler", 10)}[policy_class]
+    assert policy.generate(policy.encode(np.zeros((2, 29), np.float32)), policy.base_steps).shape == (8, 4)
