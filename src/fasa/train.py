@@ -36,6 +36,7 @@ POLICY_CLASSES: dict[str, dict] = {
         "objective": "ddpm",
         "prediction_type": "sample",
         "beta_schedule": "squaredcos_cap_v2",
+        "num_train_timesteps": 1000,
         "sampler": "dpm",
         "num_inference_steps": 5,
     },
@@ -43,7 +44,9 @@ POLICY_CLASSES: dict[str, dict] = {
 }
 """The DiffusionPolicyConfig fields each ``--policy-class`` sets (``unet``: the defaults, Chi et
 al.'s U-Net predicting the noise, 100 DDPM steps). ``dit`` follows RDT's diffusion recipe: the
-clean sample predicted, the squaredcos_cap_v2 schedule, DPM-Solver++ at RDT's own 5 steps.
+clean sample predicted, the squaredcos_cap_v2 schedule over 1000 train timesteps, DPM-Solver++
+at RDT's own 5 steps (RDT does not clip; here the chunk and DPM-Solver's x0 stay in the
+actions' [-1, 1], as for the U-Net).
 ``flow`` follows pi0 / Evo-1: the transformer as the action head, velocity predicted, Euler
 steps (K = 10)."""
 
