@@ -218,3 +218,17 @@ def test_calibrate_on_real_demonstrations(demos, tmp_path):
     observations, _, meta = load_demos(demos)
     assert result["demos"]["seeds"] == meta["planned_seeds"]
     assert result["requests"] == sum(len(range(0, len(o) - 1, 8)) for o in observations)
+
+
+def test_a_flow_policy_calibrates_with_euler_at_its_own_k(recorded, tmp_path):
+    import torch
+
+    from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from fasa.train import TrainArgs
+
+    torch.manual_seed(0)
+    fields = TrainArgs(policy_class="flow", dit_width=16, dit_depth=1, dit_heads=2).policy_fields()
+    DiffusionPolicy(DiffusionPolicyConfig(obs_dim=42, act_dim=4, **fields)).save(tmp_path / "flow")
+    assert CalibrateArgs(policy=tmp_path / "flow", demos=recorded, sampler="euler").base_steps == 10
+    with pytest.raises(UsageError, match="--sampler ddim: .* is a flow policy, which samples with euler"):
+        CalibrateArgs(policy=tmp_path / "flow", demos=recorded)

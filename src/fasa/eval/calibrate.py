@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.evaluate import SAMPLERS, check_sampler, default_base_steps, policy_config
+from fasa.eval.evaluate import SAMPLERS, check_sampler, default_base_steps, own_sampling, policy_config
 from fasa.eval.modes import is_adaptive, parse_mode
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
@@ -77,7 +77,8 @@ class CalibrateArgs:
     sampler: str = "ddim"
     """ddpm, ddim or dpm (DPM-Solver++); euler for a flow policy."""
     base_steps: int | None = None
-    """K, the reference's steps; default 100 for ddpm, 16 for ddim and dpm (as `fasa eval`)."""
+    """K, the reference's steps; default as `fasa eval`: the policy's own K with its own sampler, else 100
+    for ddpm and 16 for the others."""
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     """Schedules to measure, named as `fasa eval --modes`: static-N, or an adaptive mode (fasa,
     fasa-plus, fasa-plus[min=3], ...)."""
@@ -100,7 +101,7 @@ class CalibrateArgs:
         if self.sampler not in SAMPLERS:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler=}")
         if self.base_steps is None:
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler))
+            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own_sampling(self.policy_dir)))
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps=}")
         if self.episodes < 1:
