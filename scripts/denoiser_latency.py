@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from pathlib import Path
 import torch
 
 from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from fasa.provenance import cpu_model, machine
 
 
 def main() -> None:
@@ -61,6 +63,8 @@ def main() -> None:
                 times[name].append((time.perf_counter() - start) / args.calls * 1e3)
     reference = statistics.median(times["unet (shipped)"])
     result = {
+        "machine": f"{machine()}, {cpu_model()}",
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "policy": str(args.policy),
         "torch_threads": torch.get_num_threads(),
         "calls_per_round": args.calls,
