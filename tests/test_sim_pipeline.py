@@ -327,3 +327,19 @@ def test_a_new_class_trains_and_runs_fasa_from_the_command_line(demos, tmp_path,
     summary = json.loads((out / SUMMARY_FILE).read_text())
     assert (summary["sampler"], summary["base_steps"], summary["unet"]) == (sampler, steps, "traced")
     assert summary["modes"]["baseline"]["mean_steps"] == steps and summary["modes"]["fasa"]["requests"] > 0
+
+    # shipped with a baseline measured at the class's own sampler and K, under its own name
+    from fasa.ship import ShipArgs, ship
+
+    target = ship(
+        ShipArgs(
+            task=TASK, policy_class=policy_class, run=run, dest=tmp_path / "ck", episodes=1, results=tmp_path / "res"
+        )
+    )
+    manifest = json.loads((target / "manifest.json").read_text())
+    assert target.name == f"{TASK}-{policy_class}" and manifest["name"] == target.name
+    assert (manifest["baseline"]["sampler"], manifest["baseline"]["steps"]) == (sampler, steps)
+    assert f"--policy-class {policy_class}" in manifest["commands"]["train"] and "DiT (2 blocks" in manifest["policy"]
+    assert f"--sampler {sampler} --base-steps {steps}" in manifest["commands"]["baseline_eval"]
+    with pytest.raises(UsageError, match=f"is a {policy_class} policy, not unet"):
+        ship(ShipArgs(task=TASK, run=run, dest=tmp_path / "ck2", episodes=1, results=tmp_path / "res"))

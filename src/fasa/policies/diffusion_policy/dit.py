@@ -147,7 +147,7 @@ class DiT(nn.Module):
         if timestep.ndim == 0:
             timestep = timestep.expand(batch)
         tokens = self.action_in(sample) + self.positions
-        frames = global_cond.view(batch, self.cond_tokens, -1)
+        frames = global_cond.reshape(batch, self.cond_tokens, -1)
         context = self.cond_norm(self.cond_in(frames) + self.cond_positions)
         conditioning = self.step_encoder(timestep) + self.cond_pool(global_cond)
         for block in self.blocks:
