@@ -147,7 +147,8 @@ def test_recorded_episodes_of_another_task_are_refused(tmp_path):
         ({"candidates": ()}, "at least one schedule"),
         ({"episodes": 0}, "--episodes must be >= 1, got self.episodes=0"),
         ({"tolerance": 0.0}, "--tolerance must be a finite number > 0"),
-        ({"sampler": "euler"}, "--sampler must be one of"),
+        ({"sampler": "heun"}, "--sampler must be one of"),
+        ({"sampler": "euler"}, "is a ddpm policy, which samples with ddpm, ddim, dpm"),
         ({"base_steps": 0}, "--base-steps must be >= 1"),
         ({"policy": Path("/nonexistent/policy")}, "no policy checkpoint"),
     ],
@@ -217,3 +218,17 @@ def test_calibrate_on_real_demonstrations(demos, tmp_path):
     observations, _, meta = load_demos(demos)
     assert result["demos"]["seeds"] == meta["planned_seeds"]
     assert result["requests"] == sum(len(range(0, len(o) - 1, 8)) for o in observations)
+
+
+def test_a_flow_policy_calibrates_with_euler_at_its_own_k(recorded, tmp_path):
+    import torch
+
+    from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from fasa.train import TrainArgs
+
+    torch.manual_seed(0)
+    fields = TrainArgs(policy_class="flow", dit_width=16, dit_depth=1, dit_heads=2).policy_fields()
+    DiffusionPolicy(DiffusionPolicyConfig(obs_dim=42, act_dim=4, **fields)).save(tmp_path / "flow")
+    assert CalibrateArgs(policy=tmp_path / "flow", demos=recorded, sampler="euler").base_steps == 10
+    with pytest.raises(UsageError, match="--sampler ddim: .* is a flow policy, which samples with euler"):
+        CalibrateArgs(policy=tmp_path / "flow", demos=recorded)

@@ -162,3 +162,28 @@ def test_runtime_refuses_a_probe_config_for_a_policy_without_generate_probed(pol
 
     with pytest.raises(TypeError, match="generate_probed"):
         FASARuntime(Plain(), FASAConfig(base_steps=16, mode="baseline", probe_tau=0.01))
+
+
+def test_a_flow_policy_probes_with_probeflows_velocities_and_reuses_them_at_two_steps():
+    from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from fasa.train import TrainArgs
+
+    torch.manual_seed(0)
+    fields = TrainArgs(policy_class="flow", dit_width=16, dit_depth=1, dit_heads=2).policy_fields()
+    policy = DiffusionPolicy(DiffusionPolicyConfig(obs_dim=42, act_dim=4, **fields)).eval()
+    with torch.no_grad():
+        for parameter in policy.denoiser.parameters():  # an untrained DiT is the zero map: give it a field
+            parameter.copy_(torch.randn_like(parameter) * 0.2)
+    encoding = policy.encode(np.zeros((policy.config.obs_horizon, 42), np.float32))
+    calls = []
+    hook = policy.denoiser.register_forward_hook(lambda module, inputs, output: calls.append(1))
+    try:
+        at_two, outcome = policy.generate_probed(encoding, 1e9, 2, 10, torch.Generator().manual_seed(3))
+        assert (outcome.steps, outcome.calls, len(calls)) == (2, 2, 2)
+        assert np.array_equal(at_two, policy.generate(encoding, 2, torch.Generator().manual_seed(3)))
+        calls.clear()
+        at_ten, outcome = policy.generate_probed(encoding, 1e-9, 2, 10, torch.Generator().manual_seed(3))
+        assert (outcome.steps, outcome.calls, len(calls)) == (10, 11, 11)  # the t = 1 call is shared
+        assert np.array_equal(at_ten, policy.generate(encoding, 10, torch.Generator().manual_seed(3)))
+    finally:
+        hook.remove()
