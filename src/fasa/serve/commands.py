@@ -38,10 +38,12 @@ class ServeArgs:
 
     policy: Path
     """Checkpoint folder (model.safetensors + config.json), e.g. checkpoints/PickCube-v1."""
-    sampler: str = "ddim"
-    """ddim, ddpm or dpm (DPM-Solver++)."""
+    sampler: str | None = None
+    """ddim, ddpm, dpm (DPM-Solver++) or euler (a flow policy's); default ddim, or the policy's own where
+    its objective has no ddim (a flow policy: euler)."""
     base_steps: int | None = None
-    """K of the baseline; default 16 for ddim and dpm, 100 for ddpm (as `fasa eval`)."""
+    """K of the baseline; default the policy's own K with its own sampler, else 16 for ddim and dpm, 100 for
+    ddpm (as `fasa eval`)."""
     mode: str = "fasa"
     """An evaluation mode, as `fasa eval --modes` names them: baseline, fasa, fasa-plus,
     fasa-force-free, range-only, step-only, static-N, or an adaptive one with options in brackets."""
@@ -61,13 +63,23 @@ class ServeArgs:
     """Denoise through a traced, frozen U-Net (same actions, faster on a CPU)."""
 
     def __post_init__(self) -> None:
-        from fasa.eval.evaluate import SAMPLERS, default_base_steps
+        from fasa.eval.evaluate import SAMPLERS, default_base_steps, policy_config
         from fasa.eval.modes import parse_mode
+        from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
 
+        try:
+            config = policy_config(self.policy)
+        except Exception:
+            config = None  # load_service names what is wrong with the folder
+        if self.sampler is None:
+            # the protocol's default is ddim; a policy whose objective has none (flow) samples with its own
+            takes_ddim = config is None or "ddim" in OBJECTIVE_KINDS[config.objective].samplers
+            object.__setattr__(self, "sampler", "ddim" if takes_ddim else config.sampler)
         if self.sampler not in SAMPLERS:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.base_steps is None:
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler))
+            own = None if config is None else (config.sampler, config.num_inference_steps)
+            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         parse_mode(self.mode)

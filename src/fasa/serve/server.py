@@ -459,6 +459,7 @@ def load_service(
     from pathlib import Path
 
     from fasa.errors import UsageError
+    from fasa.eval.evaluate import check_sampler, policy_config
     from fasa.eval.modes import parse_mode, runnable_configs
     from fasa.io import read_json_object
     from fasa.paths import require_policy
@@ -468,11 +469,9 @@ def load_service(
     if parse_mode(mode).kind == "static-match":
         raise UsageError(f"{mode} needs a measured run; serve a fixed schedule with static-N instead")
     meta = read_json_object(folder / "config.json")
-    if "config" not in meta:
-        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no config)")
-    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), meta["config"].get("num_train_timesteps"))[
-        mode
-    ]
+    trained = policy_config(folder)
+    check_sampler(folder, trained, sampler)
+    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), trained.max_steps)[mode]
     if config.probe_tau is not None:
         # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
         raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
