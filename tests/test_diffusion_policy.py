@@ -259,4 +259,3 @@ def test_a_flow_policy_takes_euler_at_any_step_count_and_a_ddpm_one_refuses_it()
         small_policy().use_sampler("euler", 10)
     with pytest.raises(ValueError, match=r"base_steps must be in \[1, 100\]"):
         small_policy().use_sampler("ddim", 101)
-
