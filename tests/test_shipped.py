@@ -39,7 +39,9 @@ def golden_arrays(folder: Path) -> dict[str, np.ndarray]:
         encoding = policy.encode(golden_observation(policy))
         arrays |= {f"{mode}/{name}": getattr(encoding, name) for name in ("qpos", "qvel", "vision")}
         arrays[f"{mode}/condition"] = encoding.condition.numpy()
-        for name, steps in SAMPLERS:
+        own = (policy.config.sampler, policy.config.num_inference_steps)
+        samplers = [(n, k) for n, k in SAMPLERS if n in policy.objective.samplers]
+        for name, steps in samplers + ([own] if own not in samplers else []):
             policy.use_sampler(name, steps)
             arrays[f"{mode}/{name}{steps}"] = policy.generate(encoding, steps, torch.Generator().manual_seed(0))
     return arrays
@@ -62,9 +64,11 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
     assert manifest.get("name", manifest["task"]) == task
     assert {"data", "train", "baseline_eval"} <= set(manifest["commands"])
     baseline = manifest["baseline"]
-    assert baseline["episodes"] >= 100 and baseline["steps"] == 100 and baseline["env_seeds"][0] >= 1000
-    assert 0.0 <= baseline["success_once"] <= 1.0
     policy = DiffusionPolicy.load(folder)
+    # the baseline is the policy's own: its sampler at its K (DDPM-100 for the U-Net, DPM-Solver++ 5 for dit)
+    assert (baseline["sampler"], baseline["steps"]) == (policy.config.sampler, policy.config.num_inference_steps)
+    assert baseline["episodes"] >= 100 and baseline["env_seeds"][0] >= 1000
+    assert 0.0 <= baseline["success_once"] <= 1.0
     assert policy.extra["fasa_stats"]["motion_std"] > 0
 
 
