@@ -293,11 +293,13 @@ def kept_success(summary: dict, mode: str) -> bool:
 
 
 def fastest_kept(summary: dict) -> dict[str, str | None]:
-    """The fewest-steps static and adaptive modes that keep the baseline's success (None: none does)."""
+    """The fewest-steps static and adaptive modes below the baseline's K that keep its success (None: none does)."""
     found: dict[str, str | None] = {"static": None, "adaptive": None}
+    k = summary["modes"]["baseline"]["mean_steps"] if "baseline" in summary["modes"] else float("inf")
     for mode in summary["modes"]:
         kind = "adaptive" if is_adaptive(mode) else "static" if parse_mode(mode).kind != "fixed" else None
-        if kind is None or not kept_success(summary, mode):
+        # a schedule at K steps or more is the baseline again, not a faster one
+        if kind is None or schedule_steps(summary, mode) >= k or not kept_success(summary, mode):
             continue
         best = found[kind]
         if best is None or schedule_steps(summary, mode) < schedule_steps(summary, best):
