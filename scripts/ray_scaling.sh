@@ -7,6 +7,7 @@ cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}
 OUT=${OUT:-results/ray}
 rm -rf "$OUT/runs"; mkdir -p "$OUT/runs"
+trap 'rm -rf "$OUT/runs"' EXIT  # only the timing is kept
 for workers in 1 2; do
   start=$(date +%s.%N)
   $FASA eval --task PickCube-v1 --policy checkpoints/PickCube-v1 --sampler ddim --base-steps 8 --episodes 10 \
