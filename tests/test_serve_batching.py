@@ -350,7 +350,6 @@ def policy():
 
 
 def test_the_shipped_policy_batched_at_mixed_steps_matches_generate_alone(policy):
-    from fasa.serve.server import _chunk
 
     c = policy.config
     steps = [16, 2, 5, 16, 9, 1]
@@ -369,10 +368,10 @@ def test_the_shipped_policy_batched_at_mixed_steps_matches_generate_alone(policy
         ]
     )
     for sample, want in zip(samples, reference, strict=True):
-        got = _chunk(policy, sample)
+        got = policy.chunk_actions(sample)
         assert got.shape == want.shape == (c.act_horizon, c.act_dim)
         assert abs(got - want).max() <= 1e-5
     # alone: bit for bit policy.generate
     lone = ContinuousBatch(policy._traced, kernel_for(policy.sampler), (c.pred_horizon, c.act_dim))
     sample = lone.run([(encodings[2].condition, 5, torch.Generator().manual_seed(102))])[0]
-    assert (_chunk(policy, sample) == reference[2]).all()
+    assert (policy.chunk_actions(sample) == reference[2]).all()

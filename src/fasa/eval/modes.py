@@ -101,7 +101,8 @@ REGISTRY: dict[str, Mode] = {
         Mode(
             "probe",
             "the denoiser-consistency probe alone (ProbeFlow's rule, not the paper): two denoiser calls "
-            f"measure how much the prediction moves and pick steps in [min, max] (default min 2, tau {PROBE_TAU})",
+            f"measure how much the prediction moves and pick steps in [min, max] (default min 2, tau {PROBE_TAU}; "
+            "a 2-step DDIM run evaluates at t = 0, so give DDIM min=3 or more)",
             lambda s: {"mode": "baseline", "min_steps": 2, "probe_tau": PROBE_TAU},
         ),
         Mode(

@@ -69,13 +69,6 @@ def request_spec(policy: Any) -> RequestSpec:
     return RequestSpec(observation=observation, finite=("state",))
 
 
-def _chunk(policy: Any, trajectory: Any) -> np.ndarray:
-    """The action chunk of a denoised trajectory (1, pred_horizon, act_dim), as DiffusionPolicy.generate cuts it."""
-    c = policy.config
-    start = c.obs_horizon - 1
-    return policy.objective.finish(trajectory)[0, start : start + c.act_horizon].numpy()
-
-
 def _number(value: float | None) -> float | None:
     return None if value is None else float(value)
 
@@ -248,7 +241,7 @@ class PolicyService:
         first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
         context = first.context
         decision = context["decision"]
-        actions = _chunk(self.policy, first.sample)
+        actions = self.policy.chunk_actions(first.sample)
         steps, retried, results = decision.steps, False, [first]
         if not np.isfinite(actions).all():
             # as FASARuntime.act: once more at max_steps from the same noise, then give up
@@ -257,7 +250,7 @@ class PolicyService:
                 self.worker.submit(self._retry(context["encoding"].condition, steps, seed)), closed
             )
             results.append(again)
-            actions = _chunk(self.policy, again.sample)
+            actions = self.policy.chunk_actions(again.sample)
             if not np.isfinite(actions).all():
                 raise FloatingPointError(
                     f"request {context['request']} since reset sampled non-finite actions at {decision.steps} "

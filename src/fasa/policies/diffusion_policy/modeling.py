@@ -221,7 +221,7 @@ class DiffusionPolicy(nn.Module):
             condition=condition,
             generator=generator,
         )
-        return self._chunk(trajectory)
+        return self.chunk_actions(trajectory)
 
     @torch.inference_mode()
     def generate_probed(
@@ -241,10 +241,10 @@ class DiffusionPolicy(nn.Module):
             condition=condition,
             generator=generator,
         )
-        return self._chunk(trajectory), outcome
+        return self.chunk_actions(trajectory), outcome
 
-    def _chunk(self, trajectory: torch.Tensor) -> np.ndarray:
-        """The executed part of a sampled trajectory, as actions."""
+    def chunk_actions(self, trajectory: torch.Tensor) -> np.ndarray:
+        """The executed part of a sampled trajectory (1, pred_horizon, act_dim), as actions (what generate returns)."""
         c = self.config
         start = c.obs_horizon - 1
         return self.objective.finish(trajectory)[0, start : start + c.act_horizon].numpy()
