@@ -67,7 +67,9 @@ def proprio_names(proprio_dims: int) -> list[str]:
 def features_for(task: str, state_dim: int, action_dim: int, proprio_dims: int = PROPRIO_DIMS) -> dict:
     """LeRobot's ``features`` of the export: the three float32 vectors, with a name for every dimension."""
     if not 0 < proprio_dims < state_dim:
-        raise UsageError(f"--proprio-dims must lie in 1..{state_dim - 1} for a {state_dim}-dim state, got {proprio_dims}")
+        raise UsageError(
+            f"--proprio-dims must lie in 1..{state_dim - 1} for a {state_dim}-dim state, got {proprio_dims}"
+        )
     env_dims = state_dim - proprio_dims
     env_names = ENV_STATE_NAMES.get(task) if proprio_dims == PROPRIO_DIMS else None
     if env_names is None or len(env_names) != env_dims:
