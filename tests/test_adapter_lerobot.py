@@ -13,6 +13,7 @@ import os
 if importlib.util.find_spec("lerobot") is not None:  # only in LeRobot's venv: the main suite keeps its env
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before lerobot loads huggingface_hub
 
+import json  # noqa: E402
 import math  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -616,3 +617,194 @@ def test_pi_flow_steps_follow_fasa_and_equal_lerobot(stand_in_pi, variant):
     assert our_calls == their_calls and chunk_calls(our_calls) == [4, 4]
     for a, b in zip(ours, theirs, strict=True):
         assert torch.equal(a, b)
+
+
+# ---------------------------------------------------------------- fasa export-lerobot and the LeRobot eval seam
+
+MS_STATE, MS_ACTION = 42, 4  # ManiSkill3 PickCube-v1: qpos 9, qvel 9, then 24 of grasp flag, poses and goal
+
+
+def tiny_demos(lengths=(5, 3, 7), seed=0):
+    rng = np.random.default_rng(seed)
+    observations = [rng.normal(size=(n + 1, MS_STATE)).astype(np.float32) for n in lengths]
+    actions = [rng.uniform(-1, 1, size=(n, MS_ACTION)).astype(np.float32) for n in lengths]
+    return observations, actions
+
+
+def test_export_lerobot_round_trips_through_lerobots_dataset(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from fasa.adapters.lerobot_dataset import EXPORT_META, export_episodes
+
+    observations, actions = tiny_demos()
+    out = tmp_path / "ds"
+    summary = export_episodes(observations, actions, out, task="PickCube-v1", repo_id="local/test", fps=20)
+    assert summary["episodes"] == 3 and summary["frames"] == 15
+    assert json.loads((out / "meta" / EXPORT_META).read_text())["frames"] == 15
+
+    dataset = LeRobotDataset("local/test", root=out)
+    assert dataset.num_episodes == 3 and len(dataset) == 15 and dataset.fps == 20
+    assert dataset.features["observation.state"]["names"][:2] == ["qpos.0", "qpos.1"]
+    assert dataset.features["observation.environment_state"]["shape"] == (24,)
+    index = 0
+    for episode, (obs, act) in enumerate(zip(observations, actions, strict=True)):
+        for t in range(len(act)):  # frame t = (observation t, action t); the last observation has no action
+            frame = dataset[index]
+            assert int(frame["episode_index"]) == episode and int(frame["frame_index"]) == t
+            assert np.array_equal(frame["observation.state"].numpy(), obs[t, :18])
+            assert np.array_equal(frame["observation.environment_state"].numpy(), obs[t, 18:])
+            assert np.array_equal(frame["action"].numpy(), act[t])
+            assert frame["task"] == "Grasp the red cube and move it to the goal position."
+            index += 1
+    with pytest.raises(Exception, match="exists"):
+        export_episodes(observations, actions, out, task="PickCube-v1", repo_id="local/test")
+
+
+def test_export_lerobot_command_reads_fasa_data_demos(tmp_path, capsys):
+    h5py = pytest.importorskip("h5py")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from fasa.cli import main
+
+    observations, actions = tiny_demos((4, 6), seed=1)
+    folder = tmp_path / "demos" / "PickCube-v1"
+    folder.mkdir(parents=True)
+    name = "motionplanning.state.pd_ee_delta_pos.physx_cpu"
+    with h5py.File(folder / f"{name}.h5", "w") as file:
+        for i, (obs, act) in enumerate(zip(observations, actions, strict=True)):
+            file.create_dataset(f"traj_{i}/obs", data=obs)
+            file.create_dataset(f"traj_{i}/actions", data=act)
+    episodes = [{"episode_id": i, "success": True} for i in range(2)]
+    (folder / f"{name}.json").write_text(json.dumps({"episodes": episodes}))
+    (folder / "meta.json").write_text(json.dumps({"file": f"{name}.h5", "converted": 2, "request": {"n": 2}}))
+    out = tmp_path / "lerobot"
+    main(["export-lerobot", "--demos", str(tmp_path / "demos"), "--out", str(out), "--max-episodes", "1"])
+    assert "1 episodes, 4 frames" in capsys.readouterr().out
+    dataset = LeRobotDataset("local/PickCube-v1", root=out)
+    assert len(dataset) == 4
+    assert np.array_equal(dataset[3]["observation.environment_state"].numpy(), observations[0][3, 18:])
+    assert json.loads((out / "meta" / "fasa_export.json").read_text())["source"]["converted"] == 2
+
+
+class ToyEnv:
+    """A deterministic stand-in for a ManiSkill3 PickCube env behind fasa's EnvAdapter: the state drifts with the
+    action, success never comes, the episode ends at the horizon."""
+
+    def __new__(cls, horizon=20):
+        from fasa.envs.base import EnvAdapter, Step
+
+        class _Toy(EnvAdapter):
+            family, task, max_episode_steps, uses_images = "toy", "PickCube-v1", horizon, False
+            obs_dim, act_dim = MS_STATE, MS_ACTION
+
+            def reset(self, seed):
+                self.t, self.state = 0, np.random.default_rng(seed).normal(size=MS_STATE).astype(np.float32)
+                self.actions = []
+                return self.state.copy()
+
+            def step(self, action):
+                self.actions.append(np.asarray(action, dtype=np.float64).copy())
+                self.t += 1
+                self.state = self.state + 0.1 * np.resize(action, MS_STATE).astype(np.float32)
+                return Step(self.state.copy(), False, self.t >= horizon)
+
+            def observation(self):
+                return self.state.copy()
+
+            def force(self):
+                return np.full(6, 0.1 * self.t)
+
+            def qpos_qvel(self):
+                return self.state[:9].astype(np.float64), self.state[9:18].astype(np.float64)
+
+        return _Toy()
+
+
+@pytest.fixture(scope="module")
+def saved_lerobot_policy(tmp_path_factory):
+    """A random LeRobot DiffusionPolicy of the export's features, saved as lerobot-train saves one."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    torch.manual_seed(0)
+    config = DiffusionConfig(
+        input_features={
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(18,)),
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(24,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(MS_ACTION,))},
+        horizon=8,
+        n_obs_steps=2,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        device="cpu",
+    )
+    config.normalization_mapping = {**config.normalization_mapping, "ENV": config.normalization_mapping["STATE"]}
+    stats = {
+        key: {"min": -2 * torch.ones(n), "max": 2 * torch.ones(n), "mean": torch.zeros(n), "std": torch.ones(n)}
+        for key, n in (("observation.state", 18), ("observation.environment_state", 24), ("action", MS_ACTION))
+    }
+    folder = tmp_path_factory.mktemp("lerobot") / "pretrained_model"
+    DiffusionPolicy(config).save_pretrained(folder)
+    pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    pre.save_pretrained(folder)
+    post.save_pretrained(folder)
+    return folder
+
+
+def test_lerobot_eval_episode_runs_fasas_steps_with_paired_noise(saved_lerobot_policy):
+    from fasa.adapters.lerobot_eval import load_policy, run_episode
+    from fasa.eval.modes import mode_config
+
+    setup = load_policy(saved_lerobot_policy, "ddim", 8)
+    assert setup.policy.config.noise_scheduler_type == "DDIM" and setup.policy.diffusion.num_inference_steps == 8
+    env = ToyEnv(horizon=20)
+    unet = Counter(setup.policy.diffusion.unet)
+    stats = {"motion_median": 1.0, "motion_std": 0.5}
+
+    base = run_episode(setup, mode_config("baseline", 8, stats), env, seed=3)
+    assert base.env_steps == 20 and not base.success
+    assert base.steps == [8] * 5 and unet.take() == 40  # one request per N_ACTION_STEPS env steps
+    base_actions = np.array(env.actions)
+    again = run_episode(setup, mode_config("baseline", 8, stats), env, seed=3)
+    assert again.steps == base.steps and np.array_equal(np.array(env.actions), base_actions)  # paired noise
+    unet.take()
+
+    plus = run_episode(setup, mode_config("fasa-plus", 8, stats), env, seed=3)
+    assert unet.take() == sum(plus.steps) and len(plus.steps) == 5
+    assert plus.force_norm[1] == pytest.approx(np.linalg.norm(np.full(6, 0.1 * N_ACTION_STEPS)))
+    assert all(np.isfinite(plus.motion_index)) and plus.delta_vision[0] is None
+
+    static = run_episode(setup, mode_config("static-3", 8, stats), env, seed=3)
+    assert static.steps == [3] * 5
+
+    # The same chunk as LeRobot's own select_action at 3 DDIM steps with the same seed, through its processors.
+    from fasa.adapters.lerobot_eval import observation
+    from fasa.eval.rollout import request_seed
+
+    own = load_policy(saved_lerobot_policy, "ddim", 3)
+    state = env.reset(3)
+    torch.manual_seed(request_seed(3, 0))
+    with torch.inference_mode():
+        first = own.postprocessor(own.policy.select_action(own.preprocessor(observation(state))))
+    run_episode(setup, mode_config("static-3", 8, stats), env, seed=3)
+    assert np.allclose(env.actions[0], first.numpy().reshape(-1), atol=1e-6)
+
+
+def test_eval_policy_format_lerobot_runs_the_harness(saved_lerobot_policy, tmp_path, monkeypatch):
+    import fasa.envs.registry as registry
+    from fasa.cli import main
+
+    (saved_lerobot_policy / "fasa_stats.json").write_text(json.dumps({"motion_median": 1.0, "motion_std": 0.5}))
+    monkeypatch.setattr(registry, "make_adapter", lambda task, **options: ToyEnv(horizon=12))
+    out = tmp_path / "run"
+    argv = ["eval", "--policy", str(saved_lerobot_policy), "--policy-format", "lerobot", "--sampler", "ddim"]
+    argv += ["--base-steps", "6", "--episodes", "2", "--modes", "baseline", "fasa-plus", "static-match:fasa-plus"]
+    main([*argv, "--out", str(out)])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["policy_format"] == "lerobot" and summary["unet"] == "eager" and summary["base_steps"] == 6
+    assert summary["modes"]["baseline"]["mean_steps"] == 6 and summary["modes"]["baseline"]["requests"] == 6
+    run = json.loads((out / "run.json").read_text())
+    assert run["policy_format"] == "lerobot"
+    lines = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(lines) == 6 and {line["seed"] for line in lines} == {1000, 1001}

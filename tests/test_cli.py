@@ -12,7 +12,7 @@ def test_help_lists_the_commands(capsys):
         main(["--help"])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
-    for command in ("bench", "data", "train", "eval", "ship", "timing", "report"):
+    for command in ("bench", "data", "train", "eval", "ship", "timing", "report", "export-lerobot"):
         assert command in out
 
 
@@ -37,6 +37,11 @@ def test_bench_synthetic_prints_a_schedule(capsys):
         (["ship", "--run", "/nonexistent/run"], "no trained policy"),
         (["ship", "--task", "Foo-v1"], "unknown task"),
         (["data", "--obs-mode", "depth"], "--obs-mode must be state or rgb"),
+        (["export-lerobot", "--demos", "/nonexistent/demos"], "no finished demonstrations"),
+        (["export-lerobot", "--fps", "0"], "need --fps >= 1"),
+        (["eval", "--policy-format", "onnx"], "--policy-format must be one of"),
+        (["eval", "--policy-format", "lerobot"], "--policy-format lerobot needs --policy"),
+        (["eval", "--policy-format", "lerobot", "--policy", "/nonexistent/lr"], "no LeRobot policy here"),
     ],
 )
 def test_user_errors_are_one_line_and_exit_2(argv, message, capsys):
@@ -251,3 +256,22 @@ def test_eval_refuses_a_sampler_the_policys_objective_lacks(
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and f"--sampler {sampler}: " in err and message in err
     assert len(err.splitlines()) == 1 and not out.exists()
+
+
+def test_eval_policy_format_lerobot_checks_the_folder_without_lerobot(tmp_path, capsys):
+    from fasa.eval.evaluate import EvalArgs
+
+    config = {"type": "diffusion", "input_features": {"observation.environment_state": {}}, "num_train_timesteps": 100}
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    args = EvalArgs(policy=tmp_path, policy_format="lerobot", sampler="ddim", base_steps=16)
+    assert args.trace is False and args.request()["policy_format"] == "lerobot"
+    assert EvalArgs(policy=tmp_path, policy_format="lerobot").sampler == "ddpm"  # LeRobot's own: DDPM at 100
+    assert EvalArgs(policy=tmp_path, policy_format="lerobot").base_steps == 100
+    assert "policy_format" not in EvalArgs().request()  # the project's own runs keep their run.json
+    with pytest.raises(SystemExit):
+        main(["eval", "--policy", str(tmp_path), "--policy-format", "lerobot", "--sampler", "dpm"])
+    assert "samples with ddpm, ddim" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text(json.dumps({**config, "type": "act"}))
+    with pytest.raises(SystemExit):
+        main(["eval", "--policy", str(tmp_path), "--policy-format", "lerobot"])
+    assert "evaluates diffusion" in capsys.readouterr().err

@@ -23,6 +23,8 @@ from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
 from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS, SAMPLERS, DiffusionPolicyConfig
 
+POLICY_FORMATS = ("fasa", "lerobot")
+
 
 def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
     """K when none is given: the policy's own K with its own sampler (``own``: its sampler and
@@ -89,6 +91,12 @@ class EvalArgs:
     the others."""
     policy: Path | None = None
     """Policy checkpoint folder; default the shipped checkpoints/TASK."""
+    policy_format: str = "fasa"
+    """fasa: a checkpoint of this project. lerobot: a LeRobot DiffusionPolicy as LeRobot saves it (the
+    pretrained_model folder: config.json, model.safetensors, the processor files; --policy required), trained on
+    `fasa export-lerobot` data; it runs wrapped in fasa.adapters.lerobot.FASALeRobotPolicy with LeRobot's own
+    pre/postprocessor, sampler ddpm or ddim (LeRobot's noise_scheduler_type) at --base-steps, eagerly, in the same
+    harness. Needs LeRobot's venv with ManiSkill3 (`make lerobot-sim`; .venv-lerobot/bin/fasa eval ...)."""
     workers: int = 1
     """Episodes run at once, one worker each (a process, or a Ray actor; with processes no more than the
     machine's cores)."""
@@ -111,6 +119,10 @@ class EvalArgs:
         object.__setattr__(self, "task", check_task(self.task))
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.policy_format not in POLICY_FORMATS:
+            raise UsageError(f"--policy-format must be one of {POLICY_FORMATS}, got {self.policy_format!r}")
+        if self.policy_format == "lerobot":
+            self._check_lerobot()
         own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
         if self.sampler is None:
             object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
@@ -129,6 +141,24 @@ class EvalArgs:
         if self.address is not None and self.backend != "ray":
             raise UsageError("--address is for --backend ray")
         check_modes(self.modes)
+
+    def _check_lerobot(self) -> None:
+        from fasa.adapters.lerobot_eval import SCHEDULERS, own_sampling, read_config
+
+        if self.policy is None:
+            raise UsageError("--policy-format lerobot needs --policy (LeRobot's pretrained_model folder)")
+        own = own_sampling(read_config(self.policy))
+        if self.sampler is None:
+            object.__setattr__(self, "sampler", own[0])
+        if self.sampler not in SCHEDULERS:
+            raise UsageError(
+                f"--sampler {self.sampler}: a LeRobot DiffusionPolicy samples with {', '.join(SCHEDULERS)}"
+            )
+        if self.base_steps is None:
+            object.__setattr__(self, "base_steps", own[1] if own[0] == self.sampler else 10)
+        if self.trace:
+            raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
+        object.__setattr__(self, "trace", False)
 
     @property
     def out_dir(self) -> Path:
@@ -150,7 +180,7 @@ class EvalArgs:
 
     def request(self) -> dict:
         """What run.json records of the request; a resumed run must repeat it."""
-        return {
+        request = {
             "task": self.task,
             "policy": str(self.policy_dir),
             "sampler": self.sampler,
@@ -159,6 +189,9 @@ class EvalArgs:
             "seed": self.seed,
             "modes": list(self.modes),
         }
+        if self.policy_format != "fasa":  # runs of the project's own checkpoints keep their run.json as it was
+            request["policy_format"] = self.policy_format
+        return request
 
 
 EvalArgs.__doc__ = (EvalArgs.__doc__ or "").rstrip() + "\n\nModes (--modes): " + help_text() + "."
@@ -168,6 +201,12 @@ def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
     """The policy's config.json and the most steps its sampler may take (None: any), checked
     against the task and the sampler."""
     from fasa.io import read_json_object
+
+    if args.policy_format == "lerobot":  # LeRobot's config.json; FASA's statistics in fasa_stats.json beside it
+        from fasa.adapters.lerobot_eval import read_config, read_stats
+
+        config = read_config(args.policy_dir)
+        return {"fasa_stats": read_stats(args.policy_dir), "lerobot_config": config}, config["num_train_timesteps"]
     from fasa.paths import require_policy, where_looked
 
     folder = require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task))
@@ -233,6 +272,7 @@ def evaluate(args: EvalArgs) -> dict:
         task=args.task,
         threads=args.threads,
         trace=folder.run.get("unet", "eager") == "traced",
+        policy_format=args.policy_format,
     )
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
@@ -273,6 +313,8 @@ def evaluate(args: EvalArgs) -> dict:
     traced = {bool(line.get("traced", False)) for line in lines}
     summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
     summary["rollout"] = folder.run.get("rollout", 1)
+    if args.policy_format != "fasa":
+        summary["policy_format"] = args.policy_format
     summary["mode_configs"] = {
         mode: mode_config(mode, args.base_steps, stats, summary["modes"].get(mode, {}).get("static_steps")).to_dict()
         for mode in args.modes

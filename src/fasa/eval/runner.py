@@ -36,6 +36,8 @@ class WorkerSetup:
     task: str
     threads: int
     trace: bool
+    policy_format: str = "fasa"
+    """fasa (the project's checkpoint) or lerobot (LeRobot's saved DiffusionPolicy, in FASALeRobotPolicy)."""
 
 
 _WORKER: dict = {}
@@ -48,6 +50,13 @@ def init_worker(setup: WorkerSetup) -> None:
     from fasa.policies.diffusion_policy import DiffusionPolicy
 
     torch.set_num_threads(setup.threads)
+    if setup.policy_format == "lerobot":  # LeRobot's own policy and processors (fasa.adapters.lerobot_eval)
+        from fasa.adapters.lerobot_eval import load_policy
+
+        _WORKER.update(lerobot=load_policy(setup.policy, setup.sampler, setup.base_steps))
+        _WORKER.update(policy=None, env=make_adapter(setup.task, obs_mode="state"))
+        return
+    _WORKER.pop("lerobot", None)
     policy = DiffusionPolicy.load(setup.policy)
     policy.use_sampler(setup.sampler, setup.base_steps)
     if setup.trace:
@@ -69,10 +78,17 @@ def run_job(job: dict) -> dict:
 
     policy = _WORKER["policy"]
     config = FASAConfig.from_dict(job["config"])
-    record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
+    if _WORKER.get("lerobot") is not None:
+        from fasa.adapters.lerobot_eval import run_episode as run_lerobot_episode
+
+        record = run_lerobot_episode(
+            _WORKER["lerobot"], config, _WORKER["env"], job["seed"], use_force=config.w_force > 0
+        )
+    else:
+        record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
-    line["traced"] = policy.traced
+    line["traced"] = policy.traced if policy is not None else False
     for key in ROUNDED_KEYS:
         line[key] = _round_floats(line[key])
     return line
