@@ -4,14 +4,16 @@
 # results/lerobot/train/. Needs `make lerobot-sim` (.venv-lerobot with ManiSkill3 and h5py) and `make setup`.
 #   bash scripts/lerobot_train.sh            # demos -> LeRobot dataset -> training (resumes a killed run)
 # Environment: DEMOS (data/demos), DATASET (data/lerobot/PickCube-v1), RUN (runs/lerobot/PickCube-v1-dp),
-# STEPS (10000), BATCH (64), FASA (.venv/bin/fasa: the main venv's, for the demonstrations).
+# STEPS (8000), BATCH (64), FASA (.venv/bin/fasa: the main venv's, for the demonstrations).
+# What ran for the committed run (results/lerobot/train/): started with STEPS=10000, killed after the step-1000
+# checkpoint once the shared machine's speed was known, and resumed by this script with STEPS=8000.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 WANDB_MODE=disabled
 DEMOS=${DEMOS:-data/demos}
 DATASET=${DATASET:-data/lerobot/PickCube-v1}
 RUN=${RUN:-runs/lerobot/PickCube-v1-dp}
-STEPS=${STEPS:-10000}
+STEPS=${STEPS:-8000}
 BATCH=${BATCH:-64}
 
 # 1. the demonstrations (motion-planned, 100 successes from seed 0; the project's own policy was trained on these)
@@ -24,7 +26,10 @@ BATCH=${BATCH:-64}
 #    train timesteps; the environment state min-max normalized like the robot state (LeRobot's default mapping has
 #    no ENV entry, which would leave it unnormalized). --num_workers=0: one core.
 if [ -f "$RUN/checkpoints/last/pretrained_model/train_config.json" ]; then
-  .venv-lerobot/bin/lerobot-train --resume=true --config_path="$RUN/checkpoints/last/pretrained_model/train_config.json"
+  # a killed run goes on from its last checkpoint (save_freq 1000); --steps may change the length, and with it
+  # the cosine schedule's (LeRobot rebuilds it from --steps and loads only its step count)
+  .venv-lerobot/bin/lerobot-train --resume=true --config_path="$RUN/checkpoints/last/pretrained_model/train_config.json" \
+    --steps="$STEPS"
 else
   .venv-lerobot/bin/lerobot-train \
     --dataset.repo_id=local/PickCube-v1 --dataset.root="$DATASET" \
