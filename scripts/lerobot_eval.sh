@@ -4,12 +4,12 @@
 # PickCube-v1 results beside it, results/eval/PickCube-v1-ddim-16 and results/knee/PickCube-v1-ddim-16), one worker,
 # one thread. Needs `make lerobot-sim`. Writes results/lerobot/eval/PickCube-v1-lerobot-dp-ddim-16 and its report.
 #   bash scripts/lerobot_eval.sh
-# Environment: POLICY (runs/lerobot/PickCube-v1-dp/checkpoints/last/pretrained_model), DEMOS (data/demos, for the
+# Environment: POLICY (runs/lerobot/PickCube-v1-dp/checkpoints/008000/pretrained_model, the final one), DEMOS (data/demos, for the
 # MotionIndex statistics fasa-plus centres on), OUT, K (16), FASA (.venv/bin/fasa, for the report).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-POLICY=${POLICY:-runs/lerobot/PickCube-v1-dp/checkpoints/last/pretrained_model}
+POLICY=${POLICY:-runs/lerobot/PickCube-v1-dp/checkpoints/008000/pretrained_model}
 DEMOS=${DEMOS:-data/demos}
 K=${K:-16}
 OUT=${OUT:-results/lerobot/eval/PickCube-v1-lerobot-dp-ddim-$K}

@@ -6,7 +6,9 @@ LOG: lerobot-train's stdout, in the order the parts ran (a run resumed from a ch
 prints the step rounded ("step:1K"), so each log line's step comes from its position: --log_freq (100) apart, after
 the step the part resumed from (the checkpoint's training_step.json for every later part). Writes OUT/loss.csv (step,
 time, loss, grad norm, lr, update and data seconds) and OUT/train.json (steps, wall time, it/s, final loss, the
-checkpoint and the exact arguments), and copies LeRobot's train_config.json and the policy's config.json there.
+checkpoint and the exact arguments), and copies LeRobot's train_config.json there and the saved policy's other files
+but its weights (config.json, the processors' JSON and safetensors, fasa_stats.json) to OUT/policy_files, and each
+LOG, less its progress bars, to OUT/LOG.stdout.txt.
 """
 
 from __future__ import annotations
@@ -91,7 +93,16 @@ def main() -> None:
     }
     (args.out / "train.json").write_text(json.dumps(record, indent=2) + "\n")
     shutil.copy(last / "train_config.json", args.out / "train_config.json")
-    shutil.copy(last / "config.json", args.out / "policy_config.json")
+    for log in args.logs:  # the stdout itself, less tqdm's progress bars and the datasets library's Map bars
+        lines = log.read_text(errors="replace").replace("\r", "\n").splitlines()
+        kept = [re.sub(r"^Training: [^]]*\] ?", "", line) for line in lines]
+        kept = [line for line in kept if line.strip() and not line.startswith(("Training: ", "Map:"))]
+        (args.out / f"{log.stem}.stdout.txt").write_text("\n".join(kept) + "\n")
+    files = args.out / "policy_files"  # LeRobot's saved policy but its weights (config, processors, fasa_stats.json)
+    files.mkdir(exist_ok=True)
+    for path in sorted(last.iterdir()):
+        if path.is_file() and path.name not in ("model.safetensors", "train_config.json"):
+            shutil.copy(path, files / path.name)
     print(json.dumps(record, indent=2))
 
 
