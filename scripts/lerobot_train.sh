@@ -5,8 +5,12 @@
 #   bash scripts/lerobot_train.sh            # demos -> LeRobot dataset -> training (resumes a killed run)
 # Environment: DEMOS (data/demos), DATASET (data/lerobot/PickCube-v1), RUN (runs/lerobot/PickCube-v1-dp),
 # STEPS (8000), BATCH (64), FASA (.venv/bin/fasa: the main venv's, for the demonstrations).
-# What ran for the committed run (results/lerobot/train/): started with STEPS=10000, killed after the step-1000
-# checkpoint once the shared machine's speed was known, and resumed by this script with STEPS=8000.
+# What ran for the committed run (results/lerobot/train/), from the repository root:
+#   STEPS=10000 nohup bash scripts/lerobot_train.sh > runs/lerobot/train-part1.log 2>&1 &   # killed after step 1000's
+#   STEPS=8000  nohup bash scripts/lerobot_train.sh > runs/lerobot/train-part2.log 2>&1 &   # checkpoint; resumed to 8000
+#   .venv/bin/python scripts/lerobot_train_log.py runs/lerobot/PickCube-v1-dp runs/lerobot/train-part1.log \
+#       runs/lerobot/train-part2.log --resumed-at 1000 --out results/lerobot/train
+# (10000 steps were planned; once the shared machine's speed was known, 8000 fitted the time box.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 WANDB_MODE=disabled
