@@ -73,6 +73,7 @@ $(LEROBOT_SIM_STAMP): $(LEROBOT_STAMP)
 		sys.exit(0 if torch.__version__ == v else 'installing ManiSkill3 replaced torch ' + v)"
 	touch $@
 
-# HF_HUB_OFFLINE: the tests build every policy from its config class and download nothing.
-test-lerobot: $(LEROBOT_STAMP)
+# HF_HUB_OFFLINE: the tests build every policy from its config class and download nothing. The sim stamp: the
+# export and `fasa eval --policy-format lerobot` tests need h5py and fasa's CLI (tyro), which lerobot-sim brings.
+test-lerobot: $(LEROBOT_SIM_STAMP)
 	HF_HUB_OFFLINE=1 $(LEROBOT_BIN)/python -m pytest -q tests/test_adapter_lerobot.py

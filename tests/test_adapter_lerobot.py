@@ -661,7 +661,8 @@ def test_export_lerobot_round_trips_through_lerobots_dataset(tmp_path):
 
 
 def test_export_lerobot_command_reads_fasa_data_demos(tmp_path, capsys):
-    h5py = pytest.importorskip("h5py")
+    h5py = pytest.importorskip("h5py", reason="`make lerobot-sim` installs it in .venv-lerobot")
+    pytest.importorskip("tyro", reason="fasa's CLI: `make lerobot-sim` installs it in .venv-lerobot")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from fasa.cli import main
@@ -792,6 +793,7 @@ def test_lerobot_eval_episode_runs_fasas_steps_with_paired_noise(saved_lerobot_p
 
 
 def test_eval_policy_format_lerobot_runs_the_harness(saved_lerobot_policy, tmp_path, monkeypatch):
+    pytest.importorskip("tyro", reason="fasa's CLI: `make lerobot-sim` installs it in .venv-lerobot")
     import fasa.envs.registry as registry
     from fasa.cli import main
 
