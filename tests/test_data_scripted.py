@@ -53,3 +53,32 @@ def test_a_suite_trains_one_policy_with_the_task_one_hot(metaworld, tmp_path):
     assert model.config.task_embedding == "onehot" and model.config.tasks == MT10
     encoding = model.encode(demos.observations[2][:2])
     assert encoding.vision.shape == (57 - 18,), "the one-hot is no part of FASA's visual feature"
+
+
+def test_a_suite_policy_ships_with_a_baseline_on_each_task(metaworld, tmp_path, capsys):
+    from fasa.cli import main
+    from fasa.envs.registry import MT10
+    from fasa.io import read_json_object
+
+    demos, run, dest, results = (tmp_path / name for name in ("demos", "run", "checkpoints", "results"))
+    main(["data", "--suite", "MT10", "--num-demos", "1", "--root", str(demos)])
+    tiny = ["--iterations", "2", "--batch-size", "4", "--down-dims", "8", "16", "--warmup", "1", "--threads", "1"]
+    main(
+        ["train", "--task", "MT10", "--demos", str(demos), "--out", str(run), "--sampler", "ddim", "--base-steps", "2"]
+        + tiny
+    )
+    ship = ["ship", "--task", "MT10", "--run", str(run), "--dest", str(dest), "--results", str(results)]
+    main([*ship, "--episodes", "1"])
+    manifest = read_json_object(dest / "MT10" / "manifest.json")
+    assert manifest["commands"]["data"] == "fasa data --suite MT10 --num-demos 1"
+    assert manifest["commands"]["train"].startswith("fasa train --task MT10 --iterations 2 --batch-size 4")
+    per_task = manifest["baseline"]["per_task"]
+    assert list(per_task) == list(MT10) and manifest["baseline"]["steps"] == 2
+    for task, measured in per_task.items():
+        summary = read_json_object(results / "MT10-ddim-2" / task / "summary.json")
+        assert summary["task"] == task and summary["modes"]["baseline"]["episodes"] == measured["episodes"] == 1
+        assert measured["success_once"] == summary["modes"]["baseline"]["success_rate"]
+    mean = sum(m["success_once"] for m in per_task.values()) / 10
+    assert manifest["baseline"]["success_once"] == pytest.approx(mean)
+    assert set(manifest["demonstration_source"]) == set(MT10)
+    assert "mean over 10 tasks" in capsys.readouterr().out

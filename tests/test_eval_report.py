@@ -7,7 +7,16 @@ from pathlib import Path
 import pytest
 
 from fasa.errors import UsageError
-from fasa.eval.report import BEGIN, END, ReportArgs, ablation_table, main_table, report, static_verdicts
+from fasa.eval.report import (
+    BEGIN,
+    END,
+    ReportArgs,
+    ablation_table,
+    main_table,
+    markers,
+    report,
+    static_verdicts,
+)
 from fasa.eval.results import load_run
 from fasa.eval.summary import summarize
 
@@ -88,6 +97,20 @@ def test_report_fills_the_readme_and_doc_blocks_and_keeps_the_rest(tmp_path):
     readme.write_text("no markers")
     with pytest.raises(UsageError, match="block"):
         report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme))
+
+
+def test_a_named_block_is_filled_and_the_main_block_left_alone(tmp_path):
+    readme = tmp_path / "README.md"
+    begin, end = markers("metaworld")
+    readme.write_text(f"{BEGIN}\nmain numbers\n{END}\n\n{begin}\nold\n{end}\n")
+    report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme, block="metaworld"))
+    text = readme.read_text()
+    assert text.startswith(f"{BEGIN}\nmain numbers\n{END}\n") and "old" not in text
+    assert "#### Success and speedup (ddim)" in text.split(begin, 1)[1]
+    with pytest.raises(UsageError, match="fasa report other: begin"):
+        ReportArgs(dirs=(FIXTURE,), readme=readme, block="other")
+    with pytest.raises(UsageError, match="--block"):
+        ReportArgs(dirs=(FIXTURE,), block="a b")
 
 
 def test_two_runs_of_one_task_and_sampler_keep_their_plots_apart(tmp_path):

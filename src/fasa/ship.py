@@ -26,6 +26,7 @@ class ShipArgs:
     """Evaluate a trained policy's baseline and ship it to checkpoints/TASK (rgb: TASK-rgbSIZE) with a manifest."""
 
     task: str = "PickCube-v1"
+    """The task of `fasa train`, or a suite (MT10): a suite's policy gets a baseline on each of its tasks."""
     obs_mode: str = "state"
     """state, or rgb for a visuomotor policy (as given to `fasa train`)."""
     image_size: int = 64
@@ -36,15 +37,17 @@ class ShipArgs:
     """Training run folder; default that of `fasa train` with the same task, obs mode and policy class."""
     dest: Path = Path("checkpoints")
     episodes: int = 100
+    """Baseline episodes (per task for a suite)."""
     seed: int = 1000
     workers: int = 1
     results: Path = Path("results/baseline")
     """Where the baseline evaluation's episodes.jsonl and summary.json are kept."""
 
     def __post_init__(self) -> None:
-        from fasa.envs.maniskill import task_spec
+        from fasa.envs.registry import SUITES, check_task
 
-        task_spec(self.task)
+        if self.task not in SUITES:
+            check_task(self.task)
         if self.obs_mode not in ("state", "rgb"):
             raise UsageError(f"--obs-mode must be state or rgb, got {self.obs_mode!r}")
         if self.image_size < 16:
@@ -134,6 +137,7 @@ def describe_policy(config: dict, training: dict) -> str:
 
 
 def ship(args: ShipArgs) -> Path:
+    from fasa.envs.registry import SUITES
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.train import TrainArgs
 
@@ -171,36 +175,65 @@ def ship(args: ShipArgs) -> Path:
         shutil.copyfile(exported / file, target / file)
 
     out = Path(args.results) / f"{name}-{sampler}-{steps}"
-    eval_command = (
-        f"fasa eval --task {args.task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
-        f"--sampler {sampler} --base-steps {steps} --policy {target} --out {out}"
-    )
-    summary = evaluate(
-        EvalArgs(
-            task=args.task,
-            modes=("baseline",),
-            episodes=args.episodes,
-            seed=args.seed,
-            sampler=sampler,
-            base_steps=steps,
-            policy=target,
-            out=out,
-            workers=args.workers,
+    tasks = SUITES.get(args.task)
+    baselines = {}
+    for task in tasks or (args.task,):
+        task_out = out / task if tasks else out
+        summary = evaluate(
+            EvalArgs(
+                task=task,
+                modes=("baseline",),
+                episodes=args.episodes,
+                seed=args.seed,
+                sampler=sampler,
+                base_steps=steps,
+                policy=target,
+                out=task_out,
+                workers=args.workers,
+            )
         )
-    )
-    baseline = summary["modes"]["baseline"]
+        baselines[task] = (summary["modes"]["baseline"], task_out)
+    eval_task = "TASK" if tasks else args.task
+    eval_out = out / "TASK" if tasks else out
+    eval_command = (
+        f"fasa eval --task {eval_task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
+        f"--sampler {sampler} --base-steps {steps} --policy {target} --out {eval_out}"
+    ) + (f"  (TASK: each of {', '.join(tasks)})" if tasks else "")
     train_args = read_json_object(run / "args.json")
     demo_meta = training.get("demo_meta", {})
     planning = demo_meta.get("planning", demo_meta)  # an rgb set keeps its state set's planning record
+    if tasks:
+        data_command = f"fasa data --suite {args.task} --num-demos {_suite_demos_per_task(demo_meta)}"
+    else:
+        num_demos = planning.get("request", {}).get("num_demos", 100)
+        data_command = f"fasa data --tasks {args.task} --num-demos {num_demos}{mode_flags}"
+
+    def measured(result: dict, folder: Path) -> dict:
+        return {
+            "episodes": result["episodes"],
+            "success_once": result["success_rate"],
+            "success_ci95": result["success_ci95"],
+            "results": str(folder / "summary.json"),
+        }
+
+    baseline: dict = {
+        "sampler": sampler,
+        "steps": steps,
+        "episodes": args.episodes,
+        "env_seeds": [args.seed, args.seed + args.episodes - 1],
+    }
+    if tasks:
+        per_task = {task: measured(*baselines[task]) for task in tasks}
+        baseline["success_once"] = sum(r["success_once"] for r in per_task.values()) / len(per_task)
+        baseline["per_task"] = per_task
+    else:
+        baseline |= measured(*baselines[args.task])
     manifest = {
         "task": args.task,
         "name": name,
         "policy": describe_policy(meta["config"], training),
         "commands": {
-            "data": (
-                f"fasa data --tasks {args.task} --num-demos "
-                f"{planning.get('request', {}).get('num_demos', 100)}{mode_flags}"
-            ),
+            "data": data_command,
             "train": (
                 f"fasa train --task {args.task}{mode_flags}{class_flag} --iterations {train_args['iterations']} "
                 f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
@@ -212,7 +245,9 @@ def ship(args: ShipArgs) -> Path:
             "baseline_eval": eval_command,
         },
         "demonstrations": training.get("demonstrations"),
-        "demonstration_source": {
+        "demonstration_source": _suite_sources(demo_meta)
+        if tasks
+        else {
             "planning_failures": planning.get("planning_failures"),
             "last_seed": planning.get("last_seed"),
             "conversion_failures": demo_meta.get("conversion_failures"),
@@ -223,18 +258,29 @@ def ship(args: ShipArgs) -> Path:
         "train_wall_time_min": round(training.get("train_seconds", 0) / 60, 1),
         "train_machine": "2-core x86-64 CPU, no GPU",
         "weights_bytes": size,
-        "baseline": {
-            "sampler": sampler,
-            "steps": steps,
-            "episodes": baseline["episodes"],
-            "env_seeds": [args.seed, args.seed + args.episodes - 1],
-            "success_once": baseline["success_rate"],
-            "success_ci95": baseline["success_ci95"],
-            "results": str(out / "summary.json"),
-        },
+        "baseline": baseline,
     }
     write_json_atomic(target / MANIFEST_FILE, manifest)
-    print(
-        f"shipped {target}: baseline success {100 * baseline['success_rate']:.1f}% over {baseline['episodes']} episodes"
-    )
+    scope = f" per task, mean over {len(tasks)} tasks" if tasks else ""
+    rate = 100 * baseline["success_once"]
+    print(f"shipped {target}: baseline success {rate:.1f}% over {args.episodes} episodes{scope}")
     return target
+
+
+def _suite_demos_per_task(demo_meta: dict) -> int:
+    """The --num-demos a suite's demonstrations were made with (its tasks' largest request)."""
+    requests = [m.get("request", {}).get("num_demos", 0) for m in demo_meta.get("tasks", {}).values()]
+    return max(requests, default=0)
+
+
+def _suite_sources(demo_meta: dict) -> dict:
+    """Per task of a suite: how its scripted expert's demonstrations were made (kept, tried, failures)."""
+    return {
+        task: {
+            "converted": m.get("converted"),
+            "attempted": m.get("attempted"),
+            "expert_failures": m.get("expert_failures"),
+            "expert_success_rate": m.get("expert_success_rate"),
+        }
+        for task, m in demo_meta.get("tasks", {}).items()
+    }

@@ -36,6 +36,9 @@ class ReportArgs:
     doc: Path | None = None
     """Also write the whole report (every run's table, verdicts and plots) between the same
     markers of this Markdown file (the reproduction document, docs/reproduction.md)."""
+    block: str | None = None
+    """Fill the block named NAME instead, between `<!-- fasa report NAME: begin -->` and
+    `<!-- fasa report NAME: end -->` (one document can hold several reports, e.g. metaworld)."""
 
     def __post_init__(self) -> None:
         if not self.dirs:
@@ -43,9 +46,11 @@ class ReportArgs:
         if self.episode < 0:
             raise UsageError(f"--episode must be >= 0, got {self.episode}")
         parse_mode(self.mode)
+        if self.block is not None and not self.block.replace("-", "").isalnum():
+            raise UsageError(f"--block must be letters, digits and dashes, got {self.block!r}")
         for document in (self.readme, self.doc):
             if document is not None:
-                check_block(Path(document))
+                check_block(Path(document), self.block)
 
 
 def run_label(summary: dict) -> str:
@@ -506,13 +511,20 @@ def report(args: ReportArgs) -> Path:
     path.write_text("\n".join(["# FASA evaluation report\n", *headline, *per_run]))
     print(path.read_text())
     if args.readme is not None:
-        write_block(Path(args.readme), "\n".join(headline), out, heading="#### ")
+        write_block(Path(args.readme), "\n".join(headline), out, heading="#### ", block=args.block)
     if args.doc is not None:
-        write_block(Path(args.doc), "\n".join([*headline, *per_run]), out, heading="### ")
+        write_block(Path(args.doc), "\n".join([*headline, *per_run]), out, heading="### ", block=args.block)
     return path
 
 
 BEGIN, END = "<!-- fasa report: begin -->", "<!-- fasa report: end -->"
+
+
+def markers(block: str | None = None) -> tuple[str, str]:
+    """The begin and end lines of the report block ``block`` (None: the main one, BEGIN and END)."""
+    if block is None:
+        return BEGIN, END
+    return f"<!-- fasa report {block}: begin -->", f"<!-- fasa report {block}: end -->"
 
 
 def _provenance(summary: dict) -> str:
@@ -525,30 +537,32 @@ def _provenance(summary: dict) -> str:
     return "_" + ", ".join(extras) + "_\n"
 
 
-def write_block(document: Path, body: str, out: Path, heading: str = "#### ") -> None:
+def write_block(document: Path, body: str, out: Path, heading: str = "#### ", block: str | None = None) -> None:
     """Replace the text between the report markers of ``document``; image links follow the move.
 
     The report's ``## `` headings become ``heading``, so the block nests under the document's own.
     """
     import os
 
-    text = check_block(document)
+    text = check_block(document, block)
+    begin, end = markers(block)
     prefix = Path(os.path.relpath(out, document.parent)).as_posix()
     for name in sorted({p.name for p in out.glob("*.png")}):
         body = body.replace(f"]({name})", f"]({prefix}/{name})")
     body = body.replace("## ", heading)
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
     tmp = document.with_name(document.name + ".tmp")
-    tmp.write_text(f"{head}{BEGIN}\n{body.strip()}\n{END}{tail}")
+    tmp.write_text(f"{head}{begin}\n{body.strip()}\n{end}{tail}")
     os.replace(tmp, document)  # a kill mid-write never leaves the README half-written
 
 
-def check_block(document: Path) -> str:
+def check_block(document: Path, block: str | None = None) -> str:
     """The text of ``document``, which must hold the report markers (checked before any run is read)."""
+    begin, end = markers(block)
     if not document.is_file():
-        raise UsageError(f"{document}: file not found (it needs a '{BEGIN}' ... '{END}' block to fill)")
+        raise UsageError(f"{document}: file not found (it needs a '{begin}' ... '{end}' block to fill)")
     text = document.read_text()
-    if BEGIN not in text or END not in text:
-        raise UsageError(f"{document} has no '{BEGIN}' ... '{END}' block to fill")
+    if begin not in text or end not in text:
+        raise UsageError(f"{document} has no '{begin}' ... '{end}' block to fill")
     return text
