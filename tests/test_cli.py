@@ -30,6 +30,8 @@ def test_bench_synthetic_prints_a_schedule(capsys):
         (["eval", "--modes", "baseline", "static-match:fasa-plus"], "needs fasa-plus"),
         (["eval", "--task", "Foo-v1"], "unknown task 'Foo-v1'"),
         (["eval", "--episodes", "0"], "--episodes must be >= 1, got 0"),
+        (["eval", "--max-episode-steps", "101"], "must be in [1, 100] (the task's horizon), got 101"),
+        (["report", "results/eval", "--block", "a b"], "--block must be letters"),
         (["eval", "--policy", "/nonexistent/policy", "--episodes", "1"], "no policy checkpoint"),
         (["bench", "--task", "Foo-v1"], "unknown task 'Foo-v1'"),
         (["timing", "--num-steps", "0"], "--num-steps and --repeats must be >= 1"),

@@ -68,15 +68,19 @@ def test_a_suite_policy_ships_with_a_baseline_on_each_task(metaworld, tmp_path, 
         + tiny
     )
     ship = ["ship", "--task", "MT10", "--run", str(run), "--dest", str(dest), "--results", str(results)]
-    main([*ship, "--episodes", "1"])
+    main([*ship, "--episodes", "1", "--max-episode-steps", "40"])
     manifest = read_json_object(dest / "MT10" / "manifest.json")
     assert manifest["commands"]["data"] == "fasa data --suite MT10 --num-demos 1"
     assert manifest["commands"]["train"].startswith("fasa train --task MT10 --iterations 2 --batch-size 4")
     per_task = manifest["baseline"]["per_task"]
     assert list(per_task) == list(MT10) and manifest["baseline"]["steps"] == 2
+    assert manifest["baseline"]["max_episode_steps"] == 40 and "--max-episode-steps 40" in manifest["commands"]["ship"]
     for task, measured in per_task.items():
         summary = read_json_object(results / "MT10-ddim-2" / task / "summary.json")
         assert summary["task"] == task and summary["modes"]["baseline"]["episodes"] == measured["episodes"] == 1
+        assert summary["max_episode_steps"] == 40
+        lines = [json.loads(x) for x in (results / "MT10-ddim-2" / task / "episodes.jsonl").read_text().splitlines()]
+        assert all(line["env_steps"] <= 40 for line in lines)
         assert measured["success_once"] == summary["modes"]["baseline"]["success_rate"]
     mean = sum(m["success_once"] for m in per_task.values()) / 10
     assert manifest["baseline"]["success_once"] == pytest.approx(mean)

@@ -67,8 +67,15 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
     policy = DiffusionPolicy.load(folder)
     # the baseline is the policy's own: its sampler at its K (DDPM-100 for the U-Net, DPM-Solver++ 5 for dit)
     assert (baseline["sampler"], baseline["steps"]) == (policy.config.sampler, policy.config.num_inference_steps)
-    assert baseline["episodes"] >= 100 and baseline["env_seeds"][0] >= 1000
-    assert 0.0 <= baseline["success_once"] <= 1.0
+    assert baseline["env_seeds"][0] >= 1000 and 0.0 <= baseline["success_once"] <= 1.0
+    if policy.config.tasks:  # a suite's policy: at least 50 held-out episodes on each of its tasks
+        per_task = baseline["per_task"]
+        assert list(per_task) == list(policy.config.tasks)
+        assert all(result["episodes"] >= 50 for result in per_task.values())
+        mean = sum(result["success_once"] for result in per_task.values()) / len(per_task)
+        assert baseline["success_once"] == pytest.approx(mean)
+    else:
+        assert baseline["episodes"] >= 100
     assert policy.extra["fasa_stats"]["motion_std"] > 0
 
 

@@ -39,6 +39,8 @@ class ShipArgs:
     episodes: int = 100
     """Baseline episodes (per task for a suite)."""
     seed: int = 1000
+    max_episode_steps: int | None = None
+    """Cap on a baseline episode's env steps; default the task's own horizon (see `fasa eval`)."""
     workers: int = 1
     results: Path = Path("results/baseline")
     """Where the baseline evaluation's episodes.jsonl and summary.json are kept."""
@@ -190,14 +192,16 @@ def ship(args: ShipArgs) -> Path:
                 policy=target,
                 out=task_out,
                 workers=args.workers,
+                max_episode_steps=args.max_episode_steps,
             )
         )
         baselines[task] = (summary["modes"]["baseline"], task_out)
     eval_task = "TASK" if tasks else args.task
     eval_out = out / "TASK" if tasks else out
+    cap = f" --max-episode-steps {args.max_episode_steps}" if args.max_episode_steps is not None else ""
     eval_command = (
         f"fasa eval --task {eval_task} --modes baseline --episodes {args.episodes} --seed {args.seed} "
-        f"--sampler {sampler} --base-steps {steps} --policy {target} --out {eval_out}"
+        f"--sampler {sampler} --base-steps {steps}{cap} --policy {target} --out {eval_out}"
     ) + (f"  (TASK: each of {', '.join(tasks)})" if tasks else "")
     train_args = read_json_object(run / "args.json")
     demo_meta = training.get("demo_meta", {})
@@ -222,6 +226,8 @@ def ship(args: ShipArgs) -> Path:
         "episodes": args.episodes,
         "env_seeds": [args.seed, args.seed + args.episodes - 1],
     }
+    if args.max_episode_steps is not None:
+        baseline["max_episode_steps"] = args.max_episode_steps
     if tasks:
         per_task = {task: measured(*baselines[task]) for task in tasks}
         baseline["success_once"] = sum(r["success_once"] for r in per_task.values()) / len(per_task)
@@ -241,6 +247,7 @@ def ship(args: ShipArgs) -> Path:
             ),
             "ship": (
                 f"fasa ship --task {args.task}{mode_flags}{class_flag} --episodes {args.episodes} --seed {args.seed}"
+                + cap
             ),
             "baseline_eval": eval_command,
         },

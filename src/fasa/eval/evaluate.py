@@ -98,6 +98,9 @@ class EvalArgs:
     address: str | None = None
     """--backend ray: the Ray cluster to run on (HEAD_IP:6379, as `ray start --head` prints it, or auto);
     default $RAY_ADDRESS, else a local Ray instance of WORKERS x THREADS CPUs."""
+    max_episode_steps: int | None = None
+    """Cap on an episode's env steps; default the task's own horizon (ManiSkill3's per task,
+    Meta-World's 500). Every mode of a run shares it, so the comparison stays paired."""
     threads: int = 1
     """torch threads per worker."""
     trace: bool | None = None
@@ -128,6 +131,14 @@ class EvalArgs:
             raise UsageError(f"--backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.address is not None and self.backend != "ray":
             raise UsageError("--address is for --backend ray")
+        if self.max_episode_steps is not None:
+            from fasa.envs.registry import horizon
+
+            if not 1 <= self.max_episode_steps <= horizon(self.task):
+                raise UsageError(
+                    f"--max-episode-steps must be in [1, {horizon(self.task)}] (the task's horizon), "
+                    f"got {self.max_episode_steps}"
+                )
         check_modes(self.modes)
 
     @property
@@ -158,6 +169,7 @@ class EvalArgs:
             "episodes": self.episodes,
             "seed": self.seed,
             "modes": list(self.modes),
+            "max_episode_steps": self.max_episode_steps,
         }
 
 
@@ -233,6 +245,7 @@ def evaluate(args: EvalArgs) -> dict:
         task=args.task,
         threads=args.threads,
         trace=folder.run.get("unet", "eager") == "traced",
+        max_episode_steps=args.max_episode_steps,
     )
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
@@ -273,6 +286,9 @@ def evaluate(args: EvalArgs) -> dict:
     traced = {bool(line.get("traced", False)) for line in lines}
     summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
     summary["rollout"] = folder.run.get("rollout", 1)
+    from fasa.envs.registry import horizon
+
+    summary["max_episode_steps"] = args.max_episode_steps or horizon(args.task)
     summary["mode_configs"] = {
         mode: mode_config(mode, args.base_steps, stats, summary["modes"].get(mode, {}).get("static_steps")).to_dict()
         for mode in args.modes

@@ -17,7 +17,7 @@ EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
 RUN_FILE = "run.json"
 
-REQUEST_KEYS = ("task", "policy", "sampler", "base_steps", "episodes", "seed", "modes")
+REQUEST_KEYS = ("task", "policy", "sampler", "base_steps", "episodes", "seed", "modes", "max_episode_steps")
 """The run.json fields a resumed run must repeat exactly."""
 
 
@@ -52,9 +52,9 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
     run_path = path / RUN_FILE
     if run_path.exists():
         run = json.loads(run_path.read_text())
-        changed = [key for key in REQUEST_KEYS if run.get(key) != request[key]]
+        changed = [key for key in REQUEST_KEYS if run.get(key) != request.get(key)]
         if changed:
-            details = ", ".join(f"{key} {run.get(key)!r} there, {request[key]!r} now" for key in changed)
+            details = ", ".join(f"{key} {run.get(key)!r} there, {request.get(key)!r} now" for key in changed)
             raise UsageError(f"{path} holds a different evaluation ({details}); choose another --out")
         if not (path / SUMMARY_FILE).exists():
             rollout = run.get("rollout", 1)  # runs from before the field used the history-dependent rollout

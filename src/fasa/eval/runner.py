@@ -36,6 +36,8 @@ class WorkerSetup:
     task: str
     threads: int
     trace: bool
+    max_episode_steps: int | None = None
+    """None: the task's own horizon."""
 
 
 _WORKER: dict = {}
@@ -54,7 +56,8 @@ def init_worker(setup: WorkerSetup) -> None:
         policy.trace_for_inference()
     c = policy.config
     options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
-    env = make_adapter(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size, **options)
+    obs_mode = "rgb" if c.uses_images else "state"
+    env = make_adapter(setup.task, obs_mode, c.image_size, setup.max_episode_steps, **options)
     _WORKER.update(policy=policy, env=env)
 
 
