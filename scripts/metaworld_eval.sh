@@ -11,6 +11,7 @@ FASA=${FASA:-.venv/bin/fasa}
 EPISODES=${EPISODES:-50}
 WORKERS=${WORKERS:-2}
 K=${K:-16}
+MAX_STEPS=${MAX_STEPS:-200}   # the cap `fasa ship` measured the baseline with (see the README)
 MT10=(reach-v3 push-v3 pick-place-v3 door-open-v3 drawer-open-v3 drawer-close-v3 button-press-topdown-v3
       peg-insert-side-v3 window-open-v3 window-close-v3)
 TASKS=("${@:-${MT10[@]}}")
@@ -18,6 +19,7 @@ MODES=(baseline fasa fasa-plus fasa-force-free static-2 static-4 static-8
        static-match static-match:fasa-plus static-match:fasa-force-free)
 for task in ${TASKS[@]}; do
   $FASA eval --task "$task" --policy checkpoints/MT10 --sampler ddim --base-steps "$K" --episodes "$EPISODES" \
-    --workers "$WORKERS" --modes "${MODES[@]}" --out "results/metaworld/eval/$task-ddim-$K"
+    --max-episode-steps "$MAX_STEPS" --workers "$WORKERS" --modes "${MODES[@]}" --out "results/metaworld/eval/$task-ddim-$K"
 done
-$FASA report results/metaworld/eval/*-ddim-"$K"/ --out results/metaworld/report --readme README.md --block metaworld
+$FASA report results/metaworld/eval/*-ddim-"$K"/ --out results/metaworld/report --readme README.md \
+  --doc docs/metaworld.md --block metaworld

@@ -120,18 +120,24 @@ def test_finished_run_holds_every_paired_episode_once(folder):
 def test_manifest_quotes_its_baseline_summary(manifest_path):
     manifest = json.loads(manifest_path.read_text())
     quoted = manifest["baseline"]
-    results = Path(quoted["results"])
-    assert not results.is_absolute() and results.parts[:2] == ("results", "baseline"), quoted["results"]
-    path = ROOT / results
-    assert path.is_file(), quoted["results"]
-    assert path.resolve().is_relative_to((ROOT / "results" / "baseline").resolve())
-    summary = json.loads(path.read_text())
-    baseline = summary["modes"]["baseline"]
-    assert quoted["success_once"] == baseline["success_rate"]
-    assert quoted["success_ci95"] == baseline["success_ci95"]
-    assert quoted["episodes"] == baseline["episodes"] == summary["episodes"]
-    assert quoted["env_seeds"] == [summary["seed"], summary["seed"] + summary["episodes"] - 1]
-    assert (quoted["sampler"], quoted["steps"]) == (summary["sampler"], summary["base_steps"])
-    # measured on this very checkpoint, for its task
-    assert summary["policy"] == _rel(manifest_path.parent)
-    assert summary["task"] == manifest["task"]
+    # a suite's policy (MT10) quotes one baseline per task, each with the sampler, K and seeds of the whole
+    measured = {task: quoted | one for task, one in quoted["per_task"].items()} if "per_task" in quoted else {}
+    for task, one in measured.items() or [(manifest["task"], quoted)]:
+        results = Path(one["results"])
+        assert not results.is_absolute() and results.parts[:2] == ("results", "baseline"), one["results"]
+        path = ROOT / results
+        assert path.is_file(), one["results"]
+        assert path.resolve().is_relative_to((ROOT / "results" / "baseline").resolve())
+        summary = json.loads(path.read_text())
+        baseline = summary["modes"]["baseline"]
+        assert one["success_once"] == baseline["success_rate"]
+        assert one["success_ci95"] == baseline["success_ci95"]
+        assert one["episodes"] == baseline["episodes"] == summary["episodes"]
+        assert one["env_seeds"] == [summary["seed"], summary["seed"] + summary["episodes"] - 1]
+        assert (one["sampler"], one["steps"]) == (summary["sampler"], summary["base_steps"])
+        run_path = path.parent / RUN_FILE
+        if run_path.exists():  # the episode cap it was measured with, if any
+            assert one.get("max_episode_steps") == json.loads(run_path.read_text()).get("max_episode_steps")
+        # measured on this very checkpoint, for its task
+        assert summary["policy"] == _rel(manifest_path.parent)
+        assert summary["task"] == task
