@@ -106,6 +106,9 @@ class EvalArgs:
     address: str | None = None
     """--backend ray: the Ray cluster to run on (HEAD_IP:6379, as `ray start --head` prints it, or auto);
     default $RAY_ADDRESS, else a local Ray instance of WORKERS x THREADS CPUs."""
+    max_episode_steps: int | None = None
+    """Cap on an episode's env steps; default the task's own horizon (ManiSkill3's per task,
+    Meta-World's 500). Every mode of a run shares it, so the comparison stays paired."""
     threads: int = 1
     """torch threads per worker."""
     trace: bool | None = None
@@ -140,6 +143,14 @@ class EvalArgs:
             raise UsageError(f"--backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.address is not None and self.backend != "ray":
             raise UsageError("--address is for --backend ray")
+        if self.max_episode_steps is not None:
+            from fasa.envs.registry import horizon
+
+            if not 1 <= self.max_episode_steps <= horizon(self.task):
+                raise UsageError(
+                    f"--max-episode-steps must be in [1, {horizon(self.task)}] (the task's horizon), "
+                    f"got {self.max_episode_steps}"
+                )
         check_modes(self.modes)
 
     def _check_lerobot(self) -> None:
@@ -188,6 +199,7 @@ class EvalArgs:
             "episodes": self.episodes,
             "seed": self.seed,
             "modes": list(self.modes),
+            "max_episode_steps": self.max_episode_steps,
         }
         if self.policy_format != "fasa":  # runs of the project's own checkpoints keep their run.json as it was
             request["policy_format"] = self.policy_format
@@ -273,6 +285,7 @@ def evaluate(args: EvalArgs) -> dict:
         threads=args.threads,
         trace=folder.run.get("unet", "eager") == "traced",
         policy_format=args.policy_format,
+        max_episode_steps=args.max_episode_steps,
     )
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
@@ -315,6 +328,9 @@ def evaluate(args: EvalArgs) -> dict:
     summary["rollout"] = folder.run.get("rollout", 1)
     if args.policy_format != "fasa":
         summary["policy_format"] = args.policy_format
+    from fasa.envs.registry import horizon
+
+    summary["max_episode_steps"] = args.max_episode_steps or horizon(args.task)
     summary["mode_configs"] = {
         mode: mode_config(mode, args.base_steps, stats, summary["modes"].get(mode, {}).get("static_steps")).to_dict()
         for mode in args.modes

@@ -38,6 +38,8 @@ class WorkerSetup:
     trace: bool
     policy_format: str = "fasa"
     """fasa (the project's checkpoint) or lerobot (LeRobot's saved DiffusionPolicy, in FASALeRobotPolicy)."""
+    max_episode_steps: int | None = None
+    """None: the task's own horizon."""
 
 
 _WORKER: dict = {}
@@ -54,7 +56,7 @@ def init_worker(setup: WorkerSetup) -> None:
         from fasa.adapters.lerobot_eval import load_policy
 
         _WORKER.update(lerobot=load_policy(setup.policy, setup.sampler, setup.base_steps))
-        _WORKER.update(policy=None, env=make_adapter(setup.task, obs_mode="state"))
+        _WORKER.update(policy=None, env=make_adapter(setup.task, "state", None, setup.max_episode_steps))
         return
     _WORKER.pop("lerobot", None)
     policy = DiffusionPolicy.load(setup.policy)
@@ -63,7 +65,8 @@ def init_worker(setup: WorkerSetup) -> None:
         policy.trace_for_inference()
     c = policy.config
     options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
-    env = make_adapter(setup.task, obs_mode="rgb" if c.uses_images else "state", image_size=c.image_size, **options)
+    obs_mode = "rgb" if c.uses_images else "state"
+    env = make_adapter(setup.task, obs_mode, c.image_size, setup.max_episode_steps, **options)
     _WORKER.update(policy=policy, env=env)
 
 
