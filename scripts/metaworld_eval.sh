@@ -17,9 +17,15 @@ MT10=(reach-v3 push-v3 pick-place-v3 door-open-v3 drawer-open-v3 drawer-close-v3
 TASKS=("${@:-${MT10[@]}}")
 MODES=(baseline fasa fasa-plus fasa-force-free static-2 static-4 static-8
        static-match static-match:fasa-plus static-match:fasa-force-free)
+# the probe of "Below the knee" (its ManiSkill3 settings, not tuned here) beside the baseline and static-4,
+# in a folder of its own: the baseline and static-4 episodes must equal the first folder's, episode for episode
+PROBE_MODES=(baseline static-4 "probe[min=4,tau=0.003]" "fasa-plus-probe[min=4,tau=0.004]")
 for task in ${TASKS[@]}; do
   $FASA eval --task "$task" --policy checkpoints/MT10 --sampler ddim --base-steps "$K" --episodes "$EPISODES" \
     --max-episode-steps "$MAX_STEPS" --workers "$WORKERS" --modes "${MODES[@]}" --out "results/metaworld/eval/$task-ddim-$K"
+  $FASA eval --task "$task" --policy checkpoints/MT10 --sampler ddim --base-steps "$K" --episodes "$EPISODES" \
+    --max-episode-steps "$MAX_STEPS" --workers "$WORKERS" --modes "${PROBE_MODES[@]}" \
+    --out "results/metaworld/eval/$task-ddim-$K-probe"
 done
-$FASA report results/metaworld/eval/*-ddim-"$K"/ --out results/metaworld/report --readme README.md \
+$FASA report results/metaworld/eval/*-ddim-"$K"/ results/metaworld/eval/*-ddim-"$K"-probe/ --out results/metaworld/report --readme README.md \
   --doc docs/metaworld.md --block metaworld

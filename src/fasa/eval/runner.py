@@ -56,7 +56,8 @@ def init_worker(setup: WorkerSetup) -> None:
         from fasa.adapters.lerobot_eval import load_policy
 
         _WORKER.update(lerobot=load_policy(setup.policy, setup.sampler, setup.base_steps))
-        _WORKER.update(policy=None, env=make_adapter(setup.task, "state", None, setup.max_episode_steps))
+        env = make_adapter(setup.task, obs_mode="state", max_episode_steps=setup.max_episode_steps)
+        _WORKER.update(policy=None, env=env)
         return
     _WORKER.pop("lerobot", None)
     policy = DiffusionPolicy.load(setup.policy)
@@ -66,7 +67,9 @@ def init_worker(setup: WorkerSetup) -> None:
     c = policy.config
     options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
     obs_mode = "rgb" if c.uses_images else "state"
-    env = make_adapter(setup.task, obs_mode, c.image_size, setup.max_episode_steps, **options)
+    env = make_adapter(
+        setup.task, obs_mode=obs_mode, image_size=c.image_size, max_episode_steps=setup.max_episode_steps, **options
+    )
     _WORKER.update(policy=policy, env=env)
 
 
