@@ -133,18 +133,7 @@ def run_episode(setup: LeRobotSetup, config, env, seed: int, use_force: bool = T
             action = setup.postprocessor(action)
         if len(policy.records) > chunks:  # this call started a chunk: one request
             chunk = policy.records[-1]
-            d = chunk.decision
-            record.steps.append(chunk.denoiser_calls)
-            record.latency_ms.append(chunk.timing_ms["total"])
-            record.controller_us.append(chunk.timing_ms["controller"] * 1e3)
-            record.s_min.append(d.s_min)
-            record.s_max.append(d.s_max)
-            record.motion_index.append(d.motion_index)
-            record.delta_vision.append(d.delta_vision)
-            record.delta_force.append(d.delta_force)
-            record.force_norm.append(float(np.linalg.norm(sensed)) if sensed is not None else float("nan"))
-            record.fallbacks += int(d.fallback)
-            record.retries += int(chunk.retried)
+            record.add_request(chunk.decision, chunk.denoiser_calls, chunk.timing_ms, sensed, chunk.retried)
         step = env.step(action.detach().cpu().numpy().reshape(-1))
         frame = step.frame
         record.env_steps += 1

@@ -71,6 +71,26 @@ class EpisodeRecord:
     force_norm: list[float] = field(default_factory=list)
     probe_cosine: list[float] = field(default_factory=list)
     probe_steps: list[int] = field(default_factory=list)
+
+    def add_request(self, decision, steps: int, timing_ms: dict, sensed, retried: bool, probe=None) -> None:
+        """Record one request: its denoiser calls, timings, the controller's decision and the sensed force."""
+        self.steps.append(steps)
+        self.latency_ms.append(timing_ms["total"])
+        self.controller_us.append(timing_ms["controller"] * 1e3)
+        if "encode" in timing_ms:  # a wrapped foreign policy times its chunk as a whole
+            self.encode_ms.append(timing_ms["encode"])
+        self.s_min.append(decision.s_min)
+        self.s_max.append(decision.s_max)
+        self.motion_index.append(decision.motion_index)
+        self.delta_vision.append(decision.delta_vision)
+        self.delta_force.append(decision.delta_force)
+        self.force_norm.append(float(np.linalg.norm(sensed)) if sensed is not None else float("nan"))
+        self.fallbacks += int(decision.fallback)
+        self.retries += int(retried)
+        if probe is not None:
+            self.probe_cosine.append(probe.cosine)
+            self.probe_steps.append(probe.steps)
+
     """Per request of a probe mode: the probe's cosine and the step count it chose (``steps`` holds the calls)."""
     fallbacks: int = 0
     retries: int = 0
@@ -100,22 +120,8 @@ def run_episode(
         sensed = env.force()  # recorded in every mode; the controller sees it only with use_force
         generator = torch.Generator().manual_seed(request_seed(seed, request))
         result = runtime.act(_stack(frames, uses_images), force=sensed if use_force else None, generator=generator)
-        d = result.decision
-        record.steps.append(result.steps)  # denoiser calls behind the actions (probe calls included)
-        record.latency_ms.append(result.timing_ms["total"])
-        record.controller_us.append(result.timing_ms["controller"] * 1e3)
-        record.encode_ms.append(result.timing_ms["encode"])
-        record.s_min.append(d.s_min)
-        record.s_max.append(d.s_max)
-        record.motion_index.append(d.motion_index)
-        record.delta_vision.append(d.delta_vision)
-        record.delta_force.append(d.delta_force)
-        record.force_norm.append(float(np.linalg.norm(sensed)) if sensed is not None else float("nan"))
-        record.fallbacks += int(d.fallback)
-        record.retries += int(result.retried)
-        if result.probe is not None:
-            record.probe_cosine.append(result.probe.cosine)
-            record.probe_steps.append(result.probe.steps)
+        # denoiser calls behind the actions (probe calls included)
+        record.add_request(result.decision, result.steps, result.timing_ms, sensed, result.retried, result.probe)
         request += 1
         for action in result.actions:
             step = env.step(action)
