@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# The new policy classes under FASA (issue "Two more policy classes"): for each shipped TASK-CLASS
-# checkpoint, paired evaluations at the class's own sampler, at its baseline K and at the second K,
-# with FASA's modes, their equal-budget static schedules and the static curve. Resumable.
+# The new policy classes under FASA (issue "Two more policy classes"): for each shipped TASK[-rgbSIZE]-CLASS
+# checkpoint, paired evaluations at the class's own sampler, at its baseline K and at the second K, with
+# FASA's modes, their equal-budget static schedules and the static curve; then, at the baseline K and in a
+# folder of its own, the probe modes of "Below the knee" (their defaults: not tuned on these policies)
+# beside the baseline. Resumable; the report fills the README's and docs/classes.md's classes block.
 #   bash scripts/classes_eval.sh [CHECKPOINT ...]    (default: every checkpoints/*-dit and *-flow)
+#   REPORT_ONLY=1 bash scripts/classes_eval.sh       (just the report, from what is finished)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}
@@ -11,16 +14,27 @@ WORKERS=${WORKERS:-2}
 POLICIES=("${@:-$(ls -d checkpoints/*-dit checkpoints/*-flow 2>/dev/null)}")
 ADAPTIVE=(fasa fasa-plus fasa-force-free range-only step-only)
 MATCH=(static-match static-match:fasa-plus static-match:fasa-force-free static-match:range-only static-match:step-only)
-for policy in ${POLICIES[@]}; do
-  name=$(basename "$policy")
-  task=${name%-dit}; task=${task%-flow}
-  case "$name" in
-    *-dit)  sampler=dpm;   runs=("5:static-1 static-2 static-3" "10:static-1 static-2 static-3 static-5") ;;
-    *-flow) sampler=euler; runs=("10:static-1 static-2 static-3 static-4 static-6" "32:static-1 static-2 static-3 static-4 static-6 static-10") ;;
-  esac
-  for run in "${runs[@]}"; do
-    k=${run%%:*}; statics=${run#*:}
-    $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
-      --workers "$WORKERS" --modes baseline "${ADAPTIVE[@]}" "${MATCH[@]}" $statics --out "results/eval/$name-$sampler-$k"
+PROBE_MODES=(baseline probe fasa-plus-probe static-match:probe static-match:fasa-plus-probe)
+if [ -z "${REPORT_ONLY:-}" ]; then
+  for policy in ${POLICIES[@]}; do
+    name=$(basename "$policy")
+    task=${name%-dit}; task=${task%-flow}; task=${task%-rgb*}
+    case "$name" in
+      *-dit)  sampler=dpm;   runs=("5:static-1 static-2 static-3" "10:static-1 static-2 static-3 static-5") ;;
+      *-flow) sampler=euler; runs=("10:static-1 static-2 static-3 static-4 static-6" "32:static-1 static-2 static-3 static-4 static-6 static-10") ;;
+      *) echo "classes_eval.sh: $policy is neither a -dit nor a -flow checkpoint" >&2; exit 2 ;;
+    esac
+    base_k=${runs[0]%%:*}
+    for run in "${runs[@]}"; do
+      k=${run%%:*}; statics=${run#*:}
+      $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
+        --workers "$WORKERS" --modes baseline "${ADAPTIVE[@]}" "${MATCH[@]}" $statics --out "results/eval/$name-$sampler-$k"
+      if [ "$k" = "$base_k" ]; then
+        $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
+          --workers "$WORKERS" --modes "${PROBE_MODES[@]}" --out "results/eval/$name-$sampler-$k-probe"
+      fi
+    done
   done
-done
+fi
+$FASA report $(ls -d results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ 2>/dev/null) --out results/classes/report \
+  --readme README.md --doc docs/classes.md --block classes

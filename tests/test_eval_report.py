@@ -14,6 +14,7 @@ from fasa.eval.report import (
     ablation_table,
     main_table,
     markers,
+    paper_table,
     report,
     static_verdicts,
 )
@@ -84,11 +85,11 @@ def test_report_fills_the_readme_and_doc_blocks_and_keeps_the_rest(tmp_path):
         assert "old numbers" not in text
     # the README gets the headline table only, its headings nested under the README's own
     text = readme.read_text()
-    assert "#### Success and speedup (ddim)" in text and "| fasa | 0.0 |" in text
+    assert "#### Success and speedup (ddim, K=4)" in text and "| fasa | 0.0 |" in text
     assert "static-match (N=" not in text and "Per run" not in text
     # the document gets the whole report; its image links follow the move to docs/
     text = doc.read_text()
-    assert "### Success and speedup (ddim)" in text and "### Per run" in text and "static-match (N=" in text
+    assert "### Success and speedup (ddim, K=4)" in text and "### Per run" in text and "static-match (N=" in text
     assert "](../results/report/success_latency_eval_small.png)" in text
     assert "](../results/report/fig3_eval_small.png)" in text
     again = readme.read_text(), doc.read_text()
@@ -106,7 +107,7 @@ def test_a_named_block_is_filled_and_the_main_block_left_alone(tmp_path):
     report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme, block="metaworld"))
     text = readme.read_text()
     assert text.startswith(f"{BEGIN}\nmain numbers\n{END}\n") and "old" not in text
-    assert "#### Success and speedup (ddim)" in text.split(begin, 1)[1]
+    assert "#### Success and speedup (ddim, K=4)" in text.split(begin, 1)[1]
     with pytest.raises(UsageError, match="fasa report other: begin"):
         ReportArgs(dirs=(FIXTURE,), readme=readme, block="other")
     with pytest.raises(UsageError, match="--block"):
@@ -322,3 +323,18 @@ def test_runs_of_the_same_folder_name_keep_their_plots_apart():
 
     folders = [Path("results/eval/PickCube-v1-ddim-16"), Path("results/knee/PickCube-v1-ddim-16"), Path("r/Push")]
     assert run_names(folders) == ["eval-PickCube-v1-ddim-16", "knee-PickCube-v1-ddim-16", "Push"]
+
+
+def test_paper_table_sets_the_project_runs_of_a_sampler_beneath_the_paper_row():
+    summary, lines = load_run(FIXTURE)
+    assert paper_table([(summary, lines)], ["eval_small"], "dpm") == ""  # a ddim run has no paper row
+    as_dpm = {**summary, "sampler": "dpm"}
+    table = paper_table([(as_dpm, lines)], ["eval_small"], "dpm")
+    rows = [line for line in table.splitlines() if line.startswith("| ")][1:]
+    assert rows[0].startswith("| RDT, paper Table 2 |") and "| 86.11 | 87.50 |" in rows[0]
+    fasa, base = summary["modes"]["fasa"], summary["modes"]["baseline"]
+    assert len(rows) == 2 and "`eval_small`" in rows[1]
+    assert f"| {100 * base['success_rate']:.1f} (" in rows[1] and f"| {fasa['mean_steps']:.2f} |" in rows[1]
+    assert f"static-{summary['modes']['static-match']['static_steps']}: " in rows[1]
+    # the flow row is Table 3's, force-free: a run without that mode is left out
+    assert paper_table([({**summary, "sampler": "euler"}, lines)], ["eval_small"], "euler") == ""

@@ -280,6 +280,72 @@ def plot_success_latency(summary: dict, path: Path) -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class PaperRow:
+    """One row of the paper's results, as the paper prints it (a citation, not a measurement)."""
+
+    label: str
+    setting: str
+    mode: str
+    """The FASA mode of the row (Table 3's Evo-1 row is vision-only: fasa-force-free)."""
+    baseline_steps: int
+    baseline_success: float
+    fasa_success: float
+    fasa_steps: float | None
+    speedup: float | None
+
+
+PAPER_ROWS = {
+    "dpm": PaperRow("RDT, paper Table 2", "ManiSkill3, its tasks' average", "fasa", 5, 86.11, 87.50, None, 1.23),
+    "euler": PaperRow("Evo-1, paper Table 3", "LIBERO, vision only", "fasa-force-free", 32, 93.0, 93.5, 19.79, None),
+}
+"""The paper's rows beside which the report sets this project's runs of the same sampler: an RDT-style
+transformer with DPM-Solver++ (Table 2) and a flow-matching policy with Euler steps (Table 3)."""
+
+
+def paper_table(runs: list[tuple[dict, list[dict]]], names: list[str], sampler: str) -> str:
+    """The paper's row for ``sampler`` and, below it, every run of that sampler with the row's FASA mode:
+    baseline and FASA success, the paired difference, the steps, and FASA against the static schedule
+    of its own mean budget (static-match:MODE, where the run has it)."""
+    paper = PAPER_ROWS[sampler]
+    rows = []
+    for (summary, lines), name in zip(runs, names, strict=True):
+        if summary["sampler"] != sampler or "baseline" not in summary["modes"] or paper.mode not in summary["modes"]:
+            continue
+        base, fasa = summary["modes"]["baseline"], summary["modes"][paper.mode]
+        d = fasa["success_diff_vs_baseline"]
+        match_mode = "static-match" if paper.mode == "fasa" else f"static-match:{paper.mode}"
+        match = summary["modes"].get(match_mode)
+        versus = "-"
+        if match is not None:
+            m = paired_between(lines, paper.mode, match_mode)
+            versus = (
+                f"static-{match['static_steps']}: {_pct(match['success_rate'])} "
+                f"(Δ {100 * m['mean']:+.1f}, {100 * m['ci95'][0]:+.1f} to {100 * m['ci95'][1]:+.1f})"
+            )
+        lo, hi = base["success_ci95"]
+        rows.append(
+            f"| `{Path(summary['policy']).name}` (`{name}`) | {run_label(summary)}, {summary['episodes']} "
+            f"paired episodes | {summary['base_steps']} | {_pct(base['success_rate'])} ({_pct(lo)}–{_pct(hi)}) "
+            f"| {_pct(fasa['success_rate'])} | {100 * d['mean']:+.1f} ({100 * d['ci95'][0]:+.1f}, "
+            f"{100 * d['ci95'][1]:+.1f}) "
+            f"| {fasa['mean_steps']:.2f} | {_x(fasa['step_ratio'])} (steps) | {versus} |"
+        )
+    if not rows:
+        return ""
+    steps = f"{paper.fasa_steps:.2f}" if paper.fasa_steps is not None else "-"
+    ratio = paper.baseline_steps / paper.fasa_steps if paper.fasa_steps else None
+    speed = f"{_x(ratio)} (steps)" if ratio else f"{_x(paper.speedup)} (as reported)"
+    head = (
+        f"| policy | setting | K | baseline success % | {paper.mode} success % | paired Δ (95 % CI) "
+        f"| {paper.mode} mean steps | speedup | {paper.mode} vs static of its mean steps (paired Δ, 95 % CI) |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+        f"| {paper.label} | {paper.setting} | {paper.baseline_steps} | {paper.baseline_success:.2f} "
+        f"| {paper.fasa_success:.2f} | - | {steps} | {speed} | not reported |\n"
+    )
+    return head + "\n".join(rows) + "\n"
+
+
 KEPT_SUCCESS_FLOOR = -0.05
 """A schedule keeps the baseline's success when the lower 95 % bound of its paired difference
 to the baseline is at least this (-5 points)."""
@@ -464,11 +530,16 @@ def report(args: ReportArgs) -> Path:
             + ", ".join(f"`{d}` ({count_lines(d)} episode lines)" for d in unfinished)
             + "\n"
         )
-    for sampler in dict.fromkeys(s["sampler"] for s in summaries):
-        table = main_table([s for s in summaries if s["sampler"] == sampler], args.mode)
+    # one table per sampler and K: the baseline row names a single K
+    for sampler, k in dict.fromkeys((s["sampler"], s["base_steps"]) for s in summaries):
+        table = main_table([s for s in summaries if (s["sampler"], s["base_steps"]) == (sampler, k)], args.mode)
         if table:
-            headline.append(f"## Success and speedup ({sampler})\n\n{table}")
+            headline.append(f"## Success and speedup ({sampler}, K={k})\n\n{table}")
     names = run_names(finished)
+    for sampler, title in (("dpm", "an RDT-style transformer"), ("euler", "a flow-matching policy")):
+        beside = paper_table(runs, names, sampler)
+        if beside:
+            headline.append(f"## Beside the paper: {title} ({sampler})\n\n{beside}")
     knee = knee_headline(runs, names)
     if knee:
         headline.append(

@@ -160,6 +160,13 @@ def _completing_policy(args: TrainArgs, demos: Demonstrations) -> DiffusionPolic
     trained_on = state_policy.extra.get("training", {}).get("task")
     if trained_on not in (None, args.task):
         raise UsageError(f"{args.from_state_policy} was trained on {trained_on!r}, not {args.task!r}")
+    source_class = state_policy.extra.get("training", {}).get("policy_class", "unet")
+    if source_class != args.policy_class:
+        # the frozen denoiser and its objective are the state policy's: the class must name them
+        raise UsageError(
+            f"{args.from_state_policy} is a {source_class} policy: pass --policy-class {source_class}, "
+            f"got {args.policy_class=}"
+        )
     if state_policy.config.uses_images or state_policy.config.obs_dim != full_states[0].shape[1]:
         raise UsageError(
             f"{args.from_state_policy} is not a state policy of {args.task}'s {full_states[0].shape[1]}-d state "
