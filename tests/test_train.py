@@ -205,3 +205,24 @@ def test_the_new_classes_train_and_export_what_they_are(demos, tmp_path, policy_
     assert policy.config.objective == {"dit": "ddpm", "flow": "flow"}[policy_class]
     assert (policy.sampler_name, policy.base_steps) == {"dit": ("dpm", 5), "flow": ("euler", 10)}[policy_class]
     assert policy.generate(policy.encode(np.zeros((2, 29), np.float32)), policy.base_steps).shape == (8, 4)
+
+
+def test_a_camera_flow_policy_completes_the_state_of_a_frozen_flow_policy(demos, tmp_path):
+    from fasa.policies.diffusion_policy.dit import DiT
+
+    flow = dict(policy_class="flow", **SMALL_DIT)
+    state_run = train(tiny(demos, tmp_path / "state", iterations=2, **flow))
+    with pytest.raises(UsageError, match="is a flow policy: pass --policy-class flow"):
+        train(tiny(demos, tmp_path / "unet", iterations=2, from_state_policy=state_run, **RGB))
+    camera = DiffusionPolicy.load(
+        train(tiny(demos, tmp_path / "rgb", iterations=2, from_state_policy=state_run, **RGB, **flow))
+    )
+    state = DiffusionPolicy.load(state_run)
+    assert isinstance(camera.denoiser, DiT) and camera.config.objective == "flow"
+    assert (camera.sampler_name, camera.base_steps) == ("euler", 10) and camera.extra["training"][
+        "policy_class"
+    ] == "flow"
+    for name, tensor in state.denoiser.state_dict().items():
+        torch.testing.assert_close(camera.denoiser.state_dict()[name], tensor)  # frozen, flow's velocity net
+    rgb = {"state": np.zeros((2, 23), np.float32), "rgb": np.zeros((2, SIDE, SIDE, 3), np.uint8)}
+    assert camera.generate(camera.encode(rgb), 3).shape == (8, 4)
