@@ -6,6 +6,8 @@
 # beside the baseline. Resumable; the report fills the README's and docs/classes.md's classes block.
 #   bash scripts/classes_eval.sh [CHECKPOINT ...]    (default: every checkpoints/*-dit and *-flow)
 #   REPORT_ONLY=1 bash scripts/classes_eval.sh       (just the report, from what is finished)
+#   NO_REPORT=1 ...                                   (evaluations only, e.g. several at once)
+#   CAMERA_ALL=1 ...                                  (a camera policy too: every mode at both K, after its force-free run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}
@@ -25,6 +27,14 @@ if [ -z "${REPORT_ONLY:-}" ]; then
       *) echo "classes_eval.sh: $policy is neither a -dit nor a -flow checkpoint" >&2; exit 2 ;;
     esac
     base_k=${runs[0]%%:*}
+    if [[ "$name" == *-rgb* ]]; then
+      # a camera policy renders every env step on the CPU: first the force-free run the issue names (the
+      # paper's Evo-1 row is vision-only) with fasa, each beside the static schedule of its mean steps
+      $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$base_k" --episodes "$EPISODES" \
+        --workers "$WORKERS" --modes baseline fasa-force-free fasa static-match:fasa-force-free static-match \
+        --out "results/eval/$name-$sampler-$base_k-force-free"
+      [ -n "${CAMERA_ALL:-}" ] || continue   # CAMERA_ALL=1: every mode at both K as for a state policy
+    fi
     for run in "${runs[@]}"; do
       k=${run%%:*}; statics=${run#*:}
       $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
@@ -36,5 +46,6 @@ if [ -z "${REPORT_ONLY:-}" ]; then
     done
   done
 fi
+[ -z "${NO_REPORT:-}" ] || exit 0   # NO_REPORT=1: leave the report to a later call
 $FASA report $(ls -d results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ 2>/dev/null) --out results/classes/report \
   --readme README.md --doc docs/classes.md --block classes
