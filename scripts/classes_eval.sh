@@ -45,6 +45,13 @@ if [ -z "${REPORT_ONLY:-}" ]; then
       fi
     done
   done
+  # the one adaptive mode that beat the static schedule of its mean steps (PushCube-v1-flow, fasa-force-free
+  # vs static-4 at Euler K=10), run again on fresh seeds 1100-1199 before reading anything into it
+  if [ -z "${*:-}" ] && [ -d checkpoints/PushCube-v1-flow ]; then
+    $FASA eval --task PushCube-v1 --policy checkpoints/PushCube-v1-flow --sampler euler --base-steps 10 --episodes "$EPISODES" \
+      --seed 1100 --workers "$WORKERS" --modes baseline fasa-force-free static-match:fasa-force-free static-4 \
+      --out results/eval/PushCube-v1-flow-euler-10-seeds1100
+  fi
 fi
 [ -z "${NO_REPORT:-}" ] || exit 0   # NO_REPORT=1: leave the report to a later call
 $FASA report $(ls -d results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ 2>/dev/null) --out results/classes/report \
