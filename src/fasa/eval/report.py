@@ -526,7 +526,7 @@ def report(args: ReportArgs) -> Path:
     if unfinished:
         print(f"skipping unfinished evaluations (no {SUMMARY_FILE}): {', '.join(map(str, unfinished))}")
         headline.append(
-            "Not finished yet (resume with `bash scripts/reproduce.sh`): "
+            "Not finished yet (rerun the command that started them to resume): "
             + ", ".join(f"`{d}` ({count_lines(d)} episode lines)" for d in unfinished)
             + "\n"
         )
