@@ -326,7 +326,8 @@ def paper_table(runs: list[tuple[dict, list[dict]]], names: list[str], sampler: 
         lo, hi = base["success_ci95"]
         rows.append(
             f"| `{Path(summary['policy']).name}` (`{name}`) | {run_label(summary)}, {summary['episodes']} "
-            f"paired episodes | {summary['base_steps']} | {_pct(base['success_rate'])} ({_pct(lo)}–{_pct(hi)}) "
+            f"paired episodes, seeds from {summary.get('seed', 1000)} | {summary['base_steps']} "
+            f"| {_pct(base['success_rate'])} ({_pct(lo)}–{_pct(hi)}) "
             f"| {_pct(fasa['success_rate'])} | {100 * d['mean']:+.1f} ({100 * d['ci95'][0]:+.1f}, "
             f"{100 * d['ci95'][1]:+.1f}) "
             f"| {fasa['mean_steps']:.2f} | {_x(fasa['step_ratio'])} (steps) | {versus} |"
