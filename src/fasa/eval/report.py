@@ -314,14 +314,11 @@ def paper_table(runs: list[tuple[dict, list[dict]]], names: list[str], sampler: 
             continue
         base, fasa = summary["modes"]["baseline"], summary["modes"][paper.mode]
         d = fasa["success_diff_vs_baseline"]
-        match_mode = "static-match" if paper.mode == "fasa" else f"static-match:{paper.mode}"
-        match = summary["modes"].get(match_mode)
         versus = "-"
-        if match is not None:
-            m = paired_between(lines, paper.mode, match_mode)
+        for c in (c for c in static_comparisons(summary, lines) if c.target == paper.mode):
             versus = (
-                f"static-{match['static_steps']}: {_pct(match['success_rate'])} "
-                f"(Δ {100 * m['mean']:+.1f}, {100 * m['ci95'][0]:+.1f} to {100 * m['ci95'][1]:+.1f})"
+                f"static-{c.static_steps}: {_pct(c.static_success)} "
+                f"(Δ {100 * c.diff['mean']:+.1f}, {100 * c.diff['ci95'][0]:+.1f} to {100 * c.diff['ci95'][1]:+.1f})"
             )
         lo, hi = base["success_ci95"]
         rows.append(

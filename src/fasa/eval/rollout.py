@@ -71,6 +71,10 @@ class EpisodeRecord:
     force_norm: list[float] = field(default_factory=list)
     probe_cosine: list[float] = field(default_factory=list)
     probe_steps: list[int] = field(default_factory=list)
+    """Per request of a probe mode: the probe's cosine and the step count it chose (``steps`` holds the calls)."""
+    fallbacks: int = 0
+    retries: int = 0
+    """Requests whose first sample was not finite and were sampled again at max_steps."""
 
     def add_request(self, decision, steps: int, timing_ms: dict, sensed, retried: bool, probe=None) -> None:
         """Record one request: its denoiser calls, timings, the controller's decision and the sensed force."""
@@ -90,11 +94,6 @@ class EpisodeRecord:
         if probe is not None:
             self.probe_cosine.append(probe.cosine)
             self.probe_steps.append(probe.steps)
-
-    """Per request of a probe mode: the probe's cosine and the step count it chose (``steps`` holds the calls)."""
-    fallbacks: int = 0
-    retries: int = 0
-    """Requests whose first sample was not finite and were sampled again at max_steps."""
 
 
 def run_episode(

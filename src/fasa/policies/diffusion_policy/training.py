@@ -157,10 +157,11 @@ def _completing_policy(args: TrainArgs, demos: Demonstrations) -> DiffusionPolic
     """The rgb policy on ``args.from_state_policy``'s frozen denoiser (untrained encoder and head)."""
     full_states = demos.full_states
     state_policy = DiffusionPolicy.load(args.from_state_policy)
-    trained_on = state_policy.extra.get("training", {}).get("task")
+    training = state_policy.extra.get("training", {})
+    trained_on = training.get("task")
     if trained_on not in (None, args.task):
         raise UsageError(f"{args.from_state_policy} was trained on {trained_on!r}, not {args.task!r}")
-    source_class = state_policy.extra.get("training", {}).get("policy_class", "unet")
+    source_class = training.get("policy_class", "unet")
     if source_class != args.policy_class:
         # the frozen denoiser and its objective are the state policy's: the class must name them
         raise UsageError(
