@@ -7,7 +7,7 @@
 #   bash scripts/classes_eval.sh [CHECKPOINT ...]    (default: every checkpoints/*-dit and *-flow)
 #   REPORT_ONLY=1 bash scripts/classes_eval.sh       (just the report, from what is finished)
 #   NO_REPORT=1 ...                                   (evaluations only, e.g. several at once)
-#   CAMERA_ALL=1 ...                                  (a camera policy too: every mode at both K, after its force-free run)
+#   CAMERA_ALL=1 ...                                  (a camera policy: also the other modes, the static curve, the probe)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}
@@ -28,17 +28,24 @@ if [ -z "${REPORT_ONLY:-}" ]; then
     esac
     base_k=${runs[0]%%:*}
     if [[ "$name" == *-rgb* ]]; then
-      # a camera policy renders every env step on the CPU: first the force-free run the issue names (the
-      # paper's Evo-1 row is vision-only) with fasa, each beside the static schedule of its mean steps
-      $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$base_k" --episodes "$EPISODES" \
-        --workers "$WORKERS" --modes baseline fasa-force-free fasa static-match:fasa-force-free static-match \
-        --out "results/eval/$name-$sampler-$base_k-force-free"
-      [ -n "${CAMERA_ALL:-}" ] || continue   # CAMERA_ALL=1: every mode at both K as for a state policy
+      # a camera policy renders every env step on the CPU: first, at both K, the force-free run the issue
+      # names (the paper's Evo-1 row is vision-only) with fasa, each beside the static schedule of its mean
+      # steps; CAMERA_ALL=1 then adds, in a folder of their own, the other modes and the static curve
+      for run in "${runs[@]}"; do
+        k=${run%%:*}
+        $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
+          --workers "$WORKERS" --modes baseline fasa-force-free fasa static-match:fasa-force-free static-match \
+          --out "results/eval/$name-$sampler-$k-force-free"
+      done
+      [ -n "${CAMERA_ALL:-}" ] || continue
+      adaptive=(fasa-plus range-only step-only); match=(static-match:fasa-plus static-match:range-only static-match:step-only)
+    else
+      adaptive=("${ADAPTIVE[@]}"); match=("${MATCH[@]}")
     fi
     for run in "${runs[@]}"; do
       k=${run%%:*}; statics=${run#*:}
       $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
-        --workers "$WORKERS" --modes baseline "${ADAPTIVE[@]}" "${MATCH[@]}" $statics --out "results/eval/$name-$sampler-$k"
+        --workers "$WORKERS" --modes baseline "${adaptive[@]}" "${match[@]}" $statics --out "results/eval/$name-$sampler-$k"
       if [ "$k" = "$base_k" ]; then
         $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
           --workers "$WORKERS" --modes "${PROBE_MODES[@]}" --out "results/eval/$name-$sampler-$k-probe"

@@ -261,16 +261,24 @@ def matched_steps(lines: list[dict], target: str) -> int:
 
 def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
+    meta, timesteps = _load_policy_meta(args)
+    stats = meta.get("fasa_stats")
+    runnable_configs(args.modes, args.base_steps, stats, timesteps)  # fails before a run folder exists
+    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)  # this process is its one writer
+    try:
+        return _evaluate_in(folder, args, meta)
+    finally:
+        folder.release()
+
+
+def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     from tqdm import tqdm
 
     from fasa.eval.backends import make_backend
     from fasa.eval.runner import WorkerSetup
     from fasa.io import append_json_line
 
-    meta, timesteps = _load_policy_meta(args)
     stats = meta.get("fasa_stats")
-    runnable_configs(args.modes, args.base_steps, stats, timesteps)  # fails before a run folder exists
-    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)
     if folder.finished:
         print(f"{folder.path} is already finished; its summary is {folder.path / SUMMARY_FILE}")
         return json.loads((folder.path / SUMMARY_FILE).read_text())

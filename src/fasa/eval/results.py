@@ -4,9 +4,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 from fasa.errors import UsageError
 from fasa.eval.rollout import ROLLOUT_VERSION
@@ -16,6 +19,8 @@ from fasa.provenance import provenance
 EPISODES_FILE = "episodes.jsonl"
 SUMMARY_FILE = "summary.json"
 RUN_FILE = "run.json"
+LOCK_FILE = ".writer.lock"
+"""Held (flock) by the one process writing a run folder: two writers would append every episode twice."""
 
 REQUEST_KEYS = (
     "task",
@@ -38,6 +43,14 @@ class RunFolder:
     """run.json as written (the request, the U-Net form, the rollout version, provenance)."""
     lines: list[dict]
     """The episodes finished so far."""
+    lock: IO | None = field(default=None, repr=False)
+    """The open lock file while this process is the folder's writer."""
+
+    def release(self) -> None:
+        """Let another process write the folder (also happens when this process ends)."""
+        if self.lock is not None:
+            self.lock.close()
+            self.lock = None
 
     @property
     def episodes_path(self) -> Path:
@@ -59,6 +72,32 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
+    lock = take_writer_lock(path)
+    try:
+        return _open_locked(path, request, trace, lock)
+    except BaseException:
+        lock.close()
+        raise
+
+
+def take_writer_lock(path: Path) -> IO:
+    """The folder's writer lock, or a UsageError naming the process that holds it."""
+    lock = (path / LOCK_FILE).open("a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "another process"
+        lock.close()
+        raise UsageError(f"{path} is being written by {holder}; wait for it or choose another --out") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"fasa eval (pid {os.getpid()})\n")
+    lock.flush()
+    return lock
+
+
+def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO) -> RunFolder:
     run_path = path / RUN_FILE
     if run_path.exists():
         run = json.loads(run_path.read_text())
@@ -90,7 +129,7 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
     if resuming:  # the code and machine of every resume, beside those the run was started with
         run = {**run, "resumes": [*run.get("resumes", []), provenance()]}
         write_json_atomic(run_path, run)
-    return RunFolder(path, run, lines)
+    return RunFolder(path, run, lines, lock)
 
 
 def load_run(folder: Path) -> tuple[dict, list[dict]]:
@@ -109,4 +148,14 @@ def count_lines(folder: Path) -> int:
     return len(read_json_lines(Path(folder) / EPISODES_FILE)[0])
 
 
-__all__ = ["EPISODES_FILE", "RUN_FILE", "SUMMARY_FILE", "RunFolder", "count_lines", "load_run", "open_run"]
+__all__ = [
+    "EPISODES_FILE",
+    "LOCK_FILE",
+    "RUN_FILE",
+    "SUMMARY_FILE",
+    "RunFolder",
+    "count_lines",
+    "load_run",
+    "open_run",
+    "take_writer_lock",
+]

@@ -1,0 +1,65 @@
+"""Run folders (fasa.eval.results): one writer at a time."""
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from fasa.errors import UsageError
+from fasa.eval.results import RUN_FILE, open_run
+
+REQUEST = {
+    "task": "PickCube-v1",
+    "policy": "checkpoints/x",
+    "sampler": "ddim",
+    "base_steps": 10,
+    "episodes": 2,
+    "seed": 1000,
+    "modes": ["baseline"],
+    "max_episode_steps": None,
+    "policy_format": "fasa",
+}
+
+
+def test_a_folder_another_process_writes_is_refused_until_it_ends(tmp_path):
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
+            import sys
+            from fasa.eval.results import open_run
+            folder = open_run({str(tmp_path)!r}, {REQUEST!r}, None)
+            print("held", flush=True)
+            sys.stdin.readline()
+        """),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(UsageError, match=rf"is being written by fasa eval \(pid {holder.pid}\)"):
+            open_run(tmp_path, REQUEST, None)
+    finally:
+        holder.communicate("\n", timeout=60)
+    folder = open_run(tmp_path, REQUEST, None)  # the holder ended: its lock went with it
+    assert (tmp_path / RUN_FILE).exists() and folder.lines == []
+    folder.release()
+
+
+def test_a_released_folder_reopens_in_the_same_process(tmp_path):
+    first = open_run(tmp_path, REQUEST, None)
+    with pytest.raises(UsageError, match="is being written"):
+        open_run(tmp_path, REQUEST, None)
+    first.release()
+    open_run(tmp_path, REQUEST, None).release()
+
+
+def test_a_refused_request_does_not_keep_the_lock(tmp_path):
+    open_run(tmp_path, REQUEST, None).release()
+    with pytest.raises(UsageError, match="holds a different evaluation"):
+        open_run(tmp_path, {**REQUEST, "episodes": 3}, None)
+    open_run(tmp_path, REQUEST, None).release()
