@@ -23,4 +23,4 @@ for task in ${TASKS[@]}; do
   $FASA eval --task "$task" --policy "checkpoints/$task" --sampler dpm --base-steps 16 --episodes "${DPM_EPISODES:-100}" \
     --workers "$WORKERS" --modes baseline static-1 static-2 static-3 static-5 static-8 --out "$OUT/$task-dpm-16"
 done
-$FASA report results/eval/*/ "$OUT"/*/ --out results/report --readme README.md --doc docs/reproduction.md
+$FASA report results/eval/*-dd[ip]m-*/ "$OUT"/*/ --out results/report --readme README.md --doc docs/reproduction.md

@@ -35,4 +35,4 @@ fi
 
 # 5. The tables and plots: the README's headline block, the whole report in docs/reproduction.md.
 # (with the below-the-knee runs of scripts/knee_sweep.sh where they exist)
-$FASA report results/eval/*/ $(ls -d results/knee/*/ 2>/dev/null) --out results/report --readme README.md --doc docs/reproduction.md
+$FASA report results/eval/*-dd[ip]m-*/ $(ls -d results/knee/*/ 2>/dev/null) --out results/report --readme README.md --doc docs/reproduction.md
