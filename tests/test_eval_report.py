@@ -16,6 +16,7 @@ from fasa.eval.report import (
     markers,
     paper_table,
     report,
+    static_table,
     static_verdicts,
 )
 from fasa.eval.results import load_run
@@ -230,6 +231,23 @@ def test_verdicts_pair_only_common_episodes_and_skip_static_modes_without_a_targ
     # a static-match whose adaptive target is not in the summary says nothing
     without_target = dict(summary, modes={"static-match": summary["modes"]["static-match"]})
     assert static_verdicts(without_target, lines) == ""
+
+
+def test_the_static_table_counts_its_ties_losses_and_wins():
+    won = _verdict_run("fasa", "static-match", set(range(25)), set(range(5)), [10.0], [25.0])
+    lost = _verdict_run("fasa-plus", "static-match:fasa-plus", set(range(5)), set(range(25)), [10.0], [25.0])
+    even = _verdict_run("fasa", "static-match", set(range(16)), set(range(2, 17)), [10.0], [25.0])
+    table = static_table([won, lost, even, even], ["a", "b", "c", "d"])
+    assert [row.split(" | ")[-2] for row in table.splitlines()[2:6]] == [
+        "beats",
+        "loses",
+        "no resolvable difference",
+        "no resolvable difference",
+    ]
+    assert table.endswith(
+        "4 comparisons: 2 show no resolvable difference, 1 loses, 1 beats the static schedule "
+        "(each at 95 %; chance alone flags about one in twenty).\n"
+    )
 
 
 def _knee_run(tmp_path):

@@ -184,10 +184,12 @@ def run_names(folders: list[Path]) -> list[str]:
 def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
     """Every run's adaptive modes against their equal-budget static schedules, one row each."""
     rows = []
+    tally = {"ties": 0, "loses": 0, "beats": 0}
     for (summary, lines), name in zip(runs, names, strict=True):
         rollout = summary.get("rollout", 1)
         for c in static_comparisons(summary, lines):
             t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
+            tally[outcome(c.diff)] += 1
             verdict = {"beats": "beats", "loses": "loses", "ties": "no resolvable difference"}[outcome(c.diff)]
             rows.append(
                 f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{name}`) | "
@@ -201,7 +203,13 @@ def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
         "| paired Δ (95 % CI) | latency adaptive / static | verdict | rollout |\n"
         "|---|---|---|---|---|---|---|---|---|\n"
     )
-    return head + "\n".join(rows) + "\n"
+    # many comparisons at 95 % each: about one in twenty differs by chance alone, so the count matters
+    count = (
+        f"{len(rows)} comparisons: {tally['ties']} show no resolvable difference, {tally['loses']} "
+        f"{'loses' if tally['loses'] == 1 else 'lose'}, {tally['beats']} {'beats' if tally['beats'] == 1 else 'beat'} "
+        "the static schedule (each at 95 %; chance alone flags about one in twenty).\n"
+    )
+    return head + "\n".join(rows) + "\n\n" + count
 
 
 def plot_episode(lines: list[dict], mode: str, episode: int, path: Path, title: str) -> Path:
