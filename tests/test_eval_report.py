@@ -245,7 +245,11 @@ def test_the_static_table_counts_its_ties_losses_and_wins():
         "no resolvable difference",
     ]
     assert table.endswith(
-        "4 comparisons: 2 show no resolvable difference, 1 loses, 1 beats the static schedule "
+        "4 comparisons: the adaptive mode ties in 2 (no resolvable difference), loses in 1 and wins in 1 "
+        "(each at 95 %; chance alone flags about one in twenty).\n"
+    )
+    assert static_table([lost], ["b"]).endswith(
+        "1 comparison: the adaptive mode ties in 0 (no resolvable difference), loses in 1 and wins in 0 "
         "(each at 95 %; chance alone flags about one in twenty).\n"
     )
 

@@ -1,5 +1,6 @@
 """Run folders (fasa.eval.results): one writer at a time."""
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -7,7 +8,7 @@ import textwrap
 import pytest
 
 from fasa.errors import UsageError
-from fasa.eval.results import RUN_FILE, open_run
+from fasa.eval.results import REQUEST_KEYS, RUN_FILE, SUMMARY_FILE, open_run
 
 REQUEST = {
     "task": "PickCube-v1",
@@ -63,3 +64,26 @@ def test_a_refused_request_does_not_keep_the_lock(tmp_path):
     with pytest.raises(UsageError, match="holds a different evaluation"):
         open_run(tmp_path, {**REQUEST, "episodes": 3}, None)
     open_run(tmp_path, REQUEST, None).release()
+
+
+def test_a_finished_folder_is_read_without_the_lock(tmp_path):
+    open_run(tmp_path, REQUEST, None).release()
+    (tmp_path / SUMMARY_FILE).write_text("{}")
+    holder = open_run(tmp_path, REQUEST, None)
+    assert holder.lock is None and open_run(tmp_path, REQUEST, None).finished  # two readers at once
+
+
+def test_an_evaluation_that_fails_lets_go_of_its_folder(tmp_path, monkeypatch):
+    import fasa.eval.evaluate as evaluate_module
+    from fasa.eval.evaluate import EvalArgs
+
+    def fail(folder, args, meta):
+        raise RuntimeError("the simulator went away")
+
+    monkeypatch.setattr(evaluate_module, "_evaluate_in", fail)
+    args = EvalArgs(task="PickCube-v1", episodes=1, modes=["baseline"], out=tmp_path, sampler="ddim", base_steps=4)
+    with pytest.raises(RuntimeError, match="went away") as caught:  # its traceback keeps the frames alive,
+        evaluate_module.evaluate(args)  # as a notebook's last error would
+    assert caught.traceback
+    request = json.loads((tmp_path / RUN_FILE).read_text())
+    open_run(tmp_path, {key: request.get(key) for key in REQUEST_KEYS}, None).release()  # not held any more

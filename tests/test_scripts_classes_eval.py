@@ -60,7 +60,8 @@ def test_a_camera_flow_policy_runs_force_free_at_both_k_and_the_rest_only_when_a
     assert sorted(rest) == ["10", "10-probe", "32"]
     assert statics(rest["10"]) == ["static-1", "static-2", "static-3", "static-4", "static-6"]
     assert statics(rest["32"]) == []  # Euler's static-N does not depend on K: K=10's curve serves both
-    assert not {"fasa", "fasa-force-free"} & set(rest["10"]["modes"] + rest["32"]["modes"])  # already measured
+    measured = {"fasa", "fasa-force-free", "static-match", "static-match:fasa-force-free"}  # the -force-free folders'
+    assert not measured & set(rest["10"]["modes"] + rest["32"]["modes"])
 
 
 def test_a_state_flow_policy_gets_the_whole_curve_at_both_k():

@@ -205,9 +205,9 @@ def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
     )
     # many comparisons at 95 % each: about one in twenty differs by chance alone, so the count matters
     count = (
-        f"{len(rows)} comparisons: {tally['ties']} show no resolvable difference, {tally['loses']} "
-        f"{'loses' if tally['loses'] == 1 else 'lose'}, {tally['beats']} {'beats' if tally['beats'] == 1 else 'beat'} "
-        "the static schedule (each at 95 %; chance alone flags about one in twenty).\n"
+        f"{len(rows)} {'comparison' if len(rows) == 1 else 'comparisons'}: the adaptive mode ties in "
+        f"{tally['ties']} (no resolvable difference), loses in {tally['loses']} and wins in {tally['beats']} "
+        "(each at 95 %; chance alone flags about one in twenty).\n"
     )
     return head + "\n".join(rows) + "\n\n" + count
 

@@ -72,16 +72,19 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    lock = take_writer_lock(path)
+    # a finished folder is only read (it may be a read-only copy); any other has one writer at a time
+    lock = None if (path / SUMMARY_FILE).exists() else take_writer_lock(path)
     try:
         return _open_locked(path, request, trace, lock)
     except BaseException:
-        lock.close()
+        if lock is not None:
+            lock.close()
         raise
 
 
 def take_writer_lock(path: Path) -> IO:
-    """The folder's writer lock, or a UsageError naming the process that holds it."""
+    """The folder's writer lock, or a UsageError naming the process that holds it (an advisory flock:
+    it keeps apart the processes of one machine, on a filesystem that supports it)."""
     lock = (path / LOCK_FILE).open("a+")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -90,6 +93,11 @@ def take_writer_lock(path: Path) -> IO:
         holder = lock.read().strip() or "another process"
         lock.close()
         raise UsageError(f"{path} is being written by {holder}; wait for it or choose another --out") from None
+    except OSError as error:
+        lock.close()
+        raise UsageError(
+            f"{path}: cannot lock {LOCK_FILE} ({error.strerror}); choose an --out on a local disk"
+        ) from None
     lock.seek(0)
     lock.truncate()
     lock.write(f"fasa eval (pid {os.getpid()})\n")
@@ -97,7 +105,7 @@ def take_writer_lock(path: Path) -> IO:
     return lock
 
 
-def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO) -> RunFolder:
+def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None) -> RunFolder:
     run_path = path / RUN_FILE
     if run_path.exists():
         run = json.loads(run_path.read_text())
