@@ -42,13 +42,13 @@ if [ -z "${REPORT_ONLY:-}" ]; then
       # Euler's N steps are the same call at any K (FlowMatchingSampler has no K; the state flow runs give
       # the same episodes for static-N at K = 10 and 32, and K = 10's baseline is K = 32's static-10), so
       # the base K folder's static curve serves both K and the second K runs no static-N of its own
-      second_statics=""
+      curve_at_second_k=no
     else
-      adaptive=("${ADAPTIVE[@]}"); match=("${MATCH[@]}"); second_statics=${runs[1]#*:}
+      adaptive=("${ADAPTIVE[@]}"); match=("${MATCH[@]}"); curve_at_second_k=yes
     fi
     for run in "${runs[@]}"; do
       k=${run%%:*}; statics=${run#*:}
-      [ "$k" = "$base_k" ] || statics=$second_statics
+      [ "$k" = "$base_k" ] || [ "$curve_at_second_k" = yes ] || statics=""
       $FASA eval --task "$task" --policy "$policy" --sampler "$sampler" --base-steps "$k" --episodes "$EPISODES" \
         --workers "$WORKERS" --modes baseline "${adaptive[@]}" "${match[@]}" $statics --out "results/eval/$name-$sampler-$k"
       if [ "$k" = "$base_k" ]; then

@@ -141,3 +141,25 @@ def test_manifest_quotes_its_baseline_summary(manifest_path):
         # measured on this very checkpoint, for its task
         assert summary["policy"] == _rel(manifest_path.parent)
         assert summary["task"] == task
+
+
+def _episodes(folder: str, mode: str) -> dict[int, tuple]:
+    """What one mode did in each episode of a committed run: success, env steps, steps and signals per request."""
+    _, lines = load_run(ROOT / "results" / "eval" / folder)
+    keys = ("success", "env_steps", "steps", "motion_index", "delta_vision")
+    return {x["episode"]: tuple(str(x[key]) for key in keys) for x in lines if x["mode"] == mode}
+
+
+@pytest.mark.parametrize("policy", ["PickCube-v1-flow", "PushCube-v1-flow"])
+def test_eulers_n_steps_give_the_same_episodes_at_any_k(policy):
+    """Why the camera flow policy's K=32 folder runs no static curve: K=10's serves both K."""
+    at_10, at_32 = f"{policy}-euler-10", f"{policy}-euler-32"
+    for n in (1, 2, 3, 4, 6):
+        assert _episodes(at_10, f"static-{n}") == _episodes(at_32, f"static-{n}"), n
+    assert _episodes(at_10, "baseline") == _episodes(at_32, "static-10")
+
+
+def test_the_camera_baseline_repeats_episode_for_episode_in_a_later_run():
+    """The camera flow policy's K=10 baseline, run in two folders sessions apart, gives the same episodes."""
+    first = _episodes("PickCube-v1-rgb64-flow-euler-10-force-free", "baseline")
+    assert len(first) == 100 and first == _episodes("PickCube-v1-rgb64-flow-euler-10", "baseline")

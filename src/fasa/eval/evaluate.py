@@ -262,8 +262,7 @@ def matched_steps(lines: list[dict], target: str) -> int:
 def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
     meta, timesteps = _load_policy_meta(args)
-    stats = meta.get("fasa_stats")
-    runnable_configs(args.modes, args.base_steps, stats, timesteps)  # fails before a run folder exists
+    runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists
     folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)  # this process is its one writer
     try:
         return _evaluate_in(folder, args, meta)

@@ -8,6 +8,7 @@ a curve) into OUT.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,13 +185,14 @@ def run_names(folders: list[Path]) -> list[str]:
 def static_table(runs: list[tuple[dict, list[dict]]], names: list[str]) -> str:
     """Every run's adaptive modes against their equal-budget static schedules, one row each."""
     rows = []
-    tally = {"ties": 0, "loses": 0, "beats": 0}
+    tally = Counter()
     for (summary, lines), name in zip(runs, names, strict=True):
         rollout = summary.get("rollout", 1)
         for c in static_comparisons(summary, lines):
             t, lo, hi = (100 * v for v in (c.diff["mean"], *c.diff["ci95"]))
-            tally[outcome(c.diff)] += 1
-            verdict = {"beats": "beats", "loses": "loses", "ties": "no resolvable difference"}[outcome(c.diff)]
+            result = outcome(c.diff)
+            tally[result] += 1
+            verdict = {"beats": "beats", "loses": "loses", "ties": "no resolvable difference"}[result]
             rows.append(
                 f"| {run_label(summary)}, {summary['sampler']} K={summary['base_steps']} (`{name}`) | "
                 f"{c.target} | {c.static_steps} | {_pct(c.target_success)} | {_pct(c.static_success)} | "

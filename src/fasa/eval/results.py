@@ -73,7 +73,7 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     # a finished folder is only read (it may be a read-only copy); any other has one writer at a time
-    lock = None if (path / SUMMARY_FILE).exists() else take_writer_lock(path)
+    lock = None if (path / SUMMARY_FILE).exists() else _take_writer_lock(path)
     try:
         return _open_locked(path, request, trace, lock)
     except BaseException:
@@ -82,7 +82,7 @@ def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
         raise
 
 
-def take_writer_lock(path: Path) -> IO:
+def _take_writer_lock(path: Path) -> IO:
     """The folder's writer lock, or a UsageError naming the process that holds it (an advisory flock:
     it keeps apart the processes of one machine, on a filesystem that supports it)."""
     lock = (path / LOCK_FILE).open("a+")
@@ -165,5 +165,4 @@ __all__ = [
     "count_lines",
     "load_run",
     "open_run",
-    "take_writer_lock",
 ]
