@@ -444,6 +444,11 @@ class BatchWorker:
         """Jobs waiting to be admitted."""
         return self._queue.qsize()
 
+    @property
+    def alive(self) -> bool:
+        """Whether the worker takes jobs: its thread runs and it was not closed (a health check reads it)."""
+        return self._thread.is_alive() and not self._stopping
+
     def close(self, timeout: float = 10.0) -> None:
         """Stop after the samples in flight; jobs still queued fail."""
         self._stopping = True
