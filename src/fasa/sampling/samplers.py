@@ -7,6 +7,9 @@ new count for every action request, so a sampler here takes ``num_steps`` on eac
   for an epsilon- or sample-predicting denoiser;
 * :class:`FlowMatchingSampler` integrates a flow-matching velocity field with Euler steps.
 
+Which runtime computes the denoiser call itself (torch, ONNX Runtime, OpenVINO) is
+:mod:`fasa.sampling.engines`' business; a sampler only calls it.
+
 diffusers schedulers are stateful (``set_timesteps`` rewrites their timesteps, DPM-Solver
 keeps a history of model outputs), so a sampler never shares one scheduler between
 callers: each thread gets its own instance, rebuilt from the saved config, and every call
@@ -38,7 +41,51 @@ def make_scheduler(name: str, **config: Any):
         # diffusers' default "linspace" spacing repeats a timestep at some step counts (e.g.
         # 100 of 100), and DPM-Solver divides by the zero step between them; "trailing" never repeats.
         config.setdefault("timestep_spacing", "trailing")
+        if config.get("thresholding") and config.get("sample_max_value", 1.0) <= 1.0:
+            return fixed_bound_dpm_class()(**config)
     return classes[name](**config)
+
+
+def fixed_bound_threshold(sample: torch.Tensor, bound: float) -> torch.Tensor:
+    """diffusers' dynamic thresholding where its bound is fixed: ``sample_max_value`` <= 1.
+
+    diffusers clamps the per-sample quantile of |x0| into [1, sample_max_value]; with
+    sample_max_value <= 1 that interval is the one point ``bound`` for every finite quantile, so
+    the quantile (a sort per sample, most of a DPM-Solver++ step) decides nothing. It still
+    decides NaN: a sample holding a NaN has a NaN quantile, which turns the whole sample NaN,
+    and this keeps that. Same operations on the same values after that, so the result is the
+    same bit for bit (tests/test_sampling.py checks it against diffusers).
+    """
+    dtype = sample.dtype
+    batch, channels, *rest = sample.shape
+    if dtype not in (torch.float32, torch.float64):
+        sample = sample.float()
+    flat = sample.reshape(batch, -1)
+    s = torch.full((batch, 1), float(bound), dtype=flat.dtype, device=flat.device)
+    s = torch.where(flat.isnan().any(dim=1, keepdim=True), torch.full_like(s, float("nan")), s)
+    flat = torch.clamp(flat, -s, s) / s
+    return flat.reshape(batch, channels, *rest).to(dtype)
+
+
+_FIXED_BOUND_DPM: type | None = None
+
+
+def fixed_bound_dpm_class() -> type:
+    """DPM-Solver++ (diffusers' DPMSolverMultistepScheduler) thresholding with :func:`fixed_bound_threshold`."""
+    global _FIXED_BOUND_DPM
+    if _FIXED_BOUND_DPM is None:
+        from diffusers import DPMSolverMultistepScheduler
+
+        class FixedBoundDPMSolverMultistepScheduler(DPMSolverMultistepScheduler):
+            """DPMSolverMultistepScheduler whose thresholding skips the quantile its fixed bound ignores."""
+
+            def _threshold_sample(self, sample: torch.Tensor) -> torch.Tensor:
+                if self.config.sample_max_value > 1.0:  # a config changed after construction: diffusers' own
+                    return super()._threshold_sample(sample)
+                return fixed_bound_threshold(sample, self.config.sample_max_value)
+
+        _FIXED_BOUND_DPM = FixedBoundDPMSolverMultistepScheduler
+    return _FIXED_BOUND_DPM
 
 
 def initial_noise(
@@ -47,7 +94,13 @@ def initial_noise(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
-    """The starting sample every sampler draws first from the request's generator."""
+    """The starting sample every sampler draws first from the request's generator.
+
+    A generator on another device than ``device`` (a CPU generator for a GPU policy) draws on its
+    own device and the noise is moved: the same seed gives the same noise on every device.
+    """
+    if generator is not None and generator.device != torch.device(device):
+        return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
     return torch.randn(shape, generator=generator, device=device, dtype=dtype)
 
 

@@ -1,0 +1,31 @@
+"""Sampling: the samplers whose step count is chosen per call, and the engines that run the denoiser.
+
+* :mod:`fasa.sampling.samplers`: :class:`DiffusersSampler` (DDPM, DDIM, DPM-Solver++) and
+  :class:`FlowMatchingSampler` (Euler), each taking ``num_steps`` on every call;
+* :mod:`fasa.sampling.engines`: the denoiser call itself, in torch (eager or traced), ONNX
+  Runtime or OpenVINO, chosen by name (``--engine`` on the commands that sample).
+
+``from fasa.sampling import X`` keeps working for every name the single module had.
+"""
+
+from fasa.sampling.samplers import (
+    SCHEDULER_NAMES,
+    Denoiser,
+    DiffusersSampler,
+    FlowMatchingSampler,
+    fixed_bound_dpm_class,
+    fixed_bound_threshold,
+    initial_noise,
+    make_scheduler,
+)
+
+__all__ = [
+    "SCHEDULER_NAMES",
+    "Denoiser",
+    "DiffusersSampler",
+    "FlowMatchingSampler",
+    "fixed_bound_dpm_class",
+    "fixed_bound_threshold",
+    "initial_noise",
+    "make_scheduler",
+]
