@@ -42,3 +42,15 @@ def test_the_buffers_are_saved_with_the_module():
     other = Normalizer.identity(3)
     other.load_state_dict(normalizer.state_dict())
     np.testing.assert_array_equal(other.std.numpy(), [2.0, 2.0, 2.0])
+
+
+def test_fit_range_maps_each_dims_min_and_max_onto_minus_one_and_one():
+    data = np.array([[0.0, -2.0, 5.0], [1.0, 2.0, 5.0], [0.5, 0.0, 5.0]], np.float32)
+    norm = Normalizer.fit_range(data)
+    out = norm.normalize_array(data)
+    np.testing.assert_allclose(out[:, :2].min(0), [-1, -1]) and np.testing.assert_allclose(out[:, :2].max(0), [1, 1])
+    assert (out[:, 2] == 0).all()  # a constant dim: its half-range is clamped, its value maps to 0
+    torch.testing.assert_close(norm.denormalize(norm(torch.from_numpy(data))), torch.from_numpy(data))
+    assert torch.equal(Normalizer.fit_by(data, "zscore").std, Normalizer.fit(data).std)
+    with pytest.raises(ValueError, match="'zscore' or 'minmax', got 'l2'"):
+        Normalizer.fit_by(data, "l2")

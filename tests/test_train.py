@@ -226,3 +226,71 @@ def test_a_camera_flow_policy_completes_the_state_of_a_frozen_flow_policy(demos,
         torch.testing.assert_close(camera.denoiser.state_dict()[name], tensor)  # frozen, flow's velocity net
     rgb = {"state": np.zeros((2, 23), np.float32), "rgb": np.zeros((2, SIDE, SIDE, 3), np.uint8)}
     assert camera.generate(camera.encode(rgb), 3).shape == (8, 4)
+
+
+# -- the recipe factors (#23): LeRobot's choices, each a switch ---------------------------------
+LEROBOT_RECIPE = dict(
+    action_norm="minmax", obs_norm="minmax", grad_clip=10.0, adam_betas=(0.95, 0.999), ema=False, step_embed_dim=128
+)
+
+
+def test_lerobots_recipe_trains_a_policy_whose_actions_come_back_in_the_demonstrations_range(demos, tmp_path):
+    policy = DiffusionPolicy.load(train(tiny(demos, tmp_path / "lerobot", **LEROBOT_RECIPE)))
+    config, record = policy.config, policy.extra["training"]["recipe"]
+    assert config.action_normalization == "minmax" and config.observation_normalization == "minmax"
+    assert config.diffusion_step_embed_dim == 128
+    assert record["ema"] is False and record["grad_clip"] == 10.0 and record["adam_betas"] == [0.95, 0.999]
+    from fasa.data.demos import load_demos
+
+    observations, actions = load_demos(demos / TASK)[:2]
+    low, high = np.concatenate(actions).min(0), np.concatenate(actions).max(0)
+    # the stored map takes each dim's [min, max] to [-1, 1] (fp16 weights: within a few ulps)
+    scale = policy.action_normalizer
+    np.testing.assert_allclose(scale.denormalize(torch.tensor([-1.0, 1.0])[:, None]).numpy(), [low, high], atol=2e-3)
+    states = np.concatenate(observations)
+    normalized = policy.normalizer.normalize_array(states)
+    assert normalized.min() >= -1.01 and normalized.max() <= 1.01 and np.abs(normalized).max() > 0.99
+    chunk = policy.generate(policy.encode(observations[0][:2]), 3, torch.Generator().manual_seed(0))
+    # clip_sample bounds the normalized chunk to [-1, 1]: in raw units, the demonstrations' range
+    assert (chunk >= low - 2e-3).all() and (chunk <= high + 2e-3).all()
+    assert not np.allclose(chunk, np.clip(chunk, -0.05, 0.05))  # a raw [-1, 1] clip would not undo a scaling
+
+
+def test_without_ema_the_export_is_the_last_steps_weights(demos, tmp_path):
+    exported = train(tiny(demos, tmp_path / "last", ema=False, iterations=3))
+    state = load_file(str(tmp_path / "last" / STATE_FILE))
+    policy = load_file(str(exported / WEIGHTS_FILE))
+    for key, value in policy.items():
+        if key in ("obs_mean", "obs_std"):
+            continue
+        torch.testing.assert_close(value.float(), state[f"model.{key}"].half().float())
+
+
+def test_gradient_clipping_changes_the_weights_and_a_default_run_is_unchanged_by_the_new_switches(demos, tmp_path):
+    plain = saved_tensors(train(tiny(demos, tmp_path / "plain", iterations=3)).parent)
+    explicit = saved_tensors(
+        train(
+            tiny(
+                demos, tmp_path / "explicit", iterations=3, action_norm="none", obs_norm="zscore", grad_clip=0.0,
+                adam_betas=(0.9, 0.999), ema=True, step_embed_dim=64,
+            )
+        ).parent
+    )
+    assert all(torch.equal(plain[k], explicit[k]) for k in plain)  # the defaults are the first recipe, bit for bit
+    clipped = saved_tensors(train(tiny(demos, tmp_path / "clipped", iterations=3, grad_clip=1e-3)).parent)
+    assert not torch.equal(plain["model.unet.final.1.weight"], clipped["model.unet.final.1.weight"])
+
+
+def test_a_first_recipe_config_is_saved_as_before_and_bad_recipe_values_are_named():
+    from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
+
+    plain = DiffusionPolicyConfig(obs_dim=29, act_dim=4)
+    assert "action_normalization" not in plain.to_dict() and "observation_normalization" not in plain.to_dict()
+    scaled = DiffusionPolicyConfig(obs_dim=29, act_dim=4, action_normalization="minmax")
+    assert DiffusionPolicyConfig.from_dict(scaled.to_dict()) == scaled
+    with pytest.raises(ValueError, match="action_normalization must be one of"):
+        DiffusionPolicyConfig(obs_dim=29, act_dim=4, action_normalization="zscore")
+    with pytest.raises(UsageError, match=r"self.action_norm='max'"):
+        TrainArgs(action_norm="max")
+    with pytest.raises(UsageError, match=r"self.adam_betas=\(0.9, 1.0\)"):
+        TrainArgs(adam_betas=(0.9, 1.0))

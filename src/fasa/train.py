@@ -124,6 +124,19 @@ class TrainArgs:
     was trained on, whose camera-only dims (the object's pose) a linear head estimates from the
     encoder's feature and the rgb state. Only the encoder and head train, on the simulator's
     state as the target (the denoiser is not in the step)."""
+    action_norm: str = "none"
+    """none: the denoiser samples the raw actions (the first recipe); minmax: each action dim's
+    demonstration range is scaled onto the sampler's [-1, 1] (LeRobot's MIN_MAX), and back after sampling."""
+    obs_norm: str = "zscore"
+    """zscore: the state standardized by its mean and std; minmax: scaled onto [-1, 1] by its range (LeRobot's)."""
+    grad_clip: float = 0.0
+    """Clip the gradient's global norm to this before each step (LeRobot: 10); 0 = no clipping."""
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW's betas (torch's default; LeRobot's Diffusion Policy preset: 0.95, 0.999)."""
+    ema: bool = True
+    """Export an EMA of the weights (Chi et al.); False exports the last step's weights (LeRobot 0.4.4 keeps no EMA)."""
+    step_embed_dim: int = 64
+    """Width of the denoiser's sinusoidal step embedding (LeRobot's Diffusion Policy: 128)."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
@@ -148,6 +161,16 @@ class TrainArgs:
             raise UsageError(f"TrainArgs.ema_max must be in (0, 1), got {self.ema_max=}")
         if self.random_shift < 0:
             raise UsageError(f"TrainArgs.random_shift must be >= 0 pixels, got {self.random_shift=}")
+        if self.action_norm not in ("none", "minmax") or self.obs_norm not in ("zscore", "minmax"):
+            raise UsageError(
+                f"TrainArgs needs action_norm in (none, minmax) and obs_norm in (zscore, minmax), "
+                f"got {self.action_norm=}, {self.obs_norm=}"
+            )
+        if self.grad_clip < 0 or len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
+            raise UsageError(
+                f"TrainArgs needs grad_clip >= 0 and two adam_betas in [0, 1), "
+                f"got {self.grad_clip=}, {self.adam_betas=}"
+            )
         if self.privileged_weight < 0:
             raise UsageError(f"TrainArgs.privileged_weight must be >= 0, got {self.privileged_weight=}")
         if self.obs_mode not in ("state", "rgb"):
@@ -188,11 +211,32 @@ class TrainArgs:
             "prediction_type": self.prediction_type,
         }
         fields |= {key: value for key, value in overrides.items() if value is not None}
+        # set only where they differ from the config's defaults: a first-recipe config stays as it was
+        recipe = {
+            "action_normalization": (self.action_norm, "none"),
+            "observation_normalization": (self.obs_norm, "zscore"),
+            "diffusion_step_embed_dim": (self.step_embed_dim, 64),
+        }
+        fields |= {key: value for key, (value, default) in recipe.items() if value != default}
         if fields.get("denoiser") == "dit":
             fields |= {"dit_width": self.dit_width, "dit_depth": self.dit_depth, "dit_heads": self.dit_heads}
         if fields.get("objective") == "flow":
             fields["flow_time_alpha"] = self.flow_time_alpha
         return fields
+
+    def recipe(self) -> dict:
+        """The training choices that the recipe experiments vary (saved in the policy's training record)."""
+        return {
+            "action_norm": self.action_norm,
+            "obs_norm": self.obs_norm,
+            "batch_size": self.batch_size,
+            "grad_clip": self.grad_clip,
+            "adam_betas": list(self.adam_betas),
+            "ema": self.ema,
+            "step_embed_dim": self.step_embed_dim,
+            "lr": self.lr,
+            "warmup": self.warmup,
+        }
 
     def to_json(self) -> dict:
         """The args as args.json stores them (paths as strings, tuples as lists)."""

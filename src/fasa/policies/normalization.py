@@ -56,6 +56,29 @@ class Normalizer(nn.Module):
             raise ValueError(f"Normalizer.fit needs an (N>=1, dims) array, got {data.shape=}")
         return cls(data.mean(0), data.std(0))
 
+    @classmethod
+    def fit_range(cls, data: np.ndarray) -> Normalizer:
+        """The affine map of each dim's [min, max] in ``data`` (N, dims) onto [-1, 1] (LeRobot's
+        ``MIN_MAX``): centre ``(max + min) / 2``, scale ``(max - min) / 2``."""
+        data = np.asarray(data)
+        if data.ndim != 2 or len(data) < 1:
+            raise ValueError(f"Normalizer.fit_range needs an (N>=1, dims) array, got {data.shape=}")
+        low, high = data.min(0), data.max(0)
+        return cls((high + low) / 2, (high - low) / 2)
+
+    @classmethod
+    def fit_by(cls, data: np.ndarray, method: str) -> Normalizer:
+        """:meth:`fit` for ``zscore``, :meth:`fit_range` for ``minmax``."""
+        if method == "zscore":
+            return cls.fit(data)
+        if method == "minmax":
+            return cls.fit_range(data)
+        raise ValueError(f"normalization must be 'zscore' or 'minmax', got {method!r}")
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`forward`: ``x * std + mean``."""
+        return x * self.std + self.mean
+
     @property
     def dims(self) -> int:
         return self.mean.shape[0]

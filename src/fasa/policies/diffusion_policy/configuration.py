@@ -7,6 +7,16 @@ from dataclasses import asdict, dataclass, field
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 """Noise schedules the diffusers schedulers share."""
 
+ACTION_NORMALIZATIONS = ("none", "minmax")
+"""How a policy maps actions into the sampler's [-1, 1]: ``none`` feeds them raw (the first
+recipe), ``minmax`` scales each dim's demonstration range onto [-1, 1] (LeRobot's ``MIN_MAX``)."""
+OBSERVATION_NORMALIZATIONS = ("zscore", "minmax")
+"""How a policy's state is normalized: ``zscore`` by its mean and std, ``minmax`` onto [-1, 1] by
+its range (LeRobot's ``MIN_MAX``). Both are an affine map per dim, stored the same way."""
+RECIPE_FIELDS = {"action_normalization": "none", "observation_normalization": "zscore"}
+"""Fields a config saves only when they differ from these values, so the checkpoints written
+before the fields existed keep their config.json as it was."""
+
 
 @dataclass(frozen=True)
 class ObjectiveKind:
@@ -112,6 +122,13 @@ class DiffusionPolicyConfig:
     feature, where a constant block would only pull every cosine toward 1). None: one task."""
     tasks: tuple[str, ...] = ()
     """The tasks of a ``task_embedding="onehot"`` policy, in the one-hot's order."""
+    action_normalization: str = "none"
+    """One of :data:`ACTION_NORMALIZATIONS`: with ``minmax`` the denoiser works on actions scaled
+    into [-1, 1] by the demonstrations' range (``clip_sample`` then clips to that range), and
+    the sampled chunk is mapped back before it is returned."""
+    observation_normalization: str = "zscore"
+    """One of :data:`OBSERVATION_NORMALIZATIONS`: the statistics the state normalizer is fit with
+    (the record of how it was trained; inference applies the stored affine map either way)."""
     extra: dict = field(default_factory=dict)
     """Free-form notes saved with the config."""
 
@@ -119,6 +136,15 @@ class DiffusionPolicyConfig:
         self.down_dims = tuple(int(d) for d in self.down_dims)
         self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
         self.tasks = tuple(str(t) for t in self.tasks)
+        if self.action_normalization not in ACTION_NORMALIZATIONS:
+            raise ValueError(
+                f"action_normalization must be one of {ACTION_NORMALIZATIONS}, got {self.action_normalization=}"
+            )
+        if self.observation_normalization not in OBSERVATION_NORMALIZATIONS:
+            raise ValueError(
+                f"observation_normalization must be one of {OBSERVATION_NORMALIZATIONS}, "
+                f"got {self.observation_normalization=}"
+            )
         if self.task_embedding not in (None, "onehot"):
             raise ValueError(f"task_embedding must be None or 'onehot', got {self.task_embedding=}")
         if (self.task_embedding is None) != (not self.tasks):
@@ -279,6 +305,9 @@ class DiffusionPolicyConfig:
             data["tasks"] = list(self.tasks)
         if self.state_completion is not None:
             data["state_completion"] = list(self.state_completion)
+        for name, default in RECIPE_FIELDS.items():
+            if data[name] == default:
+                del data[name]
         return data
 
     @classmethod

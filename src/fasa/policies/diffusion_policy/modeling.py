@@ -42,11 +42,11 @@ from fasa.policies.checkpoint import (
 from fasa.policies.completion import StateCompletion
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
 from fasa.policies.diffusion_policy.registry import build_denoiser, build_objective
-from fasa.policies.diffusion_policy.tracing import traced_denoiser
 from fasa.policies.diffusion_policy.vision import PlainConvEncoder
 from fasa.policies.normalization import Normalizer
 from fasa.probe import ProbeOutcome, sample_probed
 from fasa.runtime import Encoding
+from fasa.sampling.engines import DEFAULT_ENGINE, DenoiserSignature, Engine, build_engine, check_device
 
 POLICY_NAME = "diffusion_policy"
 """The ``policy`` entry of this policy's config.json."""
@@ -88,6 +88,7 @@ class DiffusionPolicy(nn.Module):
         config: DiffusionPolicyConfig,
         obs_mean: np.ndarray | torch.Tensor | None = None,
         obs_std: np.ndarray | torch.Tensor | None = None,
+        action_scale: Normalizer | None = None,
     ) -> None:
         super().__init__()
         self.config = config
@@ -113,11 +114,15 @@ class DiffusionPolicy(nn.Module):
             if config.state_completion is not None
             else None
         )
+        # minmax: the denoiser samples in [-1, 1] units of the demonstrations' action range
+        self.action_normalizer = (
+            (action_scale or Normalizer.identity(config.act_dim)) if config.action_normalization == "minmax" else None
+        )
         keep_key_names(self, UNET_STORED_NAMES if config.denoiser == "unet1d" else STORED_NAMES)
         # a loaded checkpoint's config.json entries besides the config (training record, fasa_stats)
         self.extra: dict = {}
         self.use_sampler(config.sampler, config.num_inference_steps)
-        self._traced = None
+        self._engine: Engine | None = None  # a plain object, not a submodule: state_dict() never sees it
 
     # -- sampling ---------------------------------------------------------------------
     def use_sampler(self, name: str, base_steps: int) -> None:
@@ -135,19 +140,35 @@ class DiffusionPolicy(nn.Module):
 
         Call again after changing the weights (see :mod:`fasa.policies.diffusion_policy.tracing`).
         """
-        self.eval()
+        return self.use_engine("traced")
+
+    def use_engine(self, name: str = DEFAULT_ENGINE, device: str = "cpu", threads: int | None = None) -> DiffusionPolicy:
+        """Sample through engine ``name`` (see :mod:`fasa.sampling.engines`) on ``device``: a copy of the
+        denoiser made now, so call again after changing the weights. ``eager`` samples the module itself."""
+        self.to(check_device(device)).eval()
         c = self.config
-        traced = traced_denoiser(
-            self.denoiser, (c.pred_horizon, c.act_dim), c.global_cond_dim, self.objective.timestep_dtype
-        )
-        if traced is not None:
-            # a plain function, not a submodule: state_dict() and save() must not see it
-            self._traced = traced
+        signature = DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, self.objective.timestep_dtype)
+        engine = build_engine(name, self.denoiser, signature, device=device, threads=threads)
+        self._engine = None if engine.name == "eager" and not engine.fallback else engine
         return self
 
     @property
+    def engine(self) -> str:
+        """The engine that samples: eager, traced, onnxruntime, openvino or auto."""
+        return self._engine.name if self._engine is not None else "eager"
+
+    @property
+    def _traced(self) -> Engine | None:
+        # the name the serving code reads the inference denoiser by
+        return self._engine
+
+    @property
     def traced(self) -> bool:
-        return self._traced is not None
+        return self.engine == "traced"
+
+    @property
+    def device(self) -> torch.device:
+        return self.normalizer.mean.device
 
     # -- FASAPolicy -------------------------------------------------------------------
     def condition(self, state: torch.Tensor, frames: torch.Tensor | None = None) -> Conditioning:
@@ -178,14 +199,15 @@ class DiffusionPolicy(nn.Module):
         conditions the denoiser and becomes FASA's visual feature (no extra encoder call).
         """
         state, frames = self._observation_tensors(observation)
-        observed = self.condition(state[None], frames)
-        current = observed.normalized[0, -1].numpy().astype(np.float64)
+        device = self.device  # a policy moved to a GPU (use_engine) encodes there
+        observed = self.condition(state[None].to(device), None if frames is None else frames.to(device))
+        current = observed.normalized[0, -1].cpu().numpy().astype(np.float64)
         j = self.config.num_joints
         return Encoding(
             condition=observed.condition,
             qpos=current[:j],
             qvel=current[j : 2 * j],
-            vision=observed.features[0, -1].numpy().astype(np.float64),
+            vision=observed.features[0, -1].cpu().numpy().astype(np.float64),
         )
 
     def _observation_tensors(self, observation: np.ndarray | dict) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -215,11 +237,12 @@ class DiffusionPolicy(nn.Module):
         c = self.config
         condition = encoding.condition
         trajectory = self.sampler.sample(
-            self._traced or self.denoiser,
+            self._engine or self.denoiser,
             (condition.shape[0], c.pred_horizon, c.act_dim),
             num_steps,
             condition=condition,
             generator=generator,
+            device=condition.device,
         )
         return self.chunk_actions(trajectory)
 
@@ -233,7 +256,7 @@ class DiffusionPolicy(nn.Module):
         condition = encoding.condition
         trajectory, outcome = sample_probed(
             self.sampler,
-            self._traced or self.denoiser,
+            self._engine or self.denoiser,
             (condition.shape[0], c.pred_horizon, c.act_dim),
             tau,
             lo,
@@ -247,7 +270,10 @@ class DiffusionPolicy(nn.Module):
         """The executed part of a sampled trajectory (1, pred_horizon, act_dim), as actions (what generate returns)."""
         c = self.config
         start = c.obs_horizon - 1
-        return self.objective.finish(trajectory)[0, start : start + c.act_horizon].numpy()
+        chunk = self.objective.finish(trajectory)[0, start : start + c.act_horizon]
+        if self.action_normalizer is not None:
+            chunk = self.action_normalizer.denormalize(chunk)
+        return chunk.cpu().numpy()
 
     # -- training ---------------------------------------------------------------------
     def compute_loss(self, *args, **kwargs) -> torch.Tensor:
@@ -275,6 +301,8 @@ class DiffusionPolicy(nn.Module):
         observed = self.condition(obs, frames)
         parts = {}
         if denoise:
+            if self.action_normalizer is not None:
+                actions = self.action_normalizer(actions)
             parts["denoise"] = self.objective.loss(self.denoiser, actions, observed.condition)
         if self.completion is not None:
             _check_target(
@@ -336,6 +364,8 @@ class DiffusionPolicy(nn.Module):
         policy.denoiser.load_state_dict(state_policy.denoiser.state_dict())
         policy.denoiser.requires_grad_(False)
         policy.completion.target.load_state_dict(state_policy.normalizer.state_dict())
+        if state_policy.action_normalizer is not None:
+            policy.action_normalizer.load_state_dict(state_policy.action_normalizer.state_dict())
         if config.derived_dims:
             if derived_map is None:
                 raise ValueError(f"state_completion derives {config.derived_dims} dims: pass their derived_map")
@@ -355,7 +385,8 @@ class DiffusionPolicy(nn.Module):
         save_module(Path(directory), self, meta, half)
 
     @classmethod
-    def load(cls, directory: str | Path) -> DiffusionPolicy:
+    def load(cls, directory: str | Path, engine: str | None = None, device: str = "cpu") -> DiffusionPolicy:
+        """The checkpoint in ``directory``; with ``engine`` (see :meth:`use_engine`), sampling through it on ``device``."""
         directory = Path(directory)
         tensors, meta = load_checkpoint(directory)
         if meta.get("policy") != POLICY_NAME or "config" not in meta:
@@ -366,6 +397,8 @@ class DiffusionPolicy(nn.Module):
             raise CheckpointError(f"{directory / 'config.json'}: invalid policy config ({error})") from None
         load_into(policy, tensors, directory / WEIGHTS_FILE)
         policy.extra = {k: v for k, v in meta.items() if k not in ("policy", "config")}
+        if engine is not None or device != "cpu":
+            policy.use_engine(engine or "eager", device)
         return policy.eval()
 
 

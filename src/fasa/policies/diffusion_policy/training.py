@@ -148,8 +148,9 @@ def build_model(args: TrainArgs, demos: Demonstrations) -> tuple[DiffusionPolicy
         task_embedding="onehot" if demos.tasks else None,
         tasks=demos.tasks,
     )
-    observed = Normalizer.fit(np.concatenate(demos.observations))
-    model = DiffusionPolicy(config, obs_mean=observed.mean, obs_std=observed.std)
+    observed = Normalizer.fit_by(np.concatenate(demos.observations), args.obs_norm)
+    action_scale = Normalizer.fit_range(np.concatenate(demos.actions)) if args.action_norm == "minmax" else None
+    model = DiffusionPolicy(config, obs_mean=observed.mean, obs_std=observed.std, action_scale=action_scale)
     return model, Normalizer.fit(world).normalize_array(world) if world is not None else None
 
 
@@ -196,13 +197,14 @@ def _completing_policy(args: TrainArgs, demos: Demonstrations) -> DiffusionPolic
 class EMA:
     """An exponential moving average of a model's state (buffers included): the exported weights."""
 
-    def __init__(self, model: torch.nn.Module, power: float, max_decay: float) -> None:
+    def __init__(self, model: torch.nn.Module, power: float, max_decay: float, enabled: bool = True) -> None:
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        self.power, self.max_decay = power, max_decay
+        self.power, self.max_decay, self.enabled = power, max_decay, enabled
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module, step: int) -> None:
-        decay = min(self.max_decay, 1 - (1 + step) ** -self.power)
+        # disabled: the shadow follows the weights (decay 0), so the export is the last step's model
+        decay = min(self.max_decay, 1 - (1 + step) ** -self.power) if self.enabled else 0.0
         for key, value in model.state_dict().items():
             if value.is_floating_point():
                 self.shadow[key].mul_(decay).add_(value.detach(), alpha=1 - decay)
@@ -270,8 +272,8 @@ def optimize(
 
     run = state_path.parent
     trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=args.lr, weight_decay=args.weight_decay)
-    ema = EMA(model, args.ema_power, args.ema_max)
+    optimizer = torch.optim.AdamW(trainable, lr=args.lr, weight_decay=args.weight_decay, betas=args.adam_betas)
+    ema = EMA(model, args.ema_power, args.ema_max, enabled=args.ema)
     step, elapsed_before = 0, 0.0
     if state_path.exists():
         step, meta = load_training_state(state_path, model, ema, optimizer)
@@ -295,6 +297,8 @@ def optimize(
             loss = parts["loss"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if args.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(trainable, args.grad_clip)
             optimizer.step()
             lr_schedule.step()
             ema.update(model, step)
@@ -352,6 +356,7 @@ def export_policy(
             "windows": windows,
             "iterations": args.iterations,
             "batch_size": args.batch_size,
+            "recipe": args.recipe(),
             "random_shift": args.random_shift,
             "privileged_weight": args.privileged_weight if config.privileged_dim else 0.0,
             "state_policy": str(args.from_state_policy) if config.state_completion is not None else None,

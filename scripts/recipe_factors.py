@@ -1,0 +1,312 @@
+"""Controlled training experiments: which of LeRobot's choices make its Diffusion Policy stronger (#23).
+
+On the same PickCube demonstrations, LeRobot's own ``lerobot-train`` reached a much higher
+success than this project's recipe. Each run below trains the project's U-Net with one factor
+changed, from either end: the project's recipe with one of LeRobot's choices switched on
+(``P+...``), and LeRobot's recipe (all its choices, in this project's trainer) with one of the
+project's switched back (``L-...``). Every run then gets
+
+* a closed-loop evaluation: ``fasa eval`` baseline at DDIM K = 16 on the same seeds (paired);
+* an open-loop action error on held-out demonstrations (motion-planned from seeds the training
+  set does not use), in raw action units, with the sampler's noise fixed per window;
+* its training time and final loss, from the run's own files.
+
+Resumable at every stage: a finished training, evaluation or record is reused; a killed run
+resumes its training state. Results go to ``results/recipe/NAME/`` (record.json, the eval
+folder) and the table to ``results/recipe/table.md``.
+
+    .venv/bin/python scripts/recipe_factors.py               # every run, two at a time
+    .venv/bin/python scripts/recipe_factors.py --only P L    # some runs
+    .venv/bin/python scripts/recipe_factors.py --table       # the table from what is finished
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+TASK = "PickCube-v1"
+ITERATIONS = 2500
+EPISODES = 50
+SEED = 1000
+SAMPLER, STEPS = "ddim", 16
+HELDOUT = Path("data/heldout")
+RUNS = Path("runs/recipe")
+RESULTS = Path("results/recipe")
+WINDOWS = 60
+
+LEROBOT = {
+    "action_norm": "minmax",
+    "obs_norm": "minmax",
+    "batch_size": 64,
+    "grad_clip": 10.0,
+    "adam_betas": (0.95, 0.999),
+    "ema": False,
+    "step_embed_dim": 128,
+}
+"""LeRobot 0.4.4's Diffusion Policy choices that differ from the project's first recipe (read from
+results/lerobot/train/train_config.json and LeRobot's DiffusionConfig): the rest (U-Net widths,
+kernel, groups, horizons, DDPM 100 squaredcos epsilon with clipping, lr 1e-4, cosine with 500
+warm-up steps, weight decay 1e-6) is the same in both."""
+PROJECT = {
+    "action_norm": "none",
+    "obs_norm": "zscore",
+    "batch_size": 128,
+    "grad_clip": 0.0,
+    "adam_betas": (0.9, 0.999),
+    "ema": True,
+    "step_embed_dim": 64,
+}
+FACTOR_GROUPS = {
+    "act": ("action_norm",),
+    "obs": ("obs_norm",),
+    "batch": ("batch_size",),
+    "optim": ("grad_clip", "adam_betas"),
+    "ema": ("ema",),
+    "embed": ("step_embed_dim",),
+}
+"""One factor each (the optimizer's gradient clipping and betas go together: both are LeRobot's
+optimizer preset)."""
+ORDER = (
+    "P",
+    "L",
+    "P+act",
+    "L-act",
+    "P+obs",
+    "L-obs",
+    "P+batch",
+    "L-ema",
+    "P+optim",
+    "P+embed",
+    "L-batch",
+    "P+ema",
+    "L-optim",
+    "L-embed",
+)
+"""The most informative runs first, so a session that ends early has the main comparisons."""
+
+
+def settings_of(name: str) -> dict:
+    """The recipe of a run name: P or L, optionally +GROUP (from P) or -GROUP (from L)."""
+    base, sign, group = name[0], name[1:2], name[2:]
+    recipe = dict(PROJECT if base == "P" else LEROBOT)
+    if sign:
+        if (base, sign) not in (("P", "+"), ("L", "-")) or group not in FACTOR_GROUPS:
+            raise SystemExit(f"unknown run {name!r}: P, L, P+GROUP or L-GROUP with GROUP in {sorted(FACTOR_GROUPS)}")
+        source = LEROBOT if base == "P" else PROJECT
+        for key in FACTOR_GROUPS[group]:
+            recipe[key] = source[key]
+    return recipe
+
+
+def train_command(name: str) -> list[str]:
+    recipe = settings_of(name)
+    command = [
+        str(Path(sys.executable).parent / "fasa"),
+        "train",
+        "--task",
+        TASK,
+        "--iterations",
+        str(ITERATIONS),
+        "--threads",
+        "1",
+        "--out",
+        str(RUNS / name),
+        "--action-norm",
+        recipe["action_norm"],
+        "--obs-norm",
+        recipe["obs_norm"],
+        "--batch-size",
+        str(recipe["batch_size"]),
+        "--grad-clip",
+        str(recipe["grad_clip"]),
+        "--adam-betas",
+        *(str(b) for b in recipe["adam_betas"]),
+        "--step-embed-dim",
+        str(recipe["step_embed_dim"]),
+    ]
+    command.append("--ema" if recipe["ema"] else "--no-ema")
+    return command
+
+
+def eval_command(name: str) -> list[str]:
+    return [
+        str(Path(sys.executable).parent / "fasa"),
+        "eval",
+        "--task",
+        TASK,
+        "--policy",
+        str(RUNS / name / "policy"),
+        "--sampler",
+        SAMPLER,
+        "--base-steps",
+        str(STEPS),
+        "--modes",
+        "baseline",
+        "--episodes",
+        str(EPISODES),
+        "--seed",
+        str(SEED),
+        "--workers",
+        "1",
+        "--threads",
+        "1",
+        "--out",
+        str(RESULTS / name / "eval"),
+    ]
+
+
+def run_logged(command: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as handle:
+        handle.write(f"$ {' '.join(command)}\n")
+        handle.flush()
+        environment = os.environ | {"TQDM_MININTERVAL": "30"}
+        done = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=environment)
+    if done.returncode:
+        raise RuntimeError(f"{command[1]} failed with exit {done.returncode}; see {log}")
+
+
+def heldout_error(policy_dir: Path) -> dict:
+    """Mean absolute action error (raw units) of DDIM-16 chunks on held-out demonstration windows."""
+    import numpy as np
+    import torch
+
+    from fasa.data.demos import demo_dir, load_demos
+    from fasa.policies.diffusion_policy import DiffusionPolicy
+
+    torch.set_num_threads(1)
+    states, actions, _ = load_demos(demo_dir(HELDOUT, TASK))
+    rng = np.random.default_rng(0)
+    policy = DiffusionPolicy.load(policy_dir)
+    policy.use_sampler(SAMPLER, STEPS)
+    horizon = policy.config.act_horizon
+    errors = []
+    for index in range(WINDOWS):
+        episode = int(rng.integers(len(actions)))
+        t = int(rng.integers(1, len(actions[episode]) - horizon))
+        observed = policy.encode(states[episode][t - 1 : t + 1])
+        chunk = policy.generate(observed, STEPS, torch.Generator().manual_seed(index))
+        errors.append(float(np.abs(chunk - actions[episode][t : t + horizon]).mean()))
+    return {
+        "mean_abs_error": float(np.mean(errors)),
+        "sem": float(np.std(errors, ddof=1) / math.sqrt(len(errors))),
+        "windows": len(errors),
+        "heldout_demos": len(actions),
+    }
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    centre = (successes + z * z / 2) / (n + z * z)
+    half = z * math.sqrt(successes * (n - successes) / n + z * z / 4) / (n + z * z)
+    return centre - half, centre + half
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def run(name: str) -> dict:
+    out = RESULTS / name
+    record_path = out / "record.json"
+    if record_path.exists():
+        return json.loads(record_path.read_text())
+    log = RUNS / name / "experiment.log"
+    started = time.time()
+    if not (RUNS / name / "policy" / "config.json").exists():
+        print(f"[{name}] training", flush=True)
+        run_logged(train_command(name), log)
+    summary = out / "eval" / "summary.json"
+    if not summary.exists():
+        print(f"[{name}] evaluating", flush=True)
+        run_logged(eval_command(name), log)
+    print(f"[{name}] open-loop error", flush=True)
+    openloop = heldout_error(RUNS / name / "policy")
+    config = json.loads((RUNS / name / "policy" / "config.json").read_text())
+    losses = [json.loads(line)["loss"] for line in (RUNS / name / "train_log.jsonl").read_text().splitlines()]
+    episodes = [json.loads(line) for line in (out / "eval" / "episodes.jsonl").read_text().splitlines() if line]
+    outcomes = [e["success_once"] for e in episodes if e["mode"] == "baseline"]
+    successes = sum(bool(o) for o in outcomes)
+    low, high = wilson(successes, len(outcomes))
+    record = {
+        "name": name,
+        "recipe": settings_of(name),
+        "train_command": " ".join(train_command(name)[1:]),
+        "eval_command": " ".join(eval_command(name)[1:]),
+        "iterations": ITERATIONS,
+        "train_minutes": round(config["training"]["train_seconds"] / 60, 1),
+        "final_loss_mean_last_10_logs": round(sum(losses[-10:]) / len(losses[-10:]), 5),
+        "success": successes / len(outcomes),
+        "success_ci95": [round(low, 3), round(high, 3)],
+        "episodes": len(outcomes),
+        "seeds": [SEED, SEED + len(outcomes) - 1],
+        "sampler": f"{SAMPLER}-{STEPS}",
+        "heldout_openloop": openloop,
+        "wall_minutes_this_session": round((time.time() - started) / 60, 1),
+    }
+    write_json(record_path, record)
+    print(f"[{name}] success {record['success']:.0%}", flush=True)
+    return record
+
+
+def table() -> str:
+    records = [json.loads(p.read_text()) for p in sorted(RESULTS.glob("*/record.json"))]
+    records.sort(key=lambda r: ORDER.index(r["name"]) if r["name"] in ORDER else len(ORDER))
+    lines = [
+        f"# Recipe factors on {TASK} ({ITERATIONS} iterations, {EPISODES} episodes at {SAMPLER.upper()} K = {STEPS}, "
+        f"seeds from {SEED})",
+        "",
+        "Generated by `.venv/bin/python scripts/recipe_factors.py --table` from results/recipe/*/record.json.",
+        "P: the project's first recipe; L: LeRobot 0.4.4's Diffusion Policy choices in this project's trainer;",
+        "P+GROUP switches one of LeRobot's choices on, L-GROUP switches one back to the project's.",
+        "Open-loop error: mean |a - a_demo| over 60 held-out windows (raw action units, ± standard error).",
+        "",
+        "| run | action norm | obs norm | batch | grad clip, betas | EMA | step embed | success [95 % CI] "
+        "| open-loop error | final loss | train min |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        s, o = r["recipe"], r["heldout_openloop"]
+        low, high = r["success_ci95"]
+        lines.append(
+            f"| {r['name']} | {s['action_norm']} | {s['obs_norm']} | {s['batch_size']} | "
+            f"{s['grad_clip']:g}, {s['adam_betas'][0]:g} | {'yes' if s['ema'] else 'no'} | {s['step_embed_dim']} | "
+            f"{r['success']:.0%} [{low:.0%}, {high:.0%}] | {o['mean_abs_error']:.4f} ± {o['sem']:.4f} | "
+            f"{r['final_loss_mean_last_10_logs']:.4f} | {r['train_minutes']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", nargs="*", help="run these names only (default: all, in order)")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
+    parser.add_argument("--table", action="store_true", help="only write the table of the finished runs")
+    args = parser.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    if not args.table:
+        names = args.only or list(ORDER)
+        for name in names:
+            settings_of(name)  # unknown names fail before anything runs
+        with ThreadPoolExecutor(args.parallel) as pool:
+            for future in [pool.submit(run, name) for name in names]:
+                try:
+                    future.result()
+                except RuntimeError as error:
+                    print(f"error: {error}", flush=True)
+                (RESULTS / "table.md").write_text(table())
+    (RESULTS / "table.md").write_text(table())
+    print(table())
+
+
+if __name__ == "__main__":
+    main()
