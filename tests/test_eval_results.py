@@ -87,3 +87,23 @@ def test_an_evaluation_that_fails_lets_go_of_its_folder(tmp_path, monkeypatch):
     assert caught.traceback
     request = json.loads((tmp_path / RUN_FILE).read_text())
     open_run(tmp_path, {key: request.get(key) for key in REQUEST_KEYS}, None).release()  # not held any more
+
+
+def test_a_run_records_its_weights_and_refuses_to_resume_with_others(tmp_path):
+    from fasa.io import weights_digest
+
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "model.safetensors").write_bytes(b"weights one")
+    first = weights_digest(policy)
+    assert first.startswith("sha256:") and len(first) == len("sha256:") + 16
+    run = tmp_path / "run"
+    open_run(run, REQUEST, None, first).release()
+    assert json.loads((run / RUN_FILE).read_text())["weights"] == first
+    (policy / "model.safetensors").write_bytes(b"weights two")
+    second = weights_digest(policy)
+    assert second != first
+    with pytest.raises(UsageError, match=f"measured with the weights {first}; .* holds {second} now"):
+        open_run(run, REQUEST, None, second)
+    open_run(run, REQUEST, None, first).release()  # the same weights resume
+    assert weights_digest(tmp_path / "run") is None  # no weights files: nothing to name

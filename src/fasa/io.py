@@ -95,3 +95,21 @@ __all__ = [
     "read_json_object",
     "write_json_atomic",
 ]
+
+
+def weights_digest(folder: Path) -> str | None:
+    """``sha256:`` and the first 16 hex digits of the hash of a policy folder's ``*.safetensors`` files
+    (in name order): which weights a run measured. None where the folder holds none (a policy built in code)."""
+    import hashlib
+
+    files = sorted(Path(folder).glob("*.safetensors"))
+    if not files:
+        return None
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.name.encode() + b"\0")
+        with path.open("rb") as file:
+            for block in iter(lambda: file.read(1 << 20), b""):
+                digest.update(block)
+    return f"sha256:{digest.hexdigest()[:16]}"
+

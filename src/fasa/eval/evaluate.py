@@ -263,7 +263,10 @@ def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
     meta, timesteps = _load_policy_meta(args)
     runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists
-    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace)  # this process is its one writer
+    from fasa.io import weights_digest
+
+    # this process is its one writer
+    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace, weights_digest(args.policy_dir))
     try:
         return _evaluate_in(folder, args, meta)
     finally:
@@ -333,6 +336,8 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     traced = {bool(line.get("traced", False)) for line in lines}
     summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
     summary["rollout"] = folder.run.get("rollout", 1)
+    if folder.run.get("weights") is not None:  # exactly which weights the summary measured
+        summary["weights"] = folder.run["weights"]
     if args.policy_format != "fasa":
         summary["policy_format"] = args.policy_format
     from fasa.envs.registry import horizon

@@ -64,18 +64,19 @@ class RunFolder:
         write_json_atomic(self.path / SUMMARY_FILE, summary)
 
 
-def open_run(path: Path, request: dict, trace: bool | None) -> RunFolder:
+def open_run(path: Path, request: dict, trace: bool | None, weights: str | None = None) -> RunFolder:
     """Start a run folder, or reopen one for the same request to resume it.
 
-    A folder holding another request, another rollout version or (when ``trace`` is given)
-    the other U-Net form is refused: resuming it would mix episodes that are not comparable.
+    A folder holding another request, another rollout version, (when ``trace`` is given) the
+    other denoiser form, or (when both are known) other weights than ``weights`` (a
+    :func:`fasa.io.weights_digest`) is refused: resuming it would mix episodes that are not comparable.
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     # a finished folder is only read (it may be a read-only copy); any other has one writer at a time
     lock = None if (path / SUMMARY_FILE).exists() else _take_writer_lock(path)
     try:
-        return _open_locked(path, request, trace, lock)
+        return _open_locked(path, request, trace, lock, weights)
     except BaseException:
         if lock is not None:
             lock.close()
@@ -105,7 +106,7 @@ def _take_writer_lock(path: Path) -> IO:
     return lock
 
 
-def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None) -> RunFolder:
+def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None, weights: str | None) -> RunFolder:
     run_path = path / RUN_FILE
     if run_path.exists():
         run = json.loads(run_path.read_text())
@@ -113,6 +114,12 @@ def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None)
         if changed:
             details = ", ".join(f"{key} {run.get(key)!r} there, {request.get(key)!r} now" for key in changed)
             raise UsageError(f"{path} holds a different evaluation ({details}); choose another --out")
+        recorded = run.get("weights")  # runs from before the field name no weights
+        if recorded is not None and weights is not None and recorded != weights and not (path / SUMMARY_FILE).exists():
+            raise UsageError(
+                f"{path} was measured with the weights {recorded}; {request.get('policy')} holds {weights} now "
+                "(resuming would mix two policies: choose another --out)"
+            )
         if not (path / SUMMARY_FILE).exists():
             rollout = run.get("rollout", 1)  # runs from before the field used the history-dependent rollout
             if rollout != ROLLOUT_VERSION:
@@ -128,7 +135,10 @@ def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None)
                 )
         resuming = not (path / SUMMARY_FILE).exists()
     else:
-        run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION, **provenance()}
+        run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION}
+        if weights is not None:
+            run["weights"] = weights
+        run |= provenance()
         write_json_atomic(run_path, run)
         resuming = False
     lines, torn = read_json_lines(path / EPISODES_FILE)  # a damaged file stops here, before anything is written
