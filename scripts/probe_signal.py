@@ -1,5 +1,5 @@
 """Which pair of denoiser evaluations makes a useful probe signal, measured offline on the calibration
-demonstrations (data/demos-calibrate, never evaluated; `bash scripts/calibrate.sh` makes them).
+demonstrations (data/demos-calibrate, never evaluated; `fasa sweep experiments/calibrate.toml` makes them).
 
 For every recorded request: 1 - cos between the two clean chunks (x0) predicted (a) by ProbeFlow's pair
 transferred to DDIM, a two-step "trailing" run (the noisiest timestep on the noise, then the midpoint),

@@ -183,7 +183,7 @@ def export_lerobot(args: ExportLeRobotArgs) -> None:
 
 SWEEPS = ("", "-probe")
 """The committed below-the-knee sweeps of a task, sampler and K: results/knee/TASK-SAMPLER-K plus these suffixes
-(scripts/knee_sweep.sh and scripts/probe_sweep.sh)."""
+(experiments/knee.toml and experiments/probe.toml)."""
 
 
 def bench_modes(task: str, sampler: str, base_steps: int) -> tuple[tuple[str, ...], str | None]:
@@ -292,6 +292,7 @@ def _commands() -> dict:
     from fasa.eval.calibrate import CalibrateArgs, calibrate
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.report import ReportArgs, report
+    from fasa.eval.sweep import SweepArgs, sweep
     from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
@@ -312,6 +313,7 @@ def _commands() -> dict:
         "serve": (serve, ServeArgs),
         "loadtest": (loadtest, LoadtestArgs),
         "ship": (ship, ShipArgs),
+        "sweep": (sweep, SweepArgs),
         "timing": (timing, TimingArgs),
     }
 
