@@ -77,7 +77,7 @@ def test_object_void_and_complex_arrays_are_refused_when_unpacking(dtype):
         ({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "<f4", b"shape": [-2]}, "shape must be a list"),
         ({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "nonsense", b"shape": [2]}, "unknown dtype"),
         ({b"__ndarray__": True, b"data": "text", b"dtype": "<f4", b"shape": [1]}, "data must be bytes"),
-        ({b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}, "does not fit its dtype"),
+        ({b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}, r"300 is outside its dtype \|u1's range \[0, 255\]"),
     ],
 )
 def test_malformed_array_encodings_are_named(encoded, message):
@@ -94,6 +94,63 @@ def test_bytes_that_are_not_msgpack_are_a_protocol_error(data):
 def test_deep_nesting_is_refused_not_a_crash():
     with pytest.raises(ProtocolError, match="not a msgpack message"):
         unpackb(b"\x91" * 100_000 + b"\xc0")
+
+
+def _unpack_error(data: bytes) -> str:
+    with pytest.raises(ProtocolError) as info:
+        unpackb(data)
+    text = str(info.value)
+    assert "\n" not in text and not text.endswith(": )") and "()" not in text
+    return text
+
+
+def _scalar(data, dtype: str) -> bytes:
+    return msgpack.packb({"x": {b"__npgeneric__": True, b"data": data, b"dtype": dtype}})
+
+
+def _array(shape: list, data: bytes = b"\0" * 4) -> bytes:
+    return msgpack.packb({"x": {b"__ndarray__": True, b"data": data, b"dtype": "<f4", b"shape": shape}})
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        # numpy's own text for these runs over 4 lines
+        (_scalar(300, "|u1"), "an encoded numpy scalar 300 is outside its dtype |u1's range [0, 255]"),
+        (_scalar(-1, "<u8"), "an encoded numpy scalar -1 is outside its dtype <u8's range [0, 18446744073709551615]"),
+        (_scalar(1e300, "<f2"), "an encoded numpy scalar 1e+300 does not fit its dtype <f2 (overflow encountered"),
+        (_scalar(1, "<M8"), "does not fit its dtype <M8 (Converting an integer to a NumPy datetime requires"),
+        # msgpack's own messages for these are empty
+        (b"\x91" * 100_000 + b"\xc0", "not a msgpack message: nested deeper than msgpack's limit of 1024"),
+        (b"\xc1\xff not msgpack", "not a msgpack message: byte 0xc1 at offset 0 starts no msgpack type"),
+        (b"\x92\x01\xc1", "not a msgpack message: byte 0xc1 at offset 2 starts no msgpack type"),
+        (b"\x92\x01", "not a msgpack message: the 2 bytes end inside a msgpack value"),
+        (b"\x01\x02\x03", "not a msgpack message: 2 bytes follow the first msgpack value"),
+        (msgpack.packb({1: 2}), "not a msgpack message: a map key is of type int (keys must be strings)"),
+        # a well-formed message holding an array numpy cannot make is not "not msgpack"
+        (_array([1] * 65), "an encoded <f4 array of 65 dimensions is not one numpy can make (maximum supported"),
+        (_array([2**62, 2**62, 0], b""), "an encoded <f4 array of shape [4611686018427387904, 4611686018427387904, 0]"),
+    ],
+)
+def test_every_unpacking_error_is_one_line_naming_what_is_wrong(data, expected):
+    assert expected in _unpack_error(data)
+
+
+def test_a_state_outside_the_normalizers_range_is_refused_naming_the_dim():
+    from fasa.serve.protocol import STATE_LIMIT_STD
+
+    low = np.full(42, -1.0, np.float32)
+    high = np.full(42, 1.0, np.float32)
+    spec = RequestSpec(observation=SPEC.observation, bounds={"state": (low, high)})
+    ok = _message() | {"state": np.full((2, 42), 1.0, np.float32)}
+    assert validate_request(ok, spec).observation["state"].max() == 1.0  # the bound itself is inside
+    state = np.zeros((2, 42), np.float32)
+    state[1, 7] = 3e38
+    text = _error(_message() | {"state": state}, spec)
+    assert text.startswith("state: holds 3e+38 at index [1, 7], outside [-1, 1]")
+    assert f"mean ± {STATE_LIMIT_STD:g} std" in text
+    state[1, 7] = -1.0001
+    assert "at index [1, 7]" in _error(_message() | {"state": state}, spec)
 
 
 def test_a_valid_request_is_copied_into_writable_arrays():

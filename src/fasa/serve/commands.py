@@ -7,6 +7,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fasa.errors import UsageError
+from fasa.serve.protocol import (
+    DEFAULT_ASSEMBLY_TIMEOUT_S,
+    DEFAULT_MAX_BUFFERED_BYTES,
+    DEFAULT_MAX_CONNECTIONS,
+    DEFAULT_MAX_MESSAGE_BYTES,
+    DEFAULT_SHUTDOWN_GRACE_S,
+)
 
 DEFAULT_RECORDING = "results/serve/episodes/PickCube-v1.npz"
 
@@ -52,17 +59,39 @@ class ServeArgs:
     port: int = 8000
     api_key: str | None = None
     """Refuse a connection without the header `Authorization: Api-Key KEY` (what openpi's client
-    sends). Default: $FASA_API_KEY when set, else no key."""
+    sends). Default: $FASA_API_KEY when set, else no key. A key here is visible in `ps`: prefer
+    --api-key-file or the variable."""
+    api_key_file: Path | None = None
+    """Read the API key from this file (its first line, surrounding whitespace dropped)."""
     max_batch: int = 32
     """Most samples denoised in one batched call; 1 turns batching off (one request at a time)."""
-    max_message_bytes: int = 1 << 20
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     """Largest request read (1 MiB); a bigger one closes its connection with code 1009."""
+    max_connections: int = DEFAULT_MAX_CONNECTIONS
+    """Connections held at most (one per robot); a handshake above it is answered HTTP 503."""
+    assembly_timeout: float = DEFAULT_ASSEMBLY_TIMEOUT_S
+    """Seconds a message may take from its first byte to its last; after that its connection is closed
+    with code 1008."""
+    max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES
+    """What all connections together may hold of messages not read yet (32 MiB); above it the connection
+    holding the most is closed with code 1013 (try again later)."""
+    grace: float = DEFAULT_SHUTDOWN_GRACE_S
+    """Seconds requests in flight get to finish after SIGTERM or SIGINT, before every connection is
+    closed with code 1001 (going away) and the server exits 0."""
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
     trace: bool = True
     """Denoise through a traced, frozen U-Net (same actions, faster on a CPU)."""
+    engine: str | None = None
+    """What computes the batched denoiser calls (fasa.sampling.engines): eager, traced, onnxruntime, openvino, or
+    auto (per batch size the fastest, measured during the warm-up). Default: traced, or eager with --no-trace."""
 
     def __post_init__(self) -> None:
+        from fasa.sampling.engines import check_options
+
+        check_options(self.engine)
+        if self.engine not in (None, "eager") and not self.trace:
+            raise UsageError(f"--no-trace and --engine {self.engine} disagree: give one of them")
         from fasa.eval.evaluate import SAMPLERS, default_base_steps, policy_config
         from fasa.eval.modes import parse_mode
         from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
@@ -89,44 +118,139 @@ class ServeArgs:
             raise UsageError(
                 f"--max-batch and --max-message-bytes must be >= 1, got {self.max_batch}, {self.max_message_bytes}"
             )
+        if self.max_connections < 1 or self.max_buffered_bytes < 1:
+            raise UsageError(
+                f"--max-connections and --max-buffered-bytes must be >= 1, got {self.max_connections}, "
+                f"{self.max_buffered_bytes}"
+            )
+        if not self.assembly_timeout > 0 or not self.grace >= 0:
+            raise UsageError(
+                f"--assembly-timeout must be > 0 and --grace >= 0, got {self.assembly_timeout}, {self.grace}"
+            )
         if self.threads is not None and self.threads < 1:
             raise UsageError(f"--threads must be >= 1, got {self.threads}")
+        if self.api_key_file is not None:
+            if self.api_key is not None:
+                raise UsageError("give the API key once: --api-key or --api-key-file")
+            object.__setattr__(self, "api_key", read_api_key(self.api_key_file))
         if self.api_key is None and os.environ.get("FASA_API_KEY"):
             object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+
+
+def read_api_key(path: Path) -> str:
+    """The key in ``path``: its first line without surrounding whitespace; a UsageError names what is wrong."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise UsageError(f"--api-key-file {path}: cannot read it ({type(error).__name__}: {error})") from None
+    key = text.strip().split("\n")[0].strip() if text.strip() else ""
+    if not key:
+        raise UsageError(f"--api-key-file {path}: the file holds no key")
+    return key
+
+
+def exposure_warning(host: str, api_key: str | None) -> str | None:
+    """The warning to print when ``host`` reaches beyond this machine and no API key is asked, else None."""
+    import ipaddress
+    import socket
+
+    if api_key:
+        return None
+    if host in ("", "0.0.0.0", "::"):
+        reach = "every interface"
+    else:
+        try:
+            addresses = [ipaddress.ip_address(host.strip("[]").split("%")[0])]
+        except ValueError:  # a host name: what it resolves to decides
+            try:
+                infos = socket.getaddrinfo(host, None)
+                addresses = [ipaddress.ip_address(info[4][0].split("%")[0]) for info in infos]
+            except (OSError, ValueError):
+                addresses = []
+        if addresses and all(address.is_loopback for address in addresses):
+            return None
+        reach = host
+    return (
+        f"fasa serve: warning: serving on {reach} without an API key: anyone who reaches the port can use the policy "
+        "(set --api-key-file or $FASA_API_KEY)"
+    )
+
+
+class _Interrupted(BaseException):
+    """SIGTERM or SIGINT while the server loads (before its event loop handles the signals itself)."""
+
+
+def _interrupt(number: int, frame: object) -> None:
+    import signal
+
+    raise _Interrupted(signal.Signals(number).name)
 
 
 def serve(args: ServeArgs) -> None:
     import asyncio
     import logging
-
-    import torch
-
-    from fasa.serve.server import PolicyServer, load_service
+    import signal
+    import sys
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    service = load_service(
-        str(args.policy),
-        sampler=args.sampler,
-        base_steps=args.base_steps,
-        mode=args.mode,
-        max_batch=args.max_batch,
-        trace=args.trace,
-    )
-    print(
-        f"fasa serve: {service.name} on {args.sampler} K={args.base_steps}, mode {args.mode}, "
-        f"{'batching up to ' + str(args.max_batch) if args.max_batch > 1 else 'no batching'}, "
-        f"{'API key required' if args.api_key else 'no API key'}",
-        flush=True,
-    )
-    server = PolicyServer(service, api_key=args.api_key, max_message_bytes=args.max_message_bytes)
+    # one line per connection (opened, closed with its code) and per refused request
+    logging.getLogger("fasa.serve").setLevel(logging.INFO)
+    # loading and tracing take seconds: a signal then stops the process with one line, not a traceback
+    previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGTERM, signal.SIGINT)}
+    service = None
     try:
-        asyncio.run(server.serve_forever(args.host, args.port))
-    except KeyboardInterrupt:
-        pass
+        print(f"fasa serve: loading {args.policy} ({args.sampler} K={args.base_steps}, mode {args.mode})", flush=True)
+        import torch
+
+        from fasa.serve.server import PolicyServer, load_service
+
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
+        service = load_service(
+            str(args.policy),
+            sampler=args.sampler,
+            base_steps=args.base_steps,
+            mode=args.mode,
+            max_batch=args.max_batch,
+            trace=args.trace and args.engine in (None, "traced"),
+            warm_up=args.engine in (None, "traced", "eager"),
+        )
+        if args.engine not in (None, "traced", "eager"):
+            from fasa.serve.batching import use_engine
+
+            use_engine(service.batch, service.policy, args.engine)
+            service.warm_up()  # also where auto measures its batch sizes
+            print(f"fasa serve: denoiser engine {service.policy.engine}", flush=True)
+        print(
+            f"fasa serve: {service.name} on {args.sampler} K={args.base_steps}, mode {args.mode}, "
+            f"{'batching up to ' + str(args.max_batch) if args.max_batch > 1 else 'no batching'}, "
+            f"{'API key required' if args.api_key else 'no API key'}; at most {args.max_connections} connections, "
+            f"{args.max_buffered_bytes} unread bytes in all, {args.assembly_timeout:g} s per message",
+            flush=True,
+        )
+        warning = exposure_warning(args.host, args.api_key)
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
+        server = PolicyServer(
+            service,
+            api_key=args.api_key,
+            max_message_bytes=args.max_message_bytes,
+            max_connections=args.max_connections,
+            assembly_timeout=args.assembly_timeout,
+            max_buffered_bytes=args.max_buffered_bytes,
+        )
+        # from here the event loop handles both signals (serve_forever): stop accepting, drain, close with 1001
+        stopped_by = asyncio.run(server.serve_forever(args.host, args.port, grace=args.grace))
+        print(f"fasa serve: stopped by {stopped_by} after {server.requests} requests", flush=True)
+    except _Interrupted as stop:
+        what = "while loading the policy" if service is None else "while starting"
+        print(f"fasa serve: stopped by {stop.args[0]} {what}; nothing was served", file=sys.stderr, flush=True)
+        raise SystemExit(130 if stop.args[0] == "SIGINT" else 143) from None
     finally:
-        service.close()
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        if service is not None:
+            service.close()
 
 
 @dataclass(frozen=True)
@@ -223,4 +347,4 @@ def loadtest(args: LoadtestArgs) -> dict:
     return report
 
 
-__all__ = ["LoadtestArgs", "ServeArgs", "loadtest", "serve"]
+__all__ = ["LoadtestArgs", "ServeArgs", "exposure_warning", "loadtest", "read_api_key", "serve"]

@@ -29,6 +29,21 @@ DEFAULT_MAX_MESSAGE_BYTES = 1 << 20
 shipped 64-pixel policy is about 25 KB. A bigger message closes its connection with code 1009
 (message too big) before it is read into memory; other connections are not affected."""
 
+DEFAULT_MAX_CONNECTIONS = 64
+"""Open connections `fasa serve` holds at most (each one robot); above it a handshake is answered 503."""
+
+DEFAULT_ASSEMBLY_TIMEOUT_S = 10.0
+"""Seconds a client may take from a message's first byte to its last (a 1 MiB message at 1 Mbit/s
+takes 8 s); a message still unfinished then closes its connection with 1008 (policy violation)."""
+
+DEFAULT_MAX_BUFFERED_BYTES = 32 << 20
+"""What all connections together may hold of messages the server has not read yet (32 MiB: 32
+messages of the largest size at once). Above it the connection holding the most is closed with
+1013 (try again later), so a crowd of half-sent messages cannot grow the server's memory."""
+
+DEFAULT_SHUTDOWN_GRACE_S = 5.0
+"""Seconds requests in flight get to finish after SIGTERM or SIGINT (``docker stop`` kills after 10)."""
+
 FORCE_SHAPE = (6,)
 """The force a request may carry: the two fingers' net contact forces, 3 numbers each (newtons)."""
 
@@ -40,9 +55,23 @@ SEED_RANGE = (0, 2**64 - 1)
 
 _REFUSED_KINDS = {"O": "object", "V": "void", "c": "complex"}
 
+MSGPACK_MAX_DEPTH = 1024
+"""msgpack's reader nests at most this many arrays and maps (its C stack); deeper is refused."""
+
+STATE_LIMIT_STD = 1e6
+"""A request's ``state`` must lie within ``mean ± STATE_LIMIT_STD · std`` of the policy's normalizer,
+per dim. Demonstrations lie within a few standard deviations; far beyond, the normalized input
+overflows the denoiser's float32 activations into NaN actions (or the normalizer itself into inf),
+so such a state is refused up front instead of running the sampler twice for an error."""
+
 
 class ProtocolError(ValueError):
     """A message the server cannot use; its text is the one-line reply the client gets."""
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: whitespace runs (newlines included) become one space."""
+    return " ".join(str(text).split())
 
 
 def _refuse_dtype(dtype: np.dtype) -> None:
@@ -96,18 +125,34 @@ def unpack_array(obj: dict) -> Any:
             raise ProtocolError(
                 f"an encoded {dtype.str} array of shape {list(shape)} needs {expected} bytes of data, got {len(data)}"
             )
-        return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
+        try:
+            return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
+        except ValueError as error:  # more dimensions than numpy holds, or a size past its index range
+            described = f"shape {list(shape)}" if len(shape) <= 8 else f"{len(shape)} dimensions"
+            raise ProtocolError(
+                f"an encoded {dtype.str} array of {described} is not one numpy can make ({one_line(error)})"
+            ) from None
     if _marker(obj, "__npgeneric__") is not None:
         dtype = _dtype(_marker(obj, "dtype"))
         data = _marker(obj, "data")
+        if dtype.kind in "iu" and isinstance(data, int) and not isinstance(data, bool):
+            info = np.iinfo(dtype)
+            if not info.min <= data <= info.max:
+                raise ProtocolError(
+                    f"an encoded numpy scalar {data} is outside its dtype {dtype.str}'s range [{info.min}, {info.max}]"
+                )
         try:
             with warnings.catch_warnings():
-                warnings.simplefilter("error")  # numpy 1.x wraps an out-of-range integer with only a warning
+                warnings.simplefilter("error")  # numpy warns (overflow, deprecated casts) where it should refuse
                 value = dtype.type(data)
-        except (TypeError, ValueError, OverflowError, DeprecationWarning) as error:
-            raise ProtocolError(f"an encoded numpy scalar does not fit its dtype {dtype.str} ({error})") from None
+        except (TypeError, ValueError, OverflowError, Warning) as error:
+            # numpy's own text can run over several lines: its first sentence says enough
+            reason = one_line(str(error).split("\n")[0]) or type(error).__name__
+            raise ProtocolError(
+                f"an encoded numpy scalar {data!r:.40} does not fit its dtype {dtype.str} ({reason})"
+            ) from None
         if dtype.kind in "iub" and value.item() != data:
-            raise ProtocolError(f"an encoded numpy scalar does not fit its dtype {dtype.str} ({data!r})")
+            raise ProtocolError(f"an encoded numpy scalar {data!r:.40} does not fit its dtype {dtype.str}")
         return value
     return obj
 
@@ -127,7 +172,35 @@ def unpackb(data: bytes) -> Any:
     except ProtocolError:
         raise
     except Exception as error:  # msgpack raises several kinds (ExtraData, FormatError, StackError, ValueError)
-        raise ProtocolError(f"not a msgpack message ({type(error).__name__}: {error})") from None
+        raise ProtocolError(f"not a msgpack message: {_msgpack_problem(data, error)}") from None
+
+
+def _msgpack_problem(data: bytes, error: Exception) -> str:
+    """What msgpack found wrong, in words (its own messages are often empty)."""
+    from msgpack.exceptions import ExtraData, FormatError, StackError
+
+    if isinstance(error, StackError):
+        return f"nested deeper than msgpack's limit of {MSGPACK_MAX_DEPTH} arrays and maps"
+    if isinstance(error, ExtraData):
+        return f"{len(error.extra)} bytes follow the first msgpack value (a message is one value)"
+    if isinstance(error, FormatError):
+        reader = msgpack.Unpacker(object_hook=lambda obj: None)  # find where: the hook cannot fail here
+        reader.feed(data)
+        try:
+            reader.unpack()
+        except FormatError:
+            at = reader.tell()
+            if at < len(data):
+                return f"byte 0x{data[at]:02x} at offset {at} starts no msgpack type"
+        except Exception:
+            pass
+        return "a byte starts no msgpack type"
+    text = one_line(str(error))
+    if "is not allowed for map key" in text:
+        return f"a map key is of type {text.split()[0]} (keys must be strings)"
+    if "incomplete input" in text:
+        return f"the {len(data)} bytes end inside a msgpack value"
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 @dataclass(frozen=True)
@@ -152,6 +225,9 @@ class RequestSpec:
     observation: dict[str, ArraySpec]
     finite: tuple[str, ...] = ("state",)
     """The observation keys that must hold no NaN or inf (the float ones)."""
+    bounds: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """Per observation key, the lowest and highest value of each dim of its last axis (the range the
+    policy's normalizer represents, :data:`STATE_LIMIT_STD`); values outside are refused."""
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -187,6 +263,17 @@ def _check_finite(key: str, value: np.ndarray) -> None:
         raise ProtocolError(f"{key}: holds {value[tuple(bad)]} at index {bad.tolist()} (must be finite)")
 
 
+def _check_bounds(key: str, value: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
+    outside = (value < low) | (value > high)
+    if outside.any():
+        bad = tuple(np.argwhere(outside)[0])
+        dim = bad[-1]
+        raise ProtocolError(
+            f"{key}: holds {value[bad]:.6g} at index {list(map(int, bad))}, outside [{low[dim]:.6g}, {high[dim]:.6g}], "
+            f"the range the policy's normalizer represents for that dim (mean ± {STATE_LIMIT_STD:g} std)"
+        )
+
+
 def validate_request(message: Any, spec: RequestSpec) -> Request:
     """A decoded message as a :class:`Request`, or a ProtocolError naming what is wrong.
 
@@ -214,6 +301,8 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
         value = _check_array(key, message[key], array_spec)
         if key in spec.finite:
             _check_finite(key, value)
+        if key in spec.bounds:
+            _check_bounds(key, value, *spec.bounds[key])
         observation[key] = np.array(value)
     request = Request(observation=observation)
     force = message.get("force")
@@ -244,8 +333,14 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
 
 
 __all__ = [
+    "DEFAULT_ASSEMBLY_TIMEOUT_S",
+    "DEFAULT_MAX_BUFFERED_BYTES",
+    "DEFAULT_MAX_CONNECTIONS",
     "DEFAULT_MAX_MESSAGE_BYTES",
+    "DEFAULT_SHUTDOWN_GRACE_S",
     "FORCE_SHAPE",
+    "MSGPACK_MAX_DEPTH",
+    "STATE_LIMIT_STD",
     "OPTIONAL_KEYS",
     "ArraySpec",
     "ProtocolError",
@@ -255,5 +350,6 @@ __all__ = [
     "packb",
     "unpack_array",
     "unpackb",
+    "one_line",
     "validate_request",
 ]

@@ -30,9 +30,10 @@ import http
 import logging
 import math
 import secrets
+import signal
 import threading
 import time
-import traceback
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
@@ -40,18 +41,26 @@ from urllib.parse import urlsplit
 import numpy as np
 import websockets
 from websockets.asyncio.server import ServerConnection, serve
+from websockets.frames import DATA_OPCODES, CloseCode, Frame
 from websockets.http11 import Request as HttpRequest
+from websockets.protocol import OPEN
 
 from fasa.config import FASAConfig
 from fasa.runtime import FASARuntime
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
 from fasa.serve.protocol import (
+    DEFAULT_ASSEMBLY_TIMEOUT_S,
+    DEFAULT_MAX_BUFFERED_BYTES,
+    DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_MESSAGE_BYTES,
+    DEFAULT_SHUTDOWN_GRACE_S,
     FORCE_SHAPE,
+    STATE_LIMIT_STD,
     ArraySpec,
     ProtocolError,
     Request,
     RequestSpec,
+    one_line,
     packb,
     unpackb,
     validate_request,
@@ -66,7 +75,15 @@ def request_spec(policy: Any) -> RequestSpec:
     observation = {"state": ArraySpec((c.obs_horizon, c.obs_dim), "float32")}
     if c.uses_images:
         observation["rgb"] = ArraySpec((c.obs_horizon, c.image_size, c.image_size, 3), "uint8")
-    return RequestSpec(observation=observation, finite=("state",))
+    bounds = {}
+    normalizer = getattr(policy, "normalizer", None)
+    if normalizer is not None and tuple(normalizer.mean.shape) == (c.obs_dim,):
+        mean, std = normalizer.mean.numpy().astype(np.float64), normalizer.std.numpy().astype(np.float64)
+        limit = np.finfo(np.float32).max
+        low = np.clip(mean - STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
+        high = np.clip(mean + STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
+        bounds["state"] = (low, high)
+    return RequestSpec(observation=observation, finite=("state",), bounds=bounds)
 
 
 def _number(value: float | None) -> float | None:
@@ -236,6 +253,8 @@ class PolicyService:
 
     async def infer(self, session: Session, request: Request, closed: asyncio.Future | None = None) -> dict:
         """One validated request through the batcher: the reply map."""
+        if not self.worker.alive:
+            raise RuntimeError("the batching worker has stopped; restart the server")
         seed = request.seed if request.seed is not None else secrets.randbits(63)
         received = time.perf_counter()
         first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
@@ -290,12 +309,100 @@ class PolicyService:
         }
 
 
+class _GuardedConnection(ServerConnection):
+    """A connection whose unread bytes the server accounts, so that limits can hold them.
+
+    ``buffered``: bytes of messages received but not read by the handler yet: the fragments of
+    one still being assembled, complete ones queued, and a frame still arriving. ``guard`` (the
+    :class:`PolicyServer`) is set on the subclass each server makes.
+    """
+
+    guard: PolicyServer
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.partial = 0  # bytes of the message being assembled
+        self.complete: deque[int] = deque()  # sizes of whole messages the handler has not read
+        self.held = 0  # what the guard counts for this connection now
+        self.started: float | None = None  # when the unfinished message began (loop time)
+        self.timer: asyncio.TimerHandle | None = None
+        self.failed = False
+        self.number = 0  # the session number, once the handler runs
+
+    def _frame_bytes(self) -> int:
+        # a frame whose payload is still arriving waits in the protocol's reader (websockets' StreamReader)
+        return len(getattr(getattr(self.protocol, "reader", None), "buffer", b""))
+
+    def buffered(self) -> int:
+        if self.failed:
+            return 0
+        return self.partial + sum(self.complete) + self._frame_bytes()
+
+    def process_event(self, event: Any) -> None:
+        super().process_event(event)
+        if isinstance(event, Frame) and event.opcode in DATA_OPCODES:
+            self.partial += len(event.data)
+            if event.fin:
+                self.complete.append(self.partial)
+                self.partial, self.started = 0, None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        super().connection_made(transport)
+        self.guard._connections.add(self)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        self.guard._account(self)
+
+    def message_read(self) -> None:
+        """The handler took the oldest whole message."""
+        if self.complete:
+            self.complete.popleft()
+        self.guard._account(self)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        super().connection_lost(exc)
+        self.partial, self.started = 0, None
+        self.complete.clear()
+        if self.timer is not None:
+            self.timer.cancel()
+        self.guard._lost(self)
+
+    def fail(self, code: int, reason: str) -> None:
+        """Close with ``code`` now and drop what it buffered (websockets' own way for a protocol error)."""
+        if self.failed or self.protocol.state is not OPEN:
+            return
+        self.failed = True
+        self.protocol.fail(code, reason)  # sends the close frame; further input is discarded unread
+        self.send_data()
+        self.recv_messages.close()  # frees the fragments assembled so far (the handler's read ends)
+        self.partial = 0
+        self.complete.clear()
+        self.loop.call_later(self.close_timeout or 10.0, self._abort)
+
+    def _abort(self) -> None:
+        if not self.connection_lost_waiter.done():
+            self.transport.abort()
+
+
+def _close_text(connection: ServerConnection) -> str:
+    """The close code (and reason) of a closed connection, as its log line names it."""
+    close = connection.protocol.close_sent or connection.protocol.close_rcvd
+    if close is None:
+        return "code 1006 (no close frame)"
+    return f"code {close.code}" + (f" ({close.reason})" if close.reason else "")
+
+
 class PolicyServer:
     """The websocket server around a :class:`PolicyService`.
 
-    ``api_key``: refuse a handshake without ``Authorization: Api-Key KEY`` (what openpi's client
-    sends) with 401. ``max_message_bytes``: the largest message read; a bigger one closes its
-    connection with 1009 (message too big).
+    ``api_key``: refuse a handshake without exactly one ``Authorization: Api-Key KEY`` header (what
+    openpi's client sends; the scheme in any case) with 401. ``max_message_bytes``: the largest
+    message read; a bigger one closes its connection with 1009 (message too big).
+    ``max_connections``: connections held at most; a handshake above it is answered 503.
+    ``assembly_timeout``: seconds a message may take to arrive whole, else its connection closes
+    with 1008. ``max_buffered_bytes``: what all connections together may hold of messages not read
+    yet; above it the connection holding the most closes with 1013 (try again later).
     """
 
     def __init__(
@@ -304,37 +411,157 @@ class PolicyServer:
         *,
         api_key: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_connections: int = DEFAULT_MAX_CONNECTIONS,
+        assembly_timeout: float = DEFAULT_ASSEMBLY_TIMEOUT_S,
+        max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES,
     ) -> None:
-        if max_message_bytes < 1:
-            raise ValueError(f"max_message_bytes must be >= 1, got {max_message_bytes}")
+        if max_message_bytes < 1 or max_connections < 1 or max_buffered_bytes < 1 or not assembly_timeout > 0:
+            raise ValueError(
+                "max_message_bytes, max_connections and max_buffered_bytes must be >= 1 and assembly_timeout > 0, "
+                f"got {max_message_bytes}, {max_connections}, {max_buffered_bytes}, {assembly_timeout}"
+            )
         self.service = service
         self.api_key = api_key
         self.max_message_bytes = max_message_bytes
+        self.max_connections = max_connections
+        self.assembly_timeout = assembly_timeout
+        self.max_buffered_bytes = max_buffered_bytes
         self.requests = 0
         self.errors = 0
+        self.buffered = 0
+        """Bytes all connections hold now of messages not read yet (what ``max_buffered_bytes`` bounds)."""
+        self.peak_buffered = 0
+        self.refused = 0
+        """Handshakes answered 503 because ``max_connections`` were open."""
+        self.in_flight = 0
+        self.stopping = False
+        self._connections: set[_GuardedConnection] = set()
+        self._admitted: set[_GuardedConnection] = set()
+        self._full_logged = False
+
+    # -- limits ---------------------------------------------------------------------------
+    def _account(self, connection: _GuardedConnection) -> None:
+        if connection not in self._connections:  # gone already: it holds nothing
+            return
+        now = connection.buffered()
+        self.buffered += now - connection.held
+        connection.held = now
+        mid_message = connection.partial > 0 or connection._frame_bytes() > 0
+        if not mid_message or connection.failed:
+            connection.started = None
+        elif connection.started is None:
+            connection.started = connection.loop.time()
+            self._watch(connection, connection.started)
+        while self.buffered > self.max_buffered_bytes:
+            largest = max(self._connections, key=lambda c: c.held)
+            if largest.held == 0:
+                break
+            logger.warning(
+                "connection %d: closed (1013): all connections hold %d unread bytes, over --max-buffered-bytes %d; "
+                "it held the most (%d)",
+                largest.number,
+                self.buffered,
+                self.max_buffered_bytes,
+                largest.held,
+            )
+            largest.fail(CloseCode.TRY_AGAIN_LATER, "the server's receive buffers are full; send again later")
+            self.buffered -= largest.held
+            largest.held = 0
+        self.peak_buffered = max(self.peak_buffered, self.buffered)
+
+    def _watch(self, connection: _GuardedConnection, started: float) -> None:
+        def check() -> None:
+            connection.timer = None
+            if connection.started is None or connection.failed:
+                return
+            if connection.started != started:  # that message ended; another one is arriving
+                self._watch(connection, connection.started)
+                return
+            logger.warning(
+                "connection %d: closed (1008): a message was not finished within %g s (%d bytes received)",
+                connection.number,
+                self.assembly_timeout,
+                connection.held,
+            )
+            connection.fail(
+                CloseCode.POLICY_VIOLATION, f"a message was not finished within {self.assembly_timeout:g} s"
+            )
+            self._account(connection)
+
+        if connection.timer is not None:
+            connection.timer.cancel()
+        connection.timer = connection.loop.call_at(started + self.assembly_timeout, check)
+
+    def _lost(self, connection: _GuardedConnection) -> None:
+        self.buffered -= connection.held
+        connection.held = 0
+        self._connections.discard(connection)
+        self._admitted.discard(connection)
+        if len(self._admitted) < self.max_connections:
+            self._full_logged = False
+
+    # -- the handshake --------------------------------------------------------------------
+    def _authorized(self, request: HttpRequest) -> bool:
+        sent = request.headers.get_all("Authorization")
+        if len(sent) != 1:  # two keys are no key: which one would count?
+            return False
+        scheme, _, key = sent[0].strip().partition(" ")
+        # RFC 7235: the scheme is case-insensitive; websockets decodes header bytes with surrogateescape
+        return scheme.lower() == "api-key" and hmac.compare_digest(
+            key.strip().encode("utf-8", "surrogateescape"), self.api_key.encode("utf-8", "surrogateescape")
+        )
 
     def _process_request(self, connection: ServerConnection, request: HttpRequest):
         path = urlsplit(request.path).path
         if path == "/healthz":
+            if self.stopping:
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "shutting down\n")
+            if not self.service.worker.alive:
+                return connection.respond(
+                    http.HTTPStatus.SERVICE_UNAVAILABLE, "the batching worker has stopped; restart the server\n"
+                )
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if path != "/":
             return connection.respond(http.HTTPStatus.NOT_FOUND, f"no endpoint {path}; the policy is at /\n")
-        if self.api_key is not None:
-            sent = request.headers.get("Authorization", "")
-            if not hmac.compare_digest(sent.encode(), f"Api-Key {self.api_key}".encode()):
-                return connection.respond(
-                    http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key (send Authorization: Api-Key KEY)\n"
+        if self.api_key is not None and not self._authorized(request):
+            logger.info("refused a connection from %s: missing or wrong API key", connection.remote_address)
+            return connection.respond(
+                http.HTTPStatus.UNAUTHORIZED,
+                "missing or wrong API key (send one header Authorization: Api-Key KEY)\n",
+            )
+        if len(self._admitted) >= self.max_connections:
+            self.refused += 1
+            if not self._full_logged:  # once each time the server fills up, not once per refused robot
+                logger.warning(
+                    "refusing connections (503): %d are open, the most --max-connections allows", self.max_connections
                 )
+                self._full_logged = True
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE,
+                f"the server holds its most connections ({self.max_connections}); try again later\n",
+            )
+        if isinstance(connection, _GuardedConnection):
+            self._admitted.add(connection)
         return None
 
+    # -- one connection -------------------------------------------------------------------
     async def _handler(self, connection: ServerConnection) -> None:
         service = self.service
         session = service.open_session()
+        if isinstance(connection, _GuardedConnection):
+            connection.number = session.number
         closed = asyncio.ensure_future(connection.wait_closed())
-        logger.info("connection %d from %s opened", session.number, connection.remote_address)
+        served = 0
+        logger.info("connection %d from %s opened", session.number, _address(connection))
         try:
             await connection.send(packb(service.metadata()))
             async for message in connection:
+                if isinstance(connection, _GuardedConnection):
+                    connection.message_read()
+                if self.stopping:  # a request that arrives after SIGTERM is not started
+                    await connection.close(CloseCode.GOING_AWAY, "the server is shutting down")
+                    break
+                self.in_flight += 1
                 try:
                     if isinstance(message, str):
                         raise ProtocolError("expected a binary msgpack message, got a text frame")
@@ -342,27 +569,38 @@ class PolicyServer:
                     reply = packb(await service.infer(session, request, closed))
                 except ProtocolError as error:
                     self.errors += 1
-                    await connection.send(str(error))
+                    text = one_line(str(error))
+                    logger.info("connection %d: refused a request: %s", session.number, text)
+                    await connection.send(text)
                     continue
                 except ConnectionAbortedError:
                     break
                 except Exception as error:  # a failure inside one request answers that request only
                     self.errors += 1
-                    logger.warning("connection %d: request failed\n%s", session.number, traceback.format_exc())
-                    await connection.send(f"request failed: {type(error).__name__}: {error}".replace("\n", " "))
+                    text = one_line(f"request failed: {type(error).__name__}: {error}")
+                    logger.warning("connection %d: %s", session.number, text)
+                    logger.debug("connection %d: the failed request's traceback", session.number, exc_info=True)
+                    await connection.send(text)
                     continue
+                finally:
+                    self.in_flight -= 1
                 self.requests += 1
+                served += 1
                 await connection.send(reply)
+                if self.stopping:
+                    await connection.close(CloseCode.GOING_AWAY, "the server is shutting down")
+                    break
         except websockets.ConnectionClosed:
             pass
         finally:
             closed.cancel()
             service.close_session(session)
-            logger.info("connection %d closed (%s)", session.number, connection.close_code)
+            logger.info("connection %d closed, %s, after %d requests", session.number, _close_text(connection), served)
 
     @contextlib.asynccontextmanager
     async def running(self, host: str = "127.0.0.1", port: int = 8000):
         """Serve while inside the block; yields the websockets server (its port: ``sockets[0]``)."""
+        connection_class = type("Connection", (_GuardedConnection,), {"guard": self})
         async with serve(
             self._handler,
             host,
@@ -370,15 +608,70 @@ class PolicyServer:
             compression=None,
             max_size=self.max_message_bytes,
             process_request=self._process_request,
+            create_connection=connection_class,
         ) as server:
             yield server
 
-    async def serve_forever(self, host: str = "127.0.0.1", port: int = 8000, announce: bool = True) -> None:
-        async with self.running(host, port) as server:
-            if announce:
-                bound = server.sockets[0].getsockname()
-                print(f"serving ws://{bound[0]}:{bound[1]}/ (GET /healthz answers 200)", flush=True)
-            await server.serve_forever()
+    async def shutdown(self, server: Any, grace: float = DEFAULT_SHUTDOWN_GRACE_S, hurry: Any = None) -> None:
+        """Stop accepting, give requests in flight ``grace`` seconds, then close every connection with 1001.
+
+        ``hurry``: an asyncio.Event that ends the grace period early (a second signal).
+        """
+        self.stopping = True
+        server.close(close_connections=False)  # no new connections; handshakes under way get 503
+        logger.warning("shutting down: no new connections; %d requests in flight get up to %g s", self.in_flight, grace)
+        deadline = time.monotonic() + grace
+        while self.in_flight and time.monotonic() < deadline and not (hurry is not None and hurry.is_set()):
+            await asyncio.sleep(0.01)
+        if self.in_flight:
+            logger.warning("shutting down: %d requests still in flight are cancelled", self.in_flight)
+        open_now = [c for c in list(self._admitted) if c.protocol.state is OPEN]
+        await asyncio.gather(
+            *(c.close(CloseCode.GOING_AWAY, "the server is shutting down") for c in open_now),
+            return_exceptions=True,
+        )
+        await server.wait_closed()
+        logger.warning("shut down: %d requests served, %d connections closed with 1001", self.requests, len(open_now))
+
+    async def serve_forever(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        announce: bool = True,
+        grace: float = DEFAULT_SHUTDOWN_GRACE_S,
+    ) -> str:
+        """Serve until SIGTERM or SIGINT, then :meth:`shutdown`; returns the signal's name.
+
+        SIGTERM is what ``docker stop``, systemd and Kubernetes send; both signals take the same path.
+        A second signal cuts the grace period short.
+        """
+        loop = asyncio.get_running_loop()
+        stop, hurry = asyncio.Event(), asyncio.Event()
+        received: list[str] = []
+
+        def on_signal(number: int) -> None:
+            received.append(signal.Signals(number).name)
+            (hurry if stop.is_set() else stop).set()
+
+        for number in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(number, on_signal, number)
+        try:
+            async with self.running(host, port) as server:
+                if announce:
+                    bound = server.sockets[0].getsockname()
+                    print(f"serving ws://{bound[0]}:{bound[1]}/ (GET /healthz answers 200)", flush=True)
+                await stop.wait()
+                logger.warning("received %s", received[0])
+                await self.shutdown(server, grace, hurry)
+        finally:
+            for number in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(number)
+        return received[0]
+
+
+def _address(connection: ServerConnection) -> str:
+    address = connection.remote_address
+    return f"{address[0]}:{address[1]}" if isinstance(address, tuple) and len(address) >= 2 else str(address)
 
 
 class ServerThread:
