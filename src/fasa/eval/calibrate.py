@@ -90,6 +90,10 @@ class CalibrateArgs:
     """Result folder; default runs/calibrate/TASK-SAMPLER-K."""
     threads: int = 1
     """torch CPU threads."""
+    engine: str = "traced"
+    """What computes the denoiser calls: eager, traced, onnxruntime, openvino or auto (fasa.sampling.engines)."""
+    device: str = "cpu"
+    """cpu, or cuda (a one-line error without a GPU)."""
 
     def __post_init__(self) -> None:
         from fasa.envs.maniskill import task_spec
@@ -110,6 +114,9 @@ class CalibrateArgs:
             raise UsageError(f"--tolerance must be a finite number > 0, got {self.tolerance=}")
         if self.threads < 1:
             raise UsageError(f"--threads must be >= 1, got {self.threads=}")
+        from fasa.sampling.options import check_options
+
+        check_options(self.engine, self.device)
         check_candidates(self.candidates)
         # The files are checked here, so that a wrong path fails before torch and the policy load.
         folder = self.demos_dir
@@ -549,7 +556,7 @@ def _load_policy(args: CalibrateArgs):
         policy.use_sampler(args.sampler, args.base_steps)
     except ValueError as error:
         raise UsageError(f"--base-steps: {error}") from None
-    return policy.trace_for_inference()
+    return policy.use_engine(args.engine, args.device)
 
 
 def _check_episodes(args: CalibrateArgs, policy, episodes: list[RecordedEpisode], meta: dict) -> None:
@@ -617,7 +624,7 @@ def calibrate(args: CalibrateArgs) -> dict:
         "policy": str(args.policy_dir),
         "sampler": args.sampler,
         "base_steps": args.base_steps,
-        "unet": "traced" if policy.traced else "eager",
+        "unet": policy.engine,
         "obs_horizon": c.obs_horizon,
         "act_horizon": c.act_horizon,
         "demos": {

@@ -115,6 +115,12 @@ class EvalArgs:
     """Sample through a traced, frozen denoiser (same actions, faster), or eagerly (False).
     Default: traced for a new run; a resumed run keeps what its run.json records, so the
     latencies inside one run are never mixed."""
+    engine: str | None = None
+    """What computes the denoiser calls (fasa.sampling.engines): eager, traced (--trace's two), onnxruntime,
+    openvino or auto (the fastest per batch size, measured at load). An engine that cannot be had falls back
+    to traced with one line. Default as --trace; a resumed run keeps its run.json's."""
+    device: str = "cpu"
+    """cpu, or cuda (torch on the GPU; a one-line error without one)."""
 
     def __post_init__(self) -> None:
         from fasa.envs.registry import check_task
@@ -152,6 +158,20 @@ class EvalArgs:
                     f"got {self.max_episode_steps}"
                 )
         check_modes(self.modes)
+        from fasa.sampling.options import check_options
+
+        check_options(self.engine, self.device)
+        if self.engine is not None and self.trace is not None and self.trace != (self.engine == "traced"):
+            raise UsageError(f"--trace {self.trace} and --engine {self.engine} disagree: give one of them")
+        if self.engine is not None and self.policy_format == "lerobot" and self.engine != "eager":
+            raise UsageError("--engine: a LeRobot policy runs eagerly (LeRobot's own modules)")
+
+    @property
+    def engine_choice(self) -> str | None:
+        """The engine asked for (None: a new run's default, or what a resumed run recorded)."""
+        if self.engine is not None:
+            return self.engine
+        return None if self.trace is None else ("traced" if self.trace else "eager")
 
     def _check_lerobot(self) -> None:
         from fasa.adapters.lerobot_eval import SCHEDULERS, own_sampling, read_config
@@ -266,7 +286,7 @@ def evaluate(args: EvalArgs) -> dict:
     from fasa.io import weights_digest
 
     # this process is its one writer
-    folder: RunFolder = open_run(args.out_dir, args.request(), args.trace, weights_digest(args.policy_dir))
+    folder: RunFolder = open_run(args.out_dir, args.request(), args.engine_choice, weights_digest(args.policy_dir))
     try:
         return _evaluate_in(folder, args, meta)
     finally:
@@ -294,6 +314,8 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
         task=args.task,
         threads=args.threads,
         trace=folder.run.get("unet", "eager") == "traced",
+        engine=folder.run.get("unet", "eager"),
+        device=args.device,
         policy_format=args.policy_format,
         max_episode_steps=args.max_episode_steps,
     )
@@ -333,8 +355,8 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     image_size = meta.get("config", {}).get("image_size")
     summary["observation"] = f"rgb{image_size}" if image_size else "state"
     # latencies depend on it; lines written before the option existed ran eagerly
-    traced = {bool(line.get("traced", False)) for line in lines}
-    summary["unet"] = "traced" if traced == {True} else "eager" if traced == {False} else "mixed (traced and eager)"
+    engines = {line.get("engine", "traced" if line.get("traced", False) else "eager") for line in lines}
+    summary["unet"] = next(iter(engines)) if len(engines) == 1 else f"mixed ({' and '.join(sorted(engines))})"
     summary["rollout"] = folder.run.get("rollout", 1)
     if folder.run.get("weights") is not None:  # exactly which weights the summary measured
         summary["weights"] = folder.run["weights"]

@@ -64,7 +64,7 @@ class RunFolder:
         write_json_atomic(self.path / SUMMARY_FILE, summary)
 
 
-def open_run(path: Path, request: dict, trace: bool | None, weights: str | None = None) -> RunFolder:
+def open_run(path: Path, request: dict, trace: bool | str | None, weights: str | None = None) -> RunFolder:
     """Start a run folder, or reopen one for the same request to resume it.
 
     A folder holding another request, another rollout version, (when ``trace`` is given) the
@@ -106,7 +106,9 @@ def _take_writer_lock(path: Path) -> IO:
     return lock
 
 
-def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None, weights: str | None) -> RunFolder:
+def _open_locked(
+    path: Path, request: dict, trace: bool | str | None, lock: IO | None, weights: str | None
+) -> RunFolder:
     run_path = path / RUN_FILE
     if run_path.exists():
         run = json.loads(run_path.read_text())
@@ -128,14 +130,17 @@ def _open_locked(path: Path, request: dict, trace: bool | None, lock: IO | None,
                     "and resuming would mix the two (choose another --out)"
                 )
             unet = run.get("unet", "eager")  # runs from before the option ran eagerly
-            if trace is not None and trace != (unet == "traced"):
+            engine = ("traced" if trace else "eager") if isinstance(trace, bool) else trace
+            if engine is not None and engine != unet:
                 raise UsageError(
                     f"{path} was measured with the U-Net {unet}; resuming it "
-                    f"{'traced' if trace else 'eager'} would mix latencies (leave --trace out to resume)"
+                    f"{engine} would mix latencies (leave --trace and --engine out to resume)"
                 )
         resuming = not (path / SUMMARY_FILE).exists()
     else:
-        run = {**request, "unet": "eager" if trace is False else "traced", "rollout": ROLLOUT_VERSION}
+        engine = ("traced" if trace else "eager") if isinstance(trace, bool) else trace
+        # "unet": the engine that computes the denoiser calls (a name kept from when it was the U-Net's form)
+        run = {**request, "unet": engine or "traced", "rollout": ROLLOUT_VERSION}
         if weights is not None:
             run["weights"] = weights
         run |= provenance()

@@ -37,6 +37,9 @@ class WorkerSetup:
     threads: int
     trace: bool
     policy_format: str = "fasa"
+    engine: str | None = None
+    """The denoiser's engine (fasa.sampling.engines); None: traced or eager as ``trace`` says."""
+    device: str = "cpu"
     """fasa (the project's checkpoint) or lerobot (LeRobot's saved DiffusionPolicy, in FASALeRobotPolicy)."""
     max_episode_steps: int | None = None
     """None: the task's own horizon."""
@@ -62,7 +65,9 @@ def init_worker(setup: WorkerSetup) -> None:
     _WORKER.pop("lerobot", None)
     policy = DiffusionPolicy.load(setup.policy)
     policy.use_sampler(setup.sampler, setup.base_steps)
-    if setup.trace:
+    if setup.engine is not None or setup.device != "cpu":
+        policy.use_engine(setup.engine or ("traced" if setup.trace else "eager"), setup.device)
+    elif setup.trace:
         policy.trace_for_inference()
     c = policy.config
     options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
@@ -95,6 +100,7 @@ def run_job(job: dict) -> dict:
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
     line["traced"] = policy.traced if policy is not None else False
+    line["engine"] = policy.engine if policy is not None else "eager"
     for key in ROUNDED_KEYS:
         line[key] = _round_floats(line[key])
     return line

@@ -3,21 +3,28 @@
 * :mod:`fasa.sampling.samplers`: :class:`DiffusersSampler` (DDPM, DDIM, DPM-Solver++) and
   :class:`FlowMatchingSampler` (Euler), each taking ``num_steps`` on every call;
 * :mod:`fasa.sampling.engines`: the denoiser call itself, in torch (eager or traced), ONNX
-  Runtime or OpenVINO, chosen by name (``--engine`` on the commands that sample).
+  Runtime or OpenVINO, chosen by name (``--engine`` on the commands that sample);
+* :mod:`fasa.sampling.options`: those names, checked without torch.
 
-``from fasa.sampling import X`` keeps working for every name the single module had.
+``from fasa.sampling import X`` keeps working for every name the single module had; the samplers
+load (and torch with them) on first use, so the command line's checks stay light.
 """
 
-from fasa.sampling.samplers import (
-    SCHEDULER_NAMES,
-    Denoiser,
-    DiffusersSampler,
-    FlowMatchingSampler,
-    fixed_bound_dpm_class,
-    fixed_bound_threshold,
-    initial_noise,
-    make_scheduler,
-)
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fasa.sampling.samplers import (
+        SCHEDULER_NAMES,
+        Denoiser,
+        DiffusersSampler,
+        FlowMatchingSampler,
+        fixed_bound_dpm_class,
+        fixed_bound_threshold,
+        initial_noise,
+        make_scheduler,
+    )
 
 __all__ = [
     "SCHEDULER_NAMES",
@@ -29,3 +36,11 @@ __all__ = [
     "initial_noise",
     "make_scheduler",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from fasa.sampling import samplers
+
+        return getattr(samplers, name)
+    raise AttributeError(f"module 'fasa.sampling' has no attribute {name!r}")

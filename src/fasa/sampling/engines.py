@@ -45,11 +45,16 @@ from typing import Any
 import torch
 from torch import nn
 
-ENGINES = ("eager", "traced", "onnxruntime", "openvino", "auto")
-"""The names ``--engine`` takes."""
-DEFAULT_ENGINE = "traced"
-"""What the commands use without ``--engine``: the same actions, bit for bit, as every committed run."""
-DEVICES = ("cpu", "cuda")
+from fasa.sampling.options import (
+    DEFAULT_ENGINE,
+    DEVICES,
+    ENGINES,
+    EngineError,
+    check_device,
+    check_engine,
+    check_options,
+)
+
 EXPORT_VERSION = 1
 """This module's own part of the cache key: bump it when the export itself changes."""
 CHECK_TOLERANCE = 1e-4
@@ -60,10 +65,6 @@ CACHE_ENV = "FASA_CACHE_DIR"
 """Overrides where exported graphs are cached."""
 AUTO_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 """Batch sizes ``auto`` measures at; a call is decided by the smallest bucket at least its size."""
-
-
-class EngineError(RuntimeError):
-    """An engine could not be built (the message says which and why)."""
 
 
 @dataclass(frozen=True)
@@ -98,21 +99,6 @@ class DenoiserSignature:
         """A sampler's timestep (0-d, (B,), or a number) as the (B,) tensor of the exported dtype."""
         t = torch.as_tensor(timestep, device=device).reshape(-1).to(self.timestep_dtype)
         return t.expand(batch) if t.numel() == 1 else t
-
-
-def check_device(device: str) -> str:
-    """``device`` if this machine has it; a one-line EngineError otherwise."""
-    if device not in DEVICES:
-        raise EngineError(f"--device must be one of {DEVICES}, got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise EngineError("--device cuda: torch sees no CUDA GPU on this machine (torch.cuda.is_available() is False)")
-    return device
-
-
-def check_engine(name: str) -> str:
-    if name not in ENGINES:
-        raise EngineError(f"--engine must be one of {ENGINES}, got {name!r}")
-    return name
 
 
 def _say(line: str) -> None:
@@ -564,6 +550,7 @@ __all__ = [
     "cache_dir",
     "check_device",
     "check_engine",
+    "check_options",
     "check_graph",
     "export_onnx",
     "exporter_versions",

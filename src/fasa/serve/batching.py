@@ -293,6 +293,19 @@ def batching_for(
     return kernel_for(sampler, timestep_dtype), denoiser
 
 
+def use_engine(batch: ContinuousBatch, policy: Any, engine: str, device: str = "cpu") -> None:
+    """Point ``batch`` at ``policy``'s denoiser under engine ``engine`` (see :mod:`fasa.sampling.engines`).
+
+    For a batch that has not started: the batched calls then go through the engine, and ``auto``
+    measures each batch size bucket on its first call there (a server's warm-up makes those calls).
+    """
+    if batch.lanes:
+        raise RuntimeError("use_engine() on a batch with samples in flight")
+    policy.use_engine(engine, device)
+    denoiser = getattr(policy, "_engine", None) or policy.denoiser
+    _, batch.denoiser = batching_for(policy.sampler, denoiser, getattr(policy.objective, "timestep_dtype", None))
+
+
 def _plain(timestep: Any) -> Any:
     # a diffusers schedule holds 0-d tensors; torch.tensor builds a batch of timesteps from plain numbers
     return timestep.item() if isinstance(timestep, torch.Tensor) else timestep
@@ -537,4 +550,5 @@ __all__ = [
     "SchedulerKernel",
     "batching_for",
     "kernel_for",
+    "use_engine",
 ]

@@ -87,7 +87,7 @@ class ServeArgs:
     auto (per batch size the fastest, measured during the warm-up). Default: traced, or eager with --no-trace."""
 
     def __post_init__(self) -> None:
-        from fasa.sampling.engines import check_options
+        from fasa.sampling.options import check_options
 
         check_options(self.engine)
         if self.engine not in (None, "eager") and not self.trace:

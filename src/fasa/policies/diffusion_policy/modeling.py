@@ -142,7 +142,9 @@ class DiffusionPolicy(nn.Module):
         """
         return self.use_engine("traced")
 
-    def use_engine(self, name: str = DEFAULT_ENGINE, device: str = "cpu", threads: int | None = None) -> DiffusionPolicy:
+    def use_engine(
+        self, name: str = DEFAULT_ENGINE, device: str = "cpu", threads: int | None = None
+    ) -> DiffusionPolicy:
         """Sample through engine ``name`` (see :mod:`fasa.sampling.engines`) on ``device``: a copy of the
         denoiser made now, so call again after changing the weights. ``eager`` samples the module itself."""
         self.to(check_device(device)).eval()
@@ -386,7 +388,8 @@ class DiffusionPolicy(nn.Module):
 
     @classmethod
     def load(cls, directory: str | Path, engine: str | None = None, device: str = "cpu") -> DiffusionPolicy:
-        """The checkpoint in ``directory``; with ``engine`` (see :meth:`use_engine`), sampling through it on ``device``."""
+        """The checkpoint in ``directory``; with ``engine`` (see :meth:`use_engine`), sampling through it on
+        ``device``."""
         directory = Path(directory)
         tensors, meta = load_checkpoint(directory)
         if meta.get("policy") != POLICY_NAME or "config" not in meta:
