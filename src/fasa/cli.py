@@ -47,12 +47,18 @@ class BenchArgs:
     """ddim, ddpm or dpm."""
     base_steps: int = 16
     """K, the baseline's steps (and the K of the synthetic schedule)."""
+    engine: str | None = None
+    """What computes the denoiser calls: eager, traced (the default), onnxruntime, openvino or auto (as `fasa eval`)."""
+    device: str = "cpu"
+    """cpu, or cuda (a one-line error without a GPU)."""
 
     def __post_init__(self) -> None:
         from fasa.envs.maniskill import task_spec
         from fasa.eval.evaluate import SAMPLERS
+        from fasa.sampling.options import check_options
 
         task_spec(self.task)
+        check_options(self.engine, self.device)
         if self.modes is not None:
             check_modes(self.modes)
             if self.synthetic and any(parse_mode(m).kind == "static-match" for m in self.modes):
@@ -107,20 +113,44 @@ class DataArgs:
 
 @dataclass(frozen=True)
 class TimingArgs:
-    """Measure the controller's decision time and the samplers' per-step overhead; write JSON."""
+    """Measure the controller's decision time, the samplers' per-step overhead, and every engine's denoiser
+    call (batch 1 and 8, 1 and 2 threads) and whole request (U-Net DDIM 16 and DPM-Solver++ 5, DiT DPM-Solver++ 5,
+    flow Euler 10) on the shipped PickCube policies, in interleaved rounds, as ratios to the traced denoiser;
+    write JSON (and with --readme, the README's speed section)."""
 
     out: Path = Path("results/timing.json")
     num_steps: int = 20
     """Denoising steps per timed sampler call."""
     repeats: int = 15
     threads: int | None = None
-    """torch CPU threads (default: torch's choice)."""
+    """torch CPU threads of the controller and sampler figures (default: torch's choice)."""
+    engines: tuple[str, ...] = ("eager", "traced", "onnxruntime", "openvino")
+    """Engines to time (traced, the reference of the ratios, is always timed)."""
+    engine_threads: tuple[int, ...] = (1, 2)
+    """Thread counts of the per-call figures (the per-request ones use the first)."""
+    batches: tuple[int, ...] = (1, 8)
+    """Batch sizes of the per-call figures."""
+    rounds: int = 15
+    """Interleaved rounds per engine figure (each figure is the median over rounds)."""
+    readme: Path | None = None
+    """Rewrite the speed section between the engine-timing markers of this README from the result."""
+    skip_engines: bool = False
+    """Only the controller and sampler figures (the file's former content)."""
 
     def __post_init__(self) -> None:
         if self.num_steps < 1 or self.repeats < 1:
             raise UsageError(f"--num-steps and --repeats must be >= 1, got {self.num_steps}, {self.repeats}")
+        if self.rounds < 1:
+            raise UsageError(f"--rounds must be >= 1, got {self.rounds}")
         if self.threads is not None and self.threads < 1:
             raise UsageError(f"--threads must be >= 1, got {self.threads}")
+        from fasa.sampling.options import ENGINES
+
+        unknown = [e for e in self.engines if e not in ENGINES or e == "auto"]
+        if unknown:
+            raise UsageError(f"--engines takes {[e for e in ENGINES if e != 'auto']}, got {unknown}")
+        if not self.engine_threads or not self.batches or min(self.engine_threads + self.batches) < 1:
+            raise UsageError(f"--engine-threads and --batches must be >= 1, got {self.engine_threads}, {self.batches}")
 
 
 @dataclass(frozen=True)
@@ -237,6 +267,8 @@ def bench(args: BenchArgs) -> None:
             policy=policy,
             sampler=args.sampler,
             base_steps=args.base_steps,
+            engine=args.engine,
+            device=args.device,
         )
     )
     print(f"\nper-episode traces and summary.json in {out}")
@@ -283,9 +315,16 @@ def timing(args: TimingArgs) -> None:
         "controller": controller_decision_us(),
         "sampler": sampler_overhead(args.num_steps, args.repeats, args.threads),
     }
+    if not args.skip_engines:
+        from fasa.bench.timing import engine_timing, format_engines, write_readme_block
+
+        result["engines"] = engine_timing(args.engines, args.engine_threads, args.batches, args.rounds)
+        print(format_engines(result["engines"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out, result)
-    print(json.dumps(result, indent=2))
+    if args.readme is not None and "engines" in result:
+        write_readme_block(args.readme, result, args.out)
+    print(json.dumps({k: v for k, v in result.items() if k != "engines"}, indent=2))
 
 
 def _commands() -> dict:
