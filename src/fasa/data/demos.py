@@ -21,20 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
+from fasa.data.store import META_FILE, demo_dir, fresh_work_dir, load_demos, publish, read_group, reusable
 from fasa.envs.maniskill import CONTROL_MODE, render_kwargs, split_rgb_obs, task_spec
 from fasa.envs.vulkan import configure_vulkan
 from fasa.errors import UsageError
 
-META_FILE = "meta.json"
 RAW_NAME = "motionplanning"
 
 
 def converted_name(obs_mode: str = "state") -> str:
     return f"{RAW_NAME}.{obs_mode}.{CONTROL_MODE}.physx_cpu"
-
-
-def demo_dir(root: Path, env_id: str) -> Path:
-    return Path(root) / env_id
 
 
 def _solver(env_id: str):
@@ -110,36 +106,6 @@ def _convert(work: Path, obs_mode: str) -> dict:
     }
 
 
-def _reusable(target: Path, request: dict) -> bool:
-    """True where ``target`` is a finished set made by ``request``; a different one is refused."""
-    meta_path = target / META_FILE
-    if not meta_path.exists():
-        return False
-    meta = json.loads(meta_path.read_text())
-    if meta.get("request") != request:
-        raise UsageError(
-            f"{target} holds demonstrations made with {meta.get('request')}; "
-            f"remove it or choose another --root for {request}"
-        )
-    print(f"reusing {meta['converted']} demonstrations in {target}")
-    return True
-
-
-def _fresh_work_dir(target: Path) -> Path:
-    """An empty TARGET.partial: a killed run leaves only this, which the next run redoes."""
-    work = target.with_name(target.name + ".partial")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    return work
-
-
-def _publish(work: Path, target: Path, meta: dict) -> None:
-    """meta.json last, then the rename: only a complete set ever sits at ``target``."""
-    (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-    shutil.rmtree(target, ignore_errors=True)
-    work.rename(target)
-
-
 def generate_demos(
     env_id: str, num_demos: int = 100, root: Path = Path("data/demos"), start_seed: int = 0, obs_mode: str = "state"
 ) -> Path:
@@ -162,9 +128,9 @@ def generate_demos(
     configure_vulkan()
     target = demo_dir(root, env_id)
     request = {"env_id": env_id, "num_demos": num_demos, "start_seed": start_seed, "obs_mode": obs_mode}
-    if _reusable(target, request):
+    if reusable(target, request):
         return target
-    work = _fresh_work_dir(target)
+    work = fresh_work_dir(target)
     started = time.time()
     counts = _plan(env_id, num_demos, start_seed, work, max_attempts=max(20, 5 * num_demos))
     counts.update(_convert(work, obs_mode))
@@ -174,7 +140,7 @@ def generate_demos(
         "wall_time_s": round(time.time() - started, 1),
         **counts,
     }
-    _publish(work, target, meta)
+    publish(work, target, meta)
     print(
         f"{env_id}: {counts['converted']} demonstrations ({counts['planning_failures']} planning failures, "
         f"{counts['conversion_failures']} conversion failures) in {meta['wall_time_s']} s -> {target}"
@@ -205,9 +171,9 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
     configure_vulkan()
     target = rgb_demo_dir(root, env_id, image_size)
     request = {"env_id": env_id, "obs_mode": "rgb", "image_size": image_size, "plans": str(source / f"{RAW_NAME}.h5")}
-    if _reusable(target, request):
+    if reusable(target, request):
         return target
-    work = _fresh_work_dir(target)
+    work = fresh_work_dir(target)
     started = time.time()
     shutil.copy(source / f"{RAW_NAME}.h5", work / f"{RAW_NAME}.h5")
     plans = json.loads((source / f"{RAW_NAME}.json").read_text())
@@ -222,7 +188,7 @@ def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size:
         "planning": {k: v for k, v in json.loads(source_meta.read_text()).items() if k != "file"},
         **counts,
     }
-    _publish(work, target, meta)
+    publish(work, target, meta)
     print(f"{env_id}: {counts['converted']} rgb demonstrations at {image_size}x{image_size} in {meta['wall_time_s']} s")
     return target
 
@@ -245,7 +211,7 @@ def load_rgb_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], li
             if not episode.get("success", True):
                 continue
             group = file[f"traj_{episode['episode_id']}"]
-            state, image = split_rgb_obs(_read_group(group["obs"]))
+            state, image = split_rgb_obs(read_group(group["obs"]))
             states.append(state)
             frames.append(image)
             actions.append(np.asarray(group["actions"], dtype=np.float32))
@@ -284,28 +250,4 @@ def load_privileged_states(rgb_folder: Path, state_folder: Path) -> list[np.ndar
     return states
 
 
-def _read_group(group) -> dict:
-    import h5py
-
-    return {k: _read_group(v) if isinstance(v, h5py.Group) else np.asarray(v) for k, v in group.items()}
-
-
-def load_demos(folder: Path) -> tuple[list[np.ndarray], list[np.ndarray], dict]:
-    """The converted, successful episodes of a demo folder: per-episode obs (L+1, D) and actions (L, A)."""
-    import h5py
-
-    folder = Path(folder)
-    meta_path = folder / META_FILE
-    if not meta_path.exists():
-        raise UsageError(f"{folder}: no finished demonstrations ({META_FILE} missing); run `fasa data` first")
-    meta = json.loads(meta_path.read_text())
-    episodes = json.loads((folder / meta["file"]).with_suffix(".json").read_text())["episodes"]
-    observations, actions = [], []
-    with h5py.File(folder / meta["file"], "r") as file:
-        for episode in episodes:
-            if not episode.get("success", True):
-                continue
-            group = file[f"traj_{episode['episode_id']}"]
-            observations.append(np.asarray(group["obs"], dtype=np.float32))
-            actions.append(np.asarray(group["actions"], dtype=np.float32))
-    return observations, actions, meta
+__all__ = ["META_FILE", "demo_dir", "load_demos"]  # the store's names, as this module always had them

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fasa.data.store import demo_dir, fresh_work_dir, publish, reusable
 from fasa.errors import UsageError
 
 FILE_STEM = "scripted.state"
@@ -55,17 +56,16 @@ def generate_scripted_demos(
     import h5py
     from tqdm import tqdm
 
-    from fasa.data.demos import _fresh_work_dir, _publish, _reusable, demo_dir
     from fasa.envs.metaworld import expert_policy, make_adapter
 
     if num_demos < 1:
         raise UsageError(f"num_demos must be >= 1, got {num_demos=}")
     target = demo_dir(root, task)
     request = {"env_id": task, "num_demos": num_demos, "start_seed": start_seed, "obs_mode": "state"}
-    if _reusable(target, request):
+    if reusable(target, request):
         return target
     max_attempts = max_attempts or max(20, 5 * num_demos)
-    work = _fresh_work_dir(target)
+    work = fresh_work_dir(target)
     started = time.time()
     env, expert = make_adapter(task), expert_policy(task)
     episodes, failed, seed = [], [], start_seed
@@ -112,7 +112,7 @@ def generate_scripted_demos(
         "mean_length": round(float(np.mean(lengths)), 1),
         "max_length": int(max(lengths)),
     }
-    _publish(work, target, meta)
+    publish(work, target, meta)
     print(
         f"{task}: {len(episodes)} demonstrations ({len(failed)} expert failures of {attempted}, "
         f"mean length {meta['mean_length']}) in {meta['wall_time_s']} s -> {target}"

@@ -42,31 +42,6 @@ def action_chunks(
     return chunks
 
 
-def make_windows(
-    observations: list[np.ndarray],
-    actions: list[np.ndarray],
-    obs_horizon: int,
-    pred_horizon: int,
-    act_horizon: int,
-    delta_action_dims: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """All training windows of all episodes, as Diffusion Policy samples them.
-
-    A window starting at ``s`` observes frames ``s .. s+obs_horizon-1`` and predicts actions
-    ``s .. s+pred_horizon-1``. Windows may start ``obs_horizon-1`` steps before an episode
-    (first frame and first action repeated) and run ``act_horizon-1`` past its end (padded
-    with a 'stay' action: zero deltas, the gripper as last commanded).
-    """
-    for obs, act in zip(observations, actions, strict=True):
-        if len(obs) != len(act) + 1:
-            raise ValueError(f"an episode needs one more observation than actions, got {len(obs)} and {len(act)}")
-    frame_index, action_index, past_end = window_indices(
-        [len(a) for a in actions], obs_horizon, pred_horizon, act_horizon
-    )
-    chunks = action_chunks(actions, action_index, past_end, delta_action_dims)
-    return np.concatenate(observations)[frame_index].astype(np.float32), chunks
-
-
 @dataclass(frozen=True)
 class Batch:
     """A batch of training windows (B = batch size, T = obs_horizon, H = pred_horizon)."""
@@ -83,6 +58,11 @@ class Batch:
 
 class WindowBatches:
     """Every training window of a set of episodes, and random batches of them.
+
+    A window starting at ``s`` observes frames ``s .. s+obs_horizon-1`` and predicts actions
+    ``s .. s+pred_horizon-1``. Windows may start ``obs_horizon-1`` steps before an episode
+    (first frame and first action repeated) and run ``act_horizon-1`` past its end (padded
+    with a 'stay' action: zero deltas, the gripper as last commanded), as Diffusion Policy samples them.
 
     ``observations``: per episode (L+1, obs_dim); ``actions``: per episode (L, act_dim);
     ``frames``: per episode uint8 (L+1, height, width, 3); ``targets``: per frame of all episodes
@@ -101,6 +81,13 @@ class WindowBatches:
         frames: list[np.ndarray] | None = None,
         targets: np.ndarray | None = None,
     ) -> None:
+        for index, (obs, act) in enumerate(zip(observations, actions, strict=True)):
+            if len(obs) != len(act) + 1:
+                raise ValueError(
+                    f"episode {index} needs one more observation than actions, got {len(obs)} and {len(act)}"
+                )
+            if frames is not None and len(frames[index]) != len(obs):
+                raise ValueError(f"episode {index} has {len(frames[index])} camera frames for {len(obs)} states")
         frame_index, action_index, past_end = window_indices(
             [len(a) for a in actions], obs_horizon, pred_horizon, act_horizon
         )

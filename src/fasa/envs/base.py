@@ -90,10 +90,4 @@ class EnvAdapter(ABC):
         self.close()
 
 
-def as_float_state(values) -> np.ndarray:
-    """A state vector as the policy reads it: 1-D float32."""
-    array = values.cpu().numpy() if hasattr(values, "cpu") else np.asarray(values)
-    return array.reshape(-1).astype(np.float32)
-
-
-__all__ = ["EnvAdapter", "Frame", "Step", "as_float_state"]
+__all__ = ["EnvAdapter", "Frame", "Step"]

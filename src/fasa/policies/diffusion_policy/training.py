@@ -27,7 +27,7 @@ from fasa.policies.diffusion_policy.vision import random_shift
 from fasa.policies.normalization import Normalizer
 
 if TYPE_CHECKING:
-    from fasa.train import TrainArgs
+    from fasa.policies.diffusion_policy.training_args import TrainArgs
 
 LOG_EVERY = 50
 """Optimizer steps between two lines of train_log.jsonl."""
