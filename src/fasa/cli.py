@@ -332,6 +332,7 @@ def _commands() -> dict:
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.report import ReportArgs, report
     from fasa.eval.sweep import SweepArgs, sweep
+    from fasa.eval.tune import TuneArgs, tune
     from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
@@ -354,6 +355,7 @@ def _commands() -> dict:
         "ship": (ship, ShipArgs),
         "sweep": (sweep, SweepArgs),
         "timing": (timing, TimingArgs),
+        "tune": (tune, TuneArgs),
     }
 
 

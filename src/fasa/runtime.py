@@ -129,6 +129,43 @@ class FASARuntime:
         self.requests = 0
         """Action requests since the last reset (the next request's 0-based index)."""
 
+    @classmethod
+    def from_schedule(
+        cls, policy: FASAPolicy, path: str | Any, *, force: bool = False, weights: str | Any | None = None
+    ) -> FASARuntime:
+        """A runtime that runs the schedule `fasa tune` wrote to ``path`` (its schedule.json).
+
+        A schedule tuned for other weights than ``policy``'s is refused (a one-line
+        :class:`~fasa.errors.UsageError` naming both) unless ``force``: the weights are identified from
+        ``policy.state_dict()`` (a torch module), or from ``weights`` (the policy's checkpoint folder) for a
+        policy that is not one. A policy with ``use_sampler`` (fasa's DiffusionPolicy) is switched to the
+        schedule's sampler and K; any other must already sample at the schedule's K.
+        """
+        from fasa.errors import UsageError
+        from fasa.tuning.schedule import check_weights, folder_sha256, module_sha256, read_schedule
+
+        schedule = read_schedule(path)
+        if not force:
+            if weights is not None:
+                digest, label = folder_sha256(weights), str(weights)
+            elif hasattr(policy, "state_dict"):
+                digest, label = module_sha256(policy), f"the {type(policy).__name__} given"
+            else:
+                raise UsageError(
+                    f"{schedule.path}: cannot identify the weights of {type(policy).__name__} (not a torch module); "
+                    "pass weights=its checkpoint folder, or force=True"
+                )
+            check_weights(schedule, digest, label)
+        own = (getattr(policy, "sampler_name", None), policy.base_steps)
+        if hasattr(policy, "use_sampler") and own != (schedule.sampler, schedule.base_steps):
+            policy.use_sampler(schedule.sampler, schedule.base_steps)
+        if policy.base_steps != schedule.base_steps:
+            raise UsageError(
+                f"{schedule.path} was tuned at K={schedule.base_steps}; {type(policy).__name__} samples at "
+                f"K={policy.base_steps}"
+            )
+        return cls(policy, schedule.config)
+
     def reset(self) -> None:
         """Call at the start of every episode."""
         self.controller.reset()

@@ -43,6 +43,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -463,8 +464,34 @@ class FASALeRobotPolicy:
         return actions
 
 
-def wrap(policy: Any, config: FASAConfig | None = None, **options: Any) -> FASALeRobotPolicy:
-    """``FASALeRobotPolicy(policy, config, **options)``."""
+def wrap(
+    policy: Any,
+    config: FASAConfig | None = None,
+    *,
+    schedule: str | Path | None = None,
+    force: bool = False,
+    weights: str | Path | None = None,
+    **options: Any,
+) -> FASALeRobotPolicy:
+    """``FASALeRobotPolicy(policy, config, **options)``.
+
+    ``schedule``: a schedule.json of `fasa tune`, whose configuration replaces ``config``. One tuned for other
+    weights is refused (a one-line UsageError naming both) unless ``force``; the policy's weights are identified
+    from its ``state_dict``, or from ``weights`` (its pretrained_model folder) where given.
+    """
+    if schedule is not None:
+        from fasa.tuning.schedule import check_weights, folder_sha256, module_sha256, read_schedule
+
+        if config is not None:
+            raise ValueError("wrap: give config or schedule, not both")
+        tuned = read_schedule(schedule)
+        if not force:
+            if weights is not None:
+                digest, label = folder_sha256(weights), str(weights)
+            else:
+                digest, label = module_sha256(policy), f"the {type(policy).__name__} given"
+            check_weights(tuned, digest, label)
+        config = tuned.config
     return FASALeRobotPolicy(policy, config, **options)
 
 

@@ -111,6 +111,11 @@ class EvalArgs:
     Meta-World's 500). Every mode of a run shares it, so the comparison stays paired."""
     threads: int = 1
     """torch threads per worker."""
+    schedule: Path | None = None
+    """A schedule.json of `fasa tune`: runs it as one more mode (schedule:PATH) beside --modes, on its own sampler
+    and K unless --sampler/--base-steps say otherwise (a schedule tuned on another sampler or K is refused)."""
+    force: bool = False
+    """Run a --schedule tuned for other weights than --policy's (refused otherwise)."""
     trace: bool | None = None
     """Sample through a traced, frozen denoiser (same actions, faster), or eagerly (False).
     Default: traced for a new run; a resumed run keeps what its run.json records, so the
@@ -126,6 +131,17 @@ class EvalArgs:
         from fasa.envs.registry import check_task
 
         object.__setattr__(self, "task", check_task(self.task))
+        if self.schedule is not None:  # the tuned schedule is one more mode, on its own sampler and K by default
+            from fasa.eval.modes import SCHEDULE_PREFIX
+            from fasa.tuning.schedule import read_schedule
+
+            tuned = read_schedule(self.schedule)
+            if self.sampler is None:
+                object.__setattr__(self, "sampler", tuned.sampler)
+            if self.base_steps is None:
+                object.__setattr__(self, "base_steps", tuned.base_steps)
+            if f"{SCHEDULE_PREFIX}{self.schedule}" not in self.modes:
+                object.__setattr__(self, "modes", (*self.modes, f"{SCHEDULE_PREFIX}{self.schedule}"))
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
         if self.policy_format not in POLICY_FORMATS:
@@ -282,6 +298,9 @@ def matched_steps(lines: list[dict], target: str) -> int:
 def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
     meta, timesteps = _load_policy_meta(args)
+    from fasa.tuning.schedule import check_schedule_modes
+
+    check_schedule_modes(args.modes, args.sampler, args.base_steps, args.policy_dir, args.force)
     runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists
     from fasa.io import weights_digest
 

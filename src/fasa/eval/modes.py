@@ -7,7 +7,9 @@ mode is one new entry. Three kinds of names:
   policy's K and, for some, the MotionIndex statistics of its demonstrations;
 - ``static-N``: every request at N steps (a fixed schedule below or above K);
 - ``static-match`` / ``static-match:MODE``: a fixed schedule at MODE's measured mean step
-  count (default MODE: fasa), run once MODE's episodes are done.
+  count (default MODE: fasa), run once MODE's episodes are done;
+- ``schedule:PATH``: the configuration a `fasa tune` run chose, read from its schedule.json
+  (``fasa eval --schedule PATH`` and ``fasa serve --schedule PATH`` name it so).
 
 An adaptive name may carry options in brackets, so that one family traces a curve rather
 than a point: ``fasa-plus[min=3,s0=4]``. The options (``OPTIONS``) set fields of the
@@ -114,6 +116,8 @@ REGISTRY: dict[str, Mode] = {
 }
 STATIC = "static-N: every request at N steps"
 STATIC_MATCH = "static-match[:MODE]: a fixed schedule at MODE's measured mean steps (MODE default fasa), run after it"
+SCHEDULE = "schedule:PATH: the schedule a `fasa tune` run chose (its schedule.json; --schedule PATH adds it)"
+SCHEDULE_PREFIX = "schedule:"
 
 
 @dataclass(frozen=True)
@@ -122,7 +126,7 @@ class ModeName:
 
     name: str
     kind: str
-    """``fixed`` (a registry entry, maybe with options), ``static`` or ``static-match``."""
+    """``fixed`` (a registry entry, maybe with options), ``static``, ``static-match`` or ``schedule``."""
     steps: int | None = None
     """N of static-N."""
     target: str | None = None
@@ -131,6 +135,8 @@ class ModeName:
     """The registry entry of a fixed name."""
     options: tuple[tuple[str, float | int], ...] = ()
     """(FASAConfig field, value) pairs from the name's brackets."""
+    schedule: str | None = None
+    """PATH of schedule:PATH."""
 
 
 def _parse_options(name: str, family: str, text: str) -> tuple[tuple[str, float | int], ...]:
@@ -156,6 +162,11 @@ def parse_mode(name: str) -> ModeName:
     """Validate a mode name (the only place mode names are parsed); a bad one is a UsageError."""
     if name in REGISTRY:
         return ModeName(name, "fixed", family=name)
+    if name.startswith(SCHEDULE_PREFIX):
+        path = name.removeprefix(SCHEDULE_PREFIX)
+        if not path:
+            raise UsageError(f"bad mode {name!r}: write schedule:PATH with PATH a schedule.json of `fasa tune`")
+        return ModeName(name, "schedule", schedule=path)
     if name == "static-match" or name.startswith("static-match:"):
         target = name.split(":", 1)[1] if ":" in name else "fasa"
         if not is_adaptive(target):
@@ -176,7 +187,9 @@ def parse_mode(name: str) -> ModeName:
         if not steps.isdigit() or int(steps) < 1:
             raise UsageError(f"bad mode {name!r}: static-N needs an integer N >= 1")
         return ModeName(name, "static", steps=int(steps))
-    raise UsageError(f"unknown mode {name!r}; choose from {', '.join(REGISTRY)}, static-N, static-match[:MODE]")
+    raise UsageError(
+        f"unknown mode {name!r}; choose from {', '.join(REGISTRY)}, static-N, static-match[:MODE], schedule:PATH"
+    )
 
 
 def mode_config(name: str, base_steps: int, stats: dict | None, matched_steps: int | None = None) -> FASAConfig:
@@ -190,9 +203,21 @@ def mode_config(name: str, base_steps: int, stats: dict | None, matched_steps: i
             raise UsageError(f"{name}: {error}") from None
     if mode.kind == "static":
         return static_config(base_steps, mode.steps)
+    if mode.kind == "schedule":
+        return schedule_config(mode.schedule, base_steps)
     if matched_steps is None:
         raise ValueError(f"{name} runs at its target's measured mean steps; none was given")
     return static_config(base_steps, matched_steps)
+
+
+def schedule_config(path: str, base_steps: int) -> FASAConfig:
+    """The resolved configuration in a schedule file, refused (one line naming both) for another K."""
+    from fasa.tuning.schedule import read_schedule
+
+    schedule = read_schedule(path)
+    if schedule.base_steps != base_steps:
+        raise UsageError(f"{path} was tuned at K={schedule.base_steps}, not K={base_steps}")
+    return schedule.config
 
 
 def runnable_configs(
@@ -238,7 +263,7 @@ def help_text() -> str:
     lines = [f"{mode.name}: {mode.description}" for mode in REGISTRY.values()]
     options = ", ".join(f"{key}= {meaning}" for key, (_, _, meaning) in OPTIONS.items())
     grammar = f"an adaptive MODE[option=value,...] sets its options ({options}), e.g. fasa-plus[min=3,s0=4]"
-    return "; ".join([*lines, STATIC, STATIC_MATCH, grammar])
+    return "; ".join([*lines, STATIC, STATIC_MATCH, SCHEDULE, grammar])
 
 
 __all__ = [
@@ -252,4 +277,5 @@ __all__ = [
     "mode_config",
     "parse_mode",
     "runnable_configs",
+    "schedule_config",
 ]

@@ -54,6 +54,11 @@ class ServeArgs:
     mode: str = "fasa"
     """An evaluation mode, as `fasa eval --modes` names them: baseline, fasa, fasa-plus,
     fasa-force-free, range-only, step-only, static-N, or an adaptive one with options in brackets."""
+    schedule: Path | None = None
+    """A schedule.json of `fasa tune`: serve it (mode schedule:PATH) on its own sampler and K by default; one
+    tuned for other weights than --policy's is refused unless --force."""
+    force: bool = False
+    """Serve a --schedule tuned for other weights."""
     host: str = "127.0.0.1"
     """Interface to bind; loopback by default (0.0.0.0 serves every interface)."""
     port: int = 8000
@@ -96,6 +101,13 @@ class ServeArgs:
         from fasa.eval.modes import parse_mode
         from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
 
+        if self.schedule is not None:  # the tuned schedule's mode, sampler and K (checked below)
+            from fasa.tuning.schedule import read_schedule
+
+            tuned = read_schedule(self.schedule)
+            object.__setattr__(self, "mode", f"schedule:{self.schedule}")
+            object.__setattr__(self, "sampler", self.sampler or tuned.sampler)
+            object.__setattr__(self, "base_steps", self.base_steps or tuned.base_steps)
         try:
             config = policy_config(self.policy)
         except Exception:
@@ -112,6 +124,9 @@ class ServeArgs:
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         parse_mode(self.mode)
+        from fasa.tuning.schedule import check_schedule_modes
+
+        check_schedule_modes([self.mode], self.sampler, self.base_steps, self.policy, self.force)
         if not 0 <= self.port <= 65535:
             raise UsageError(f"--port must be in [0, 65535], got {self.port}")
         if self.max_batch < 1 or self.max_message_bytes < 1:
