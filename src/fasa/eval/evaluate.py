@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fasa.config import FASAConfig
 from fasa.errors import UsageError
 from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
 from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
@@ -106,6 +107,13 @@ class EvalArgs:
     address: str | None = None
     """--backend ray: the Ray cluster to run on (HEAD_IP:6379, as `ray start --head` prints it, or auto);
     default $RAY_ADDRESS, else a local Ray instance of WORKERS x THREADS CPUs."""
+    server: str | None = None
+    """Send every request to a running `fasa serve` at this URL (ws://HOST:PORT) instead of running the policy
+    here: the same paired episodes (env seeds, request seeds) on the server's policy, mode, sampler and K
+    (--modes, --sampler and --base-steps default to the server's and must agree with it). latency_ms is then
+    the round trip; the episode lines and the summary hold the server's own infer_ms and queue_ms beside it."""
+    api_key: str | None = None
+    """--server: sent as `Authorization: Api-Key KEY`; default $FASA_API_KEY when set."""
     max_episode_steps: int | None = None
     """Cap on an episode's env steps; default the task's own horizon (ManiSkill3's per task,
     Meta-World's 500). Every mode of a run shares it, so the comparison stays paired."""
@@ -148,6 +156,8 @@ class EvalArgs:
             raise UsageError(f"--policy-format must be one of {POLICY_FORMATS}, got {self.policy_format!r}")
         if self.policy_format == "lerobot":
             self._check_lerobot()
+        if self.server is not None:  # the server's sampler, K and mode are the run's
+            self._check_server()
         own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
         if self.sampler is None:
             object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
@@ -207,6 +217,56 @@ class EvalArgs:
             raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
         object.__setattr__(self, "trace", False)
 
+    def _check_server(self) -> None:
+        """--server: read the server's metadata map; a UsageError names what disagrees with the request."""
+        import os
+
+        from fasa.envs.registry import suite_of
+        from fasa.serve.client import WebsocketClientPolicy
+
+        url = self.server
+        if not url.startswith(("ws://", "wss://")):
+            raise UsageError(f"--server must start with ws:// or wss://, got {url!r}")
+        if self.policy_format != "fasa" or self.backend != "process":
+            raise UsageError("--server runs the server's policy on --backend process (no --policy-format, no ray)")
+        if self.api_key is None and os.environ.get("FASA_API_KEY"):
+            object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+        try:
+            client = WebsocketClientPolicy(url, api_key=self.api_key, connect_timeout=10.0, timeout=10.0)
+        except Exception as error:
+            reason = " ".join(f"{type(error).__name__}: {error}".split())
+            raise UsageError(f"--server {url}: cannot connect ({reason})") from None
+        meta = client.get_server_metadata()
+        client.close()
+        if not isinstance(meta, dict) or meta.get("server") != "fasa":
+            raise UsageError(f"--server {url}: not a fasa serve (its first message is no fasa metadata map)")
+        for option, asked, served in (
+            ("--sampler", self.sampler, meta["sampler"]),
+            ("--base-steps", self.base_steps, meta["base_steps"]),
+        ):
+            if asked is not None and asked != served:
+                raise UsageError(
+                    f"{option} {asked}: the server at {url} samples with {meta['sampler']} K={meta['base_steps']}"
+                )
+        object.__setattr__(self, "sampler", meta["sampler"])
+        object.__setattr__(self, "base_steps", meta["base_steps"])
+        if tuple(self.modes) == EvalArgs.__dataclass_fields__["modes"].default:
+            object.__setattr__(self, "modes", (meta["mode"],))
+        if tuple(self.modes) != (meta["mode"],):
+            raise UsageError(
+                f"--modes {' '.join(self.modes)}: the server at {url} serves one mode, {meta['mode']} "
+                "(start one server per mode)"
+            )
+        trained_on = meta.get("task")
+        if trained_on is not None and trained_on not in (self.task, suite_of(self.task)):
+            raise UsageError(f"--server {url} serves a policy for {trained_on}, not {self.task} (pass its --task)")
+        object.__setattr__(self, "_served", meta)
+
+    @property
+    def served(self) -> dict | None:
+        """--server: the server's metadata map (its policy, mode, sampler, K, FASA config, engine, weights)."""
+        return getattr(self, "_served", None)
+
     @property
     def out_dir(self) -> Path:
         if self.out is not None:
@@ -239,6 +299,9 @@ class EvalArgs:
         }
         if self.policy_format != "fasa":  # runs of the project's own checkpoints keep their run.json as it was
             request["policy_format"] = self.policy_format
+        if self.server is not None:  # the server's policy (by name), not a folder here; its URL may change
+            request["policy"] = self.served["policy"]
+            request["through_server"] = True
         return request
 
 
@@ -277,6 +340,8 @@ def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, match
             if (mode, i) in done:
                 continue
             config = mode_config(mode, args.base_steps, stats, matched.get(mode))
+            if args.server is not None:  # what the server runs (its own statistics), recorded as it is
+                config = FASAConfig.from_dict(args.served["fasa_config"])
             jobs.append(
                 {
                     "mode": mode,
@@ -297,6 +362,8 @@ def matched_steps(lines: list[dict], target: str) -> int:
 
 def evaluate(args: EvalArgs) -> dict:
     """Run (or resume) an evaluation and write episodes.jsonl and summary.json; returns the summary."""
+    if args.server is not None:
+        return _evaluate_through_server(args)
     meta, timesteps = _load_policy_meta(args)
     from fasa.tuning.schedule import check_schedule_modes
 
@@ -310,6 +377,40 @@ def evaluate(args: EvalArgs) -> dict:
         return _evaluate_in(folder, args, meta)
     finally:
         folder.release()
+
+
+def _evaluate_through_server(args: EvalArgs) -> dict:
+    """--server: the run's policy is the server's (its metadata stands for the checkpoint folder)."""
+    served = args.served
+    rgb = served["observation"].get("rgb")
+    meta = {"fasa_stats": None, "config": {"image_size": rgb["shape"][1] if rgb else None}}
+    folder: RunFolder = open_run(args.out_dir, args.request(), served.get("engine", "eager"), served.get("weights"))
+    try:
+        return _evaluate_in(folder, args, meta)
+    finally:
+        folder.release()
+
+
+def server_timing(lines: list[dict]) -> dict:
+    """Per mode, the round trip a client measured beside the server's own infer and queue times (ms)."""
+    timing: dict[str, dict] = {}
+    for mode in sorted({line["mode"] for line in lines}):
+        chosen = [line for line in lines if line["mode"] == mode]
+        entry = {}
+        for key, name in (
+            ("latency_ms", "round_trip_ms"),
+            ("server_infer_ms", "infer_ms"),
+            ("server_queue_ms", "queue_ms"),
+        ):
+            values = np.array([x for line in chosen for x in line.get(key, []) if x is not None], dtype=float)
+            if len(values):
+                entry[name] = {
+                    "mean": float(values.mean()),
+                    "median": float(np.median(values)),
+                    "p95": float(np.percentile(values, 95)),
+                }
+        timing[mode] = entry
+    return timing
 
 
 def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
@@ -337,6 +438,8 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
         device=args.device,
         policy_format=args.policy_format,
         max_episode_steps=args.max_episode_steps,
+        server=args.server,
+        api_key=args.api_key,
     )
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
@@ -389,6 +492,9 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
         for mode in args.modes
         if mode in summary["modes"]
     }
+    if args.server is not None:  # latency_ms is the round trip there; the server's own times beside it
+        summary["server"] = {"policy": args.served["policy"], "timing_ms": server_timing(lines)}
+        summary["mode_configs"] = {mode: args.served["fasa_config"] for mode in summary["modes"]}
     folder.write_summary(summary)
     print("\n" + format_summary(summary))
     return summary

@@ -43,6 +43,10 @@ class WorkerSetup:
     """fasa (the project's checkpoint) or lerobot (LeRobot's saved DiffusionPolicy, in FASALeRobotPolicy)."""
     max_episode_steps: int | None = None
     """None: the task's own horizon."""
+    server: str | None = None
+    """A running `fasa serve` that answers every request (its URL); the policy is then not loaded here."""
+    api_key: str | None = None
+    """Sent to ``server`` as ``Authorization: Api-Key KEY``."""
 
 
 _WORKER: dict = {}
@@ -55,6 +59,10 @@ def init_worker(setup: WorkerSetup) -> None:
     from fasa.policies.diffusion_policy import DiffusionPolicy
 
     torch.set_num_threads(setup.threads)
+    if setup.server is not None:
+        _init_remote_worker(setup)
+        return
+    _WORKER.pop("remote", None)
     if setup.policy_format == "lerobot":  # LeRobot's own policy and processors (fasa.adapters.lerobot_eval)
         from fasa.adapters.lerobot_eval import load_policy
 
@@ -78,6 +86,26 @@ def init_worker(setup: WorkerSetup) -> None:
     _WORKER.update(policy=policy, env=env)
 
 
+def _init_remote_worker(setup: WorkerSetup) -> None:
+    """A worker whose requests go to a running `fasa serve`: one connection, the env built from its metadata."""
+    from fasa.envs.registry import make_adapter
+    from fasa.serve.client import RemoteRuntime, WebsocketClientPolicy
+
+    client = WebsocketClientPolicy(setup.server, api_key=setup.api_key)
+    meta = client.get_server_metadata()
+    rgb = meta["observation"].get("rgb")
+    options = {"onehot_tasks": tuple(meta["tasks"])} if meta.get("tasks") else {}  # a multi-task policy's one-hot
+    env = make_adapter(
+        setup.task,
+        obs_mode="rgb" if rgb else "state",
+        image_size=rgb["shape"][1] if rgb else None,
+        max_episode_steps=setup.max_episode_steps,
+        **options,
+    )
+    _WORKER.pop("lerobot", None)
+    _WORKER.update(policy=None, remote=RemoteRuntime(client), engine=meta.get("engine", "eager"), env=env)
+
+
 def _round_floats(values: list, digits: int = 4) -> list:
     return [None if v is None or (isinstance(v, float) and math.isnan(v)) else round(v, digits) for v in values]
 
@@ -89,7 +117,11 @@ def run_job(job: dict) -> dict:
 
     policy = _WORKER["policy"]
     config = FASAConfig.from_dict(job["config"])
-    if _WORKER.get("lerobot") is not None:
+    remote = _WORKER.get("remote")
+    if remote is not None:  # every request through the server; the same seeds as in-process
+        remote.replies.clear()
+        record = run_episode(remote, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
+    elif _WORKER.get("lerobot") is not None:
         from fasa.adapters.lerobot_eval import run_episode as run_lerobot_episode
 
         record = run_lerobot_episode(
@@ -101,6 +133,11 @@ def run_job(job: dict) -> dict:
     line["static_steps"] = job.get("static_steps")
     line["traced"] = policy.traced if policy is not None else False
     line["engine"] = policy.engine if policy is not None else "eager"
+    if remote is not None:  # latency_ms is the round trip; the server's own times beside it
+        line["engine"] = _WORKER["engine"]
+        line["traced"] = line["engine"] == "traced"
+        for key in ("infer_ms", "queue_ms"):
+            line[f"server_{key}"] = _round_floats([reply["server_timing"][key] for reply in remote.replies])
     for key in ROUNDED_KEYS:
         line[key] = _round_floats(line[key])
     return line

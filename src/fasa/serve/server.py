@@ -133,6 +133,8 @@ class PolicyService:
         self._sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
         self._opened = 0
+        self.weights: str | None = None
+        """Which weights it serves (``fasa.io.weights_digest`` of the checkpoint folder; None: not from a folder)."""
 
     # -- sessions -----------------------------------------------------------------------
     def open_session(self) -> Session:
@@ -200,6 +202,10 @@ class PolicyService:
             "sampler": self.sampler_name,
             "max_batch": self.max_batch,
             "fasa_config": self.config.to_dict(),
+            # what `fasa eval --server` records of the run and needs to build the task's env
+            "engine": getattr(self.policy, "engine", "eager"),
+            "weights": self.weights,
+            "tasks": list(c.tasks) if getattr(c, "task_embedding", None) == "onehot" else None,
         }
 
     # -- one request --------------------------------------------------------------------
@@ -774,6 +780,9 @@ def load_service(
         max_batch=max_batch,
         use_force=config.w_force > 0,
     )
+    from fasa.io import weights_digest
+
+    service.weights = weights_digest(folder)
     if warm_up:
         service.warm_up()
     return service
