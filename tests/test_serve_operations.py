@@ -27,12 +27,15 @@ from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 
-def test_sigterm_finishes_the_requests_in_flight_closes_with_1001_and_exits_0():
-    """What `docker stop` and Kubernetes do: SIGTERM while three robots wait for slow (DDPM, 100-step)
-    chunks and a fourth is idle. Every chunk in flight still arrives, then every connection gets 1001."""
+@pytest.mark.parametrize(("name", "grace"), [("SIGTERM", "5"), ("SIGINT", "5"), ("SIGTERM", "0")])
+def test_a_signal_finishes_the_requests_in_flight_closes_with_1001_and_exits_0(name, grace):
+    """What `docker stop` and Kubernetes do: SIGTERM (or Ctrl-C, the same path) while three robots wait
+    for slow (DDPM, 100-step) chunks and a fourth is idle. Within the grace period every chunk in flight
+    still arrives, then every connection gets 1001; with no grace the requests are cancelled instead."""
     process, url, log = start_serve(
-        "--host", "0.0.0.0", "--sampler", "ddpm", "--base-steps", "100", "--mode", "baseline", "--max-batch", "4"
-    )
+        "--host", "0.0.0.0", "--sampler", "ddpm", "--base-steps", "100", "--mode", "baseline", "--max-batch", "4",
+        "--grace", grace,
+    )  # fmt: skip
     try:
         url = url.replace("0.0.0.0", "127.0.0.1")
         robots = [_open(url) for _ in range(4)]
@@ -57,14 +60,16 @@ def test_sigterm_finishes_the_requests_in_flight_closes_with_1001_and_exits_0():
             t.start()
         time.sleep(0.3)  # the three requests are being denoised (100 steps take far longer)
         sent = time.monotonic()
-        process.send_signal(signal.SIGTERM)
+        process.send_signal(getattr(signal, name))
         for t in threads:
             t.join(TIMEOUT)
         assert process.wait(TIMEOUT) == 0
         assert time.monotonic() - sent < 15
-        assert outcomes == {0: [(8, 4), 1001], 1: [(8, 4), 1001], 2: [(8, 4), 1001], 3: [1001]}
+        reply = [(8, 4)] if grace != "0" else []  # finished within the grace period, or cancelled
+        assert outcomes == {0: [*reply, 1001], 1: [*reply, 1001], 2: [*reply, 1001], 3: [1001]}
         text = log.read_text()
-        assert "received SIGTERM" in text and "3 requests in flight" in text
+        assert f"received {name}" in text and "3 requests in flight" in text
+        assert ("3 requests still in flight are cancelled" in text) == (grace == "0")
         assert "connections closed with 1001" in text and "Traceback" not in text
         # the bind reaches beyond this machine and no key was set: the operator was warned
         assert "serving on every interface without an API key" in text
