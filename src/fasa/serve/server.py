@@ -452,7 +452,9 @@ class PolicyServer:
         now = connection.buffered()
         self.buffered += now - connection.held
         connection.held = now
-        mid_message = connection.partial > 0 or connection._frame_bytes() > 0
+        # the handshake has its own timeout (websockets' open_timeout): only an open connection's messages are timed
+        opened = connection.protocol.state is OPEN
+        mid_message = opened and (connection.partial > 0 or connection._frame_bytes() > 0)
         if not mid_message or connection.failed:
             connection.started = None
         elif connection.started is None:
@@ -478,7 +480,7 @@ class PolicyServer:
     def _watch(self, connection: _GuardedConnection, started: float) -> None:
         def check() -> None:
             connection.timer = None
-            if connection.started is None or connection.failed:
+            if connection.started is None or connection.failed or connection.protocol.state is not OPEN:
                 return
             if connection.started != started:  # that message ended; another one is arriving
                 self._watch(connection, connection.started)
