@@ -1,11 +1,7 @@
-"""The sequential paired procedure of `fasa tune` on simulated problems whose answer is known.
-
-Each problem gives every candidate a true success rate; the episodes of one seed share a latent
-difficulty (so candidate and baseline outcomes are correlated, as paired episodes are), and each
-mode adds its own noise. A candidate's true paired difference is its rate minus the baseline's,
-exactly. The error the procedure controls: answering with a schedule whose true loss exceeds the
-margin. The contract: at most 5 % of the runs, on every problem, stated in the assertion.
-"""
+"""The sequential paired procedure of `fasa tune` on simulated problems whose answer is known
+(fasa.tuning.simulate: correlated paired Bernoulli outcomes with exact true rates). The error the procedure
+controls: answering with a schedule whose true loss exceeds the margin. The contract: at most 5 % of the
+runs, on every problem, stated in the assertion."""
 
 from __future__ import annotations
 
@@ -13,9 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import norm
 
-from fasa.eval.stats import wilson_interval
 from fasa.tuning.sequential import (
     ALPHA,
     Plan,
@@ -28,76 +22,18 @@ from fasa.tuning.sequential import (
     resume,
     run_search,
 )
-
-K = 16
-MARGIN = 0.05
-BASE = 0.52
-NOISE = 0.25  # per-mode noise on the shared difficulty: up to 11 % discordant pairs at equal rates
-ADAPTIVE_CALLS = 5.0
-
-
-def outcomes(rates: dict[str, float], rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
-    """Paired outcomes with exactly the given success rates (baseline included).
-
-    Episode i of every mode shares a difficulty z_i; a mode's own noise is correlated with the baseline's by
-    N / K for static-N (a schedule near K acts almost as the baseline: fewer discordant pairs), 0 otherwise.
-    """
-    scale = math.sqrt(1 + NOISE**2)
-    z = rng.standard_normal(n)
-    own = rng.standard_normal(n)
-    out = {}
-    for mode, p in rates.items():
-        rho = 1.0 if mode == "baseline" else int(mode[7:]) / K if mode.startswith("static-") else 0.0
-        noise = rho * own + math.sqrt(1 - rho * rho) * rng.standard_normal(n)
-        out[mode] = z + NOISE * noise < norm.ppf(p) * scale
-    return out
-
-
-def simulate(statics: dict[int, float], adaptive: dict[str, float], runs: int, seed: int, max_pairs: int = 200):
-    """The procedure's answers over ``runs`` independent problems with these true rates."""
-    rng = np.random.default_rng(seed)
-    truth = {f"static-{n}": p - BASE for n, p in statics.items()} | {m: p - BASE for m, p in adaptive.items()}
-    truth["baseline"] = 0.0
-    plan = Plan(K, tuple(sorted(statics)), tuple(adaptive), margin=MARGIN, max_pairs=max_pairs, max_episodes=10**6)
-    answers, episodes = [], []
-    rates = {"baseline": BASE} | {f"static-{n}": p for n, p in statics.items()} | adaptive
-    for _ in range(runs):
-        data = outcomes(rates, rng, max_pairs)
-
-        def outcome(mode: str, i: int, data: dict = data) -> tuple[bool, float, int]:
-            calls = ADAPTIVE_CALLS if mode in adaptive else 0.0
-            return bool(data[mode][i]), calls, 1
-
-        search = run_search(plan, outcome)
-        answers.append(search.answer())
-        episodes.append(search.episodes)
-    wrong = sum(truth[a] < -MARGIN for a in answers)
-    return answers, wrong, float(np.mean(episodes)), truth
-
-
-def knee() -> dict[int, float]:
-    """Success rising with N to the baseline's, the shipped U-Net's shape (losses of 50, 30, 15, 4.5 points...)."""
-    return {1: 0.01, 2: 0.02, 3: 0.21, 4: 0.37, 5: 0.475, 6: 0.495, 7: 0.505} | {n: BASE for n in range(8, K)}
-
-
-def below_margin_plateau() -> dict[int, float]:
-    """The hardest case for the error: every static N >= 4 loses a little more than the margin."""
-    return {n: (0.1 if n < 4 else BASE - MARGIN - 0.005) for n in range(1, K)}
-
-
-def non_monotone() -> dict[int, float]:
-    """Success not monotone in N: the midpoint the bisection tests first is bad, faster ones are fine."""
-    rates = {n: BASE for n in range(1, K)}
-    rates.update({1: 0.05, 2: 0.1, 8: BASE - 0.15, 12: BASE - MARGIN - 0.005, 14: BASE - MARGIN - 0.005})
-    return rates
-
-
-def state(runs: int, wrong: int, what: str) -> str:
-    lo, hi = wilson_interval(wrong, runs)
-    return (
-        f"{what}: {wrong} of {runs} runs picked a schedule losing more than the margin "
-        f"({100 * wrong / runs:.1f} %, 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %); the contract is at most 5 %"
-    )
+from fasa.tuning.simulate import (
+    BASE,
+    MARGIN,
+    K,
+    below_margin_plateau,
+    knee,
+    naive_search,
+    non_monotone,
+    outcomes,
+    simulate,
+    state,
+)
 
 
 @pytest.mark.parametrize(
@@ -113,25 +49,6 @@ def test_error_rate_at_most_five_percent(name, statics, adaptive, runs, seed):
     message = state(runs, wrong, name)
     print(message)
     assert wrong / runs <= ALPHA, message
-
-
-def naive_search(data: dict[str, np.ndarray], statics: list[int], max_pairs: int, block: int = 10) -> str:
-    """What the procedure replaces: bisection keeping a candidate as soon as a plain 95 % interval's lower end
-    is above -margin, looked at every ``block`` pairs, with no split of alpha (a normal interval, as the sweeps)."""
-    lo, hi = 0, K
-    while True:
-        options = [n for n in statics if lo < n < hi]
-        if not options:
-            return "baseline" if hi == K else f"static-{hi}"
-        n = min(options, key=lambda x: (abs(x - (lo + hi) / 2), x))
-        d = data[f"static-{n}"].astype(float) - data["baseline"].astype(float)
-        kept = False
-        for m in range(block, max_pairs + 1, block):
-            half = 1.96 * d[:m].std(ddof=1) / math.sqrt(m)
-            if d[:m].mean() - half >= -MARGIN:
-                kept = True
-                break
-        lo, hi = (lo, n) if kept else (n, hi)
 
 
 def test_the_plateau_problem_catches_a_procedure_without_the_correction():
