@@ -14,11 +14,13 @@ from fasa.errors import UsageError
 from fasa.eval.calibrate import (
     CALIBRATION_FILE,
     PLOT_FILE,
+    SAFE_TOLERANCE,
     CalibrateArgs,
     calibrate,
     load_recorded,
     recommend,
     request_observations,
+    safe_end,
 )
 
 POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
@@ -84,8 +86,14 @@ def check_result(result: dict, out: Path, full: str) -> None:
     under = {name: row for name, row in table.items() if row["relative"]["mean"] <= tolerance}
     assert {name for name, row in table.items() if row["within_tolerance"]} == set(under)
     fewest = min(row["mean_steps"] for row in under.values())
-    assert written["recommended"]["mean_steps"] == fewest
-    assert table[written["recommended"]["candidate"]]["mean_steps"] == fewest
+    assert written["range"]["fastest"]["mean_steps"] == fewest
+    assert table[written["range"]["fastest"]["candidate"]]["mean_steps"] == fewest
+    # the recommendation is the range's safe end: that static N and every slower one within the safe tolerance
+    recommended = written["recommended"]
+    assert {k: v for k, v in recommended.items() if k != "why"} == written["range"]["safe"]
+    assert "fasa tune" in recommended["why"] and recommended["kind"] == "static"
+    slower = [r for r in table.values() if r["kind"] == "static" and r["mean_steps"] >= recommended["mean_steps"]]
+    assert all((r["relative_mean_ci95"] or [0, r["relative"]["mean"]])[1] <= SAFE_TOLERANCE for r in slower)
     for kind in ("static", "adaptive"):
         kept = [row["mean_steps"] for row in under.values() if row["kind"] == kind]
         best = written[f"best_{kind}"]
@@ -195,6 +203,26 @@ def test_recommend_takes_the_fewest_steps_within_tolerance():
     assert recommend(table, 16, "static")["candidate"] == "static-4"
     assert recommend(table, 16, "static")["steps"] == 4
     assert recommend({"static-3": table["static-3"]}, 16) is None
+
+
+def test_the_safe_end_needs_every_slower_static_within_the_safe_tolerance():
+    def row(steps, upper):
+        return {
+            "kind": "static",
+            "mean_steps": float(steps),
+            "relative": {"mean": upper / 2},
+            "deviation": {"mean": upper / 20},
+            "relative_mean_ci95": [upper / 3, upper],
+            "config": {"max_steps": steps},
+        }
+
+    tight, loose = SAFE_TOLERANCE / 2, SAFE_TOLERANCE * 2
+    table = {f"static-{n}": row(n, tight) for n in (5, 8, 12, 16)} | {"static-4": row(4, loose)}
+    assert safe_end(table, 16)["candidate"] == "static-5"
+    table["static-12"] = row(12, loose)  # a slower schedule above the tolerance: the safe end moves past it
+    assert safe_end(table, 16)["candidate"] == "static-16" and "keep the policy's K" in safe_end(table, 16)["note"]
+    del table["static-16"]
+    assert safe_end(table, 16)["candidate"] == "static-16"
 
 
 def test_the_module_loads_no_torch():

@@ -11,8 +11,15 @@ deviation is the mean absolute difference of its executed actions from the refer
 A deviation means little alone, so it is compared with the policy's own sampling spread:
 ``noise_spread`` is the mean absolute difference between two K-step chunks of the same
 observation drawn with different noise. A schedule whose deviation is well below it moves
-the actions less than a fresh noise draw at K steps would. ``recommended`` is the candidate
-with the fewest mean steps whose mean deviation is at most ``tolerance`` x noise_spread.
+the actions less than a fresh noise draw at K steps would. The candidate with the fewest mean
+steps whose mean deviation is at most ``tolerance`` x noise_spread is the fast end of a range.
+
+Held against the simulator's static curves (results/calibrate/validation.json, python -m
+fasa.tuning.calibration_check), that fast end loses success, and no open-loop criterion is both
+safe and within 2x of the simulator's answer on the held-out policies. So ``recommended`` is the
+range's safe end: the fewest static N such that it and every slower static candidate have the
+upper 95 % end of their mean deviation at most ``SAFE_TOLERANCE`` x noise_spread (the tolerance
+that was never faster than the simulator on the fit split). `fasa tune` measures the answer.
 
 What this does not measure: task success. The observations are the recorder's (often a
 motion planner's), not the policy's own closed-loop states, and the recordings carry no
@@ -34,6 +41,8 @@ import numpy as np
 from fasa.errors import UsageError
 from fasa.eval.evaluate import SAMPLERS, check_sampler, default_base_steps, own_sampling, policy_config
 from fasa.eval.modes import is_adaptive, parse_mode
+from fasa.policies.formats import policy_format
+from fasa.runtime import policy_option
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
 DEFAULT_DEMOS_ROOT = Path("data/demos")
@@ -43,6 +52,14 @@ EVAL_SEEDS_START = 1000
 """`fasa eval`'s first env seed: recorded episodes on seeds from here on are left out, so that a
 calibration never looks at the episodes an evaluation later scores."""
 BOOTSTRAP_RESAMPLES = 2000
+SAFE_TOLERANCE = 0.2
+"""The safe end's tolerance on the upper 95 % end of mean deviation / noise_spread: the largest whose
+answer was never faster than the simulator's fastest kept N on the fit split of
+results/calibrate/validation.json."""
+RECOMMENDATION_NOTE = (
+    "the safe end of the range: offline deviations do not predict success well enough to recommend the fast "
+    "end (results/calibrate/validation.json); `fasa tune` measures the fastest schedule that keeps success"
+)
 FORCE_NOTE = (
     "adaptive candidates are evaluated force-free: recorded episodes carry no contact forces, so the "
     "controller sees the policy's qpos, qvel and visual feature with force=None (its range follows "
@@ -70,7 +87,11 @@ class CalibrateArgs:
     """ManiSkill3 env id: sets the defaults of --policy (the shipped checkpoints/TASK), --demos and --out;
     default the task the --demos folder records, else PickCube-v1."""
     policy: Path | None = None
-    """Policy checkpoint folder; default the shipped checkpoints/TASK."""
+    """Policy checkpoint folder; default the shipped checkpoints/TASK. With --policy-format python: MODULE:FACTORY or
+    path/to/file.py:FACTORY."""
+    policy_format: str = "fasa"
+    """fasa: a checkpoint of this project. python: your own FASAPolicy made by FACTORY() (no arguments), replayed on its
+    own sampler and K unless it has use_sampler (--sampler then defaults to its own)."""
     demos: Path | None = None
     """Recorded episodes: a folder made by `fasa data` (meta.json and the converted .h5/.json), or
     episodes recorded in the same format; default data/demos/TASK."""
@@ -102,7 +123,10 @@ class CalibrateArgs:
         if self.task is None:
             object.__setattr__(self, "task", self._recorded_task() or "PickCube-v1")
         task_spec(self.task)
-        if self.sampler not in SAMPLERS:
+        python = policy_format(self.policy_format, "fasa calibrate", ("fasa", "python")).fixed_sampling
+        if python:
+            self._own_sampling()
+        if self.sampler not in SAMPLERS and not python:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler=}")
         if self.base_steps is None:
             object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own_sampling(self.policy_dir)))
@@ -125,8 +149,31 @@ class CalibrateArgs:
                 f"no recorded episodes at {folder} (meta.json missing); run `fasa data --tasks {self._data_task()}"
                 f"{'' if folder.parent == DEFAULT_DEMOS_ROOT else f' --root {folder.parent}'}` first"
             )
-        require_policy(self.policy_dir)
-        check_sampler(self.policy_dir, policy_config(self.policy_dir), self.sampler)
+        if not python:
+            require_policy(self.policy_dir)
+            check_sampler(self.policy_dir, policy_config(self.policy_dir), self.sampler)
+
+    def _own_sampling(self) -> None:
+        """--policy-format python: --sampler (default: its own, where it has no use_sampler) and --base-steps (default
+        its own K) must name the policy's own unless it has use_sampler."""
+        from fasa.policies.formats import load_python_policy, policy_format
+
+        if self.policy is None:
+            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
+        policy = load_python_policy(str(self.policy))
+        own = policy_format("python").own_sampling(str(self.policy))
+        switchable = callable(getattr(policy, "use_sampler", None))
+        if not switchable and self.sampler == CalibrateArgs.__dataclass_fields__["sampler"].default:
+            object.__setattr__(self, "sampler", own[0])
+        if self.base_steps is None and self.sampler == own[0]:
+            object.__setattr__(self, "base_steps", own[1])
+        if (self.sampler, self.base_steps) != own and not switchable:
+            raise UsageError(
+                f"--sampler {self.sampler} --base-steps {self.base_steps}: {self.policy} samples with {own[0]} "
+                f"K={own[1]} and has no use_sampler to change that"
+            )
+        if not callable(getattr(policy, "use_engine", None)):
+            object.__setattr__(self, "engine", "eager")  # it runs as it is
 
     def _recorded_task(self) -> str | None:
         """The task of the --demos folder: its meta.json's, else its name (`fasa data` writes ROOT/TASK)."""
@@ -267,6 +314,18 @@ class _Chunks:
         return self.cache[steps]
 
 
+def executed_actions(policy, episodes: list[RecordedEpisode]) -> int:
+    """Actions a request executes (a request every that many recorded steps): the policy's ``action_shape``, else
+    the length of the chunk it samples for the first request (one denoising step, as a rollout executes it whole)."""
+    import torch
+
+    shape = policy_option(policy, "action_shape")
+    if shape is not None:
+        return int(shape[0])
+    first = episodes[0].observations[[0] * policy_option(policy, "obs_horizon")]
+    return len(policy.generate(policy.encode(first), 1, torch.Generator().manual_seed(0)))
+
+
 def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bool = True) -> Measurement:
     """Replay ``episodes`` through ``policy`` (at its sampler and base_steps) for each candidate.
 
@@ -280,15 +339,15 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
     from fasa.feedback import Feedback
     from fasa.probe import probe_range
 
-    c = policy.config
+    obs_horizon, act_horizon = policy_option(policy, "obs_horizon"), executed_actions(policy, episodes)
     k = policy.base_steps
-    requests = sum(len(range(0, len(e.observations) - 1, c.act_horizon)) for e in episodes)
+    requests = sum(len(range(0, len(e.observations) - 1, act_horizon)) for e in episodes)
     adaptive = {name for name in configs if is_adaptive(name)}
     result = Measurement(episode=[], noise_spread=[], traces={name: Trace() for name in configs})
     bar = tqdm(total=requests, desc="calibrate", unit="req", disable=not progress)
     for number, episode in enumerate(episodes):
         controllers = {name: FASAController(configs[name]) for name in adaptive}  # a new one is a reset
-        stacks = request_observations(episode.observations, c.obs_horizon, c.act_horizon)
+        stacks = request_observations(episode.observations, obs_horizon, act_horizon)
         for request, stack in enumerate(stacks):
             encoding = policy.encode(stack)
             seed = request_seed(episode.seed, request)
@@ -422,6 +481,36 @@ def recommend(table: dict[str, dict], base_steps: int, kind: str | None = None) 
     return _choice(name, table[name], base_steps)
 
 
+def safe_end(table: dict[str, dict], base_steps: int) -> dict:
+    """The fewest static N such that it and every slower static candidate have the upper 95 % end of their
+    mean relative deviation at most SAFE_TOLERANCE (the policy's K where none is)."""
+    statics = sorted((row["mean_steps"], name) for name, row in table.items() if row["kind"] == "static")
+    safe = None
+    for _, name in reversed(statics):
+        row = table[name]
+        upper = row["relative_mean_ci95"][1] if row["relative_mean_ci95"] else row["relative"]["mean"]
+        if upper > SAFE_TOLERANCE:
+            break
+        safe = name
+    if safe is None or table[safe]["mean_steps"] >= base_steps:
+        return _keep_k(base_steps, "no static candidate is within the safe tolerance; keep the policy's K")
+    return _choice(safe, table[safe], base_steps)
+
+
+def _keep_k(base_steps: int, note: str) -> dict:
+    return {
+        "candidate": f"static-{base_steps}",
+        "kind": "static",
+        "mean_steps": float(base_steps),
+        "step_ratio": 1.0,
+        "deviation": 0.0,
+        "relative_deviation": 0.0,
+        "relative_mean_ci95": None,
+        "steps": base_steps,
+        "note": note,
+    }
+
+
 def _plain(value):
     """An argument as JSON holds it: paths as strings, tuples as lists."""
     if isinstance(value, Path):
@@ -531,8 +620,9 @@ def format_table(result: dict) -> str:
         )
     lines.append("-" * len(header))
     lines.append("* within tolerance")
-    for key in ("recommended", "best_static", "best_adaptive"):
-        choice = result[key]
+    rows = {"fastest": result["range"]["fastest"], **{k: result[k] for k in ("best_static", "best_adaptive")}}
+    rows["recommended"] = result["recommended"]
+    for key, choice in rows.items():
         if choice is None:
             lines.append(f"{key + ':':<15} none within tolerance")
             continue
@@ -540,6 +630,10 @@ def format_table(result: dict) -> str:
             f"{key + ':':<15} {choice['candidate']} ({choice['mean_steps']:.2f} mean steps, "
             f"{choice['relative_deviation']:.2f} x noise_spread)"
         )
+    lines.append(
+        f"recommended is the range's safe end (upper 95 % end of the deviation <= {SAFE_TOLERANCE:g} x noise_spread); "
+        "`fasa tune` measures the fastest schedule that keeps success in the simulator"
+    )
     return "\n".join(lines)
 
 
@@ -547,38 +641,40 @@ def format_table(result: dict) -> str:
 
 
 def _load_policy(args: CalibrateArgs):
-    from fasa.policies.diffusion_policy import DiffusionPolicy
+    from fasa.policies.formats import policy_format, prepare_engine
+    from fasa.runtime import policy_option
 
-    policy = DiffusionPolicy.load(args.policy_dir)
-    if getattr(policy.config, "uses_images", False):
-        raise UsageError(f"{args.policy_dir}: a visuomotor policy; fasa calibrate replays state observations only")
+    entry = policy_format(args.policy_format)
     try:
-        policy.use_sampler(args.sampler, args.base_steps)
+        policy = entry.load(str(args.policy_dir), args.sampler, args.base_steps)
     except ValueError as error:
         raise UsageError(f"--base-steps: {error}") from None
-    return policy.use_engine(args.engine, args.device)
+    if policy_option(policy, "uses_images"):
+        raise UsageError(f"{args.policy_dir}: a visuomotor policy; fasa calibrate replays state observations only")
+    prepare_engine(policy, args.engine, args.device, str(args.policy_dir))
+    return policy
 
 
 def _check_episodes(args: CalibrateArgs, policy, episodes: list[RecordedEpisode], meta: dict) -> None:
     if meta.get("env_id") and meta["env_id"] != args.task:
         raise UsageError(f"the recorded episodes in {args.demos_dir} are of {meta['env_id']}, not {args.task=}")
-    trained_on = policy.extra.get("training", {}).get("task")
+    trained_on = getattr(policy, "extra", {}).get("training", {}).get("task")
     if trained_on and meta.get("env_id") and trained_on != meta["env_id"]:
         raise UsageError(
             f"the policy was trained on {trained_on}, the recorded episodes in {args.demos_dir} are {meta['env_id']}"
         )
     dims = {e.observations.shape[1] for e in episodes}
-    if dims != {policy.config.obs_dim}:
-        raise UsageError(
-            f"{args.demos_dir}: observations of {sorted(dims)} dims, the policy takes {policy.config.obs_dim}"
-        )
+    obs_dim = policy_option(policy, "obs_dim")
+    if obs_dim is not None and dims != {obs_dim}:
+        raise UsageError(f"{args.demos_dir}: observations of {sorted(dims)} dims, the policy takes {obs_dim}")
 
 
 def _configs(args: CalibrateArgs, policy) -> dict:
     from fasa.eval.modes import runnable_configs
 
-    stats = policy.extra.get("fasa_stats")
-    return runnable_configs(args.candidates, args.base_steps, stats, policy.config.num_train_timesteps)
+    stats = policy_option(policy, "fasa_stats")
+    timesteps = getattr(getattr(policy, "config", None), "num_train_timesteps", None)  # a fasa checkpoint's bound
+    return runnable_configs(args.candidates, args.base_steps, stats, timesteps)
 
 
 def calibrate(args: CalibrateArgs) -> dict:
@@ -606,27 +702,17 @@ def calibrate(args: CalibrateArgs) -> dict:
     best = recommend(table, args.base_steps)
     if best is None:
         # K itself deviates by nothing: with no candidate within tolerance the policy keeps its K
-        best = {
-            "candidate": f"static-{args.base_steps}",
-            "kind": "static",
-            "mean_steps": float(args.base_steps),
-            "step_ratio": 1.0,
-            "deviation": 0.0,
-            "relative_deviation": 0.0,
-            "relative_mean_ci95": None,
-            "steps": args.base_steps,
-            "note": "no candidate within tolerance; keep the policy's K",
-        }
-    c = policy.config
+        best = _keep_k(args.base_steps, "no candidate within tolerance; keep the policy's K")
+    safe = safe_end(table, args.base_steps)
     result = {
         "args": {k: _plain(v) for k, v in asdict(args).items()},
         "task": args.task,
         "policy": str(args.policy_dir),
         "sampler": args.sampler,
         "base_steps": args.base_steps,
-        "unet": policy.engine,
-        "obs_horizon": c.obs_horizon,
-        "act_horizon": c.act_horizon,
+        "unet": policy_option(policy, "engine"),
+        "obs_horizon": policy_option(policy, "obs_horizon"),
+        "act_horizon": executed_actions(policy, episodes),
         "demos": {
             "folder": str(args.demos_dir),
             "request": meta.get("request"),
@@ -639,7 +725,8 @@ def calibrate(args: CalibrateArgs) -> dict:
         "noise_spread": {**_quantiles(spread), "what": SPREAD_NOTE},
         "tolerance": args.tolerance,
         "force": FORCE_NOTE,
-        "recommended": best,
+        "range": {"fastest": best, "safe": safe, "safe_tolerance": SAFE_TOLERANCE},
+        "recommended": {**safe, "why": RECOMMENDATION_NOTE},
         "best_static": recommend(table, args.base_steps, "static"),
         "best_adaptive": recommend(table, args.base_steps, "adaptive"),
         "candidates": table,
@@ -672,4 +759,5 @@ __all__ = [
     "plot_calibration",
     "recommend",
     "request_observations",
+    "safe_end",
 ]
