@@ -187,7 +187,8 @@ class EvalArgs:
         from fasa.sampling.options import check_options
 
         check_options(self.engine, self.device)
-        if self.engine is not None and self.trace is not None and self.trace != (self.engine == "traced"):
+        # --trace True is a compiled engine, --trace False the eager module: either may contradict --engine
+        if self.engine is not None and self.trace is not None and self.trace == (self.engine == "eager"):
             raise UsageError(f"--trace {self.trace} and --engine {self.engine} disagree: give one of them")
         if self.engine is not None and self.policy_format == "lerobot" and self.engine != "eager":
             raise UsageError("--engine: a LeRobot policy runs eagerly (LeRobot's own modules)")
