@@ -1,5 +1,6 @@
 """`fasa report` from a small fixture run (2 real PickCube episodes of a tiny policy, 3 modes)."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -7,20 +8,13 @@ from pathlib import Path
 import pytest
 
 from fasa.errors import UsageError
-from fasa.eval.report import (
-    BEGIN,
-    END,
-    ReportArgs,
-    ablation_table,
-    main_table,
-    markers,
-    paper_table,
-    report,
-    static_table,
-    static_verdicts,
-)
 from fasa.eval.results import load_run
 from fasa.eval.summary import summarize
+from fasa.reporting.args import ReportArgs
+from fasa.reporting.build import report
+from fasa.reporting.pages import BEGIN, END, markers
+from fasa.reporting.paper import PAPER_ROWS_FILE, load_paper_rows, paper_rows
+from fasa.reporting.tables import ablation_table, main_table, paper_table, static_table, static_verdicts
 
 FIXTURE = Path(__file__).parent / "fixtures" / "eval_small"
 
@@ -296,7 +290,9 @@ def _knee_run(tmp_path):
 
 
 def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
-    from fasa.eval.report import fastest_kept, knee_headline, knee_table, plot_knee
+    from fasa.reporting.knee import fastest_kept
+    from fasa.reporting.plots import plot_knee
+    from fasa.reporting.tables import knee_headline, knee_table
 
     summary, lines = _knee_run(tmp_path)
     assert fastest_kept(summary) == {"static": "static-4", "adaptive": "fasa-plus[min=3]"}
@@ -306,7 +302,7 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
     assert (
         "| fasa-plus[min=3] | 4.50 | 75.0 | static-4 | 75.0 | +0.0 (+0.0, +0.0) | no resolvable difference |" in table
     )
-    from fasa.eval.report import static_curve_at
+    from fasa.reporting.knee import static_curve_at
 
     s2, s4 = (summary["modes"][m]["success_rate"] for m in ("static-2", "static-4"))
     assert static_curve_at(summary, ["static-2", "static-4"], 3.0) == pytest.approx((s2 + s4) / 2)
@@ -321,7 +317,8 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
 
 
 def test_no_schedule_that_keeps_success_is_said(tmp_path):
-    from fasa.eval.report import fastest_kept, knee_table
+    from fasa.reporting.knee import fastest_kept
+    from fasa.reporting.tables import knee_table
 
     summary, lines = _knee_run(tmp_path)
     for x in lines:
@@ -341,7 +338,7 @@ def test_no_schedule_that_keeps_success_is_said(tmp_path):
 
 
 def test_runs_of_the_same_folder_name_keep_their_plots_apart():
-    from fasa.eval.report import run_names
+    from fasa.reporting.labels import run_names
 
     folders = [Path("results/eval/PickCube-v1-ddim-16"), Path("results/knee/PickCube-v1-ddim-16"), Path("r/Push")]
     assert run_names(folders) == ["eval-PickCube-v1-ddim-16", "knee-PickCube-v1-ddim-16", "Push"]
@@ -360,3 +357,63 @@ def test_paper_table_sets_the_project_runs_of_a_sampler_beneath_the_paper_row():
     assert f"static-{summary['modes']['static-match']['static_steps']}: " in rows[1]
     # the flow row is Table 3's, force-free: a run without that mode is left out
     assert paper_table([({**summary, "sampler": "euler"}, lines)], ["eval_small"], "euler") == ""
+
+
+def test_the_shipped_paper_rows_load_from_the_data_file():
+    rows = load_paper_rows()
+    assert list(rows) == ["dpm", "euler"] and paper_rows() == rows  # the file's order: the report's sections
+    assert (rows["dpm"].label, rows["dpm"].baseline_steps, rows["dpm"].speedup) == ("RDT, paper Table 2", 5, 1.23)
+    assert (rows["euler"].mode, rows["euler"].fasa_steps, rows["euler"].speedup) == ("fasa-force-free", 19.79, None)
+
+
+def _rows_file(tmp_path, **changes):
+    data = json.loads((Path(__file__).parents[1] / "src/fasa/reporting" / PAPER_ROWS_FILE).read_text())
+    row = {**data["rows"]["dpm"], **changes}
+    data["rows"]["dpm"] = {k: v for k, v in row.items() if v != "DROP"}
+    path = tmp_path / "rows.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"speedup": "DROP"}, "row 'dpm': missing fields ['speedup'], unknown fields []"),
+        ({"speed_up": 1.2}, "unknown fields ['speed_up']"),
+        ({"baseline_steps": 5.5}, "row 'dpm': baseline_steps must be an integer >= 1, got 5.5"),
+        ({"fasa_success": 187.5}, "row 'dpm': fasa_success must be a success % in [0, 100], got 187.5"),
+        ({"fasa_steps": -1}, "row 'dpm': fasa_steps must be a number > 0 or null, got -1"),
+        ({"label": ""}, "row 'dpm': label must be a non-empty string"),
+        ({"mode": "turbo"}, "row 'dpm': mode: unknown mode 'turbo'"),
+    ],
+)
+def test_a_malformed_paper_row_is_a_one_line_error_naming_the_file_row_and_field(tmp_path, changes, message):
+    path = _rows_file(tmp_path, **changes)
+    with pytest.raises(UsageError) as error:
+        load_paper_rows(path)
+    text = str(error.value)
+    assert text.startswith(f"{path}: ") and message in text and len(text.splitlines()) == 1
+
+
+def test_a_paper_rows_file_that_is_not_json_or_has_no_rows_is_a_one_line_error(tmp_path):
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"rows": {"dpm": ')
+    with pytest.raises(UsageError, match=r"broken.json: not JSON \(.*line 1 column"):
+        load_paper_rows(broken)
+    empty = tmp_path / "empty.json"
+    empty.write_text('{"rows": {}}')
+    with pytest.raises(UsageError, match="empty.json: needs a non-empty object 'rows'"):
+        load_paper_rows(empty)
+    with pytest.raises(UsageError, match="missing.json: file not found"):
+        load_paper_rows(tmp_path / "missing.json")
+
+
+def test_paper_table_takes_other_rows_and_the_old_module_re_exports_the_new_one():
+    import fasa.eval.report as old
+    import fasa.reporting.build as build
+
+    summary, lines = load_run(FIXTURE)
+    mine = {"ddim": dataclasses.replace(paper_rows()["dpm"], label="a row of my own")}
+    table = paper_table([(summary, lines)], ["eval_small"], "ddim", mine)
+    assert "| a row of my own |" in table and "`eval_small`" in table
+    assert old.report is build.report and old.ReportArgs is ReportArgs and old.paper_table is paper_table
