@@ -219,9 +219,9 @@ SWEEPS = ("", "-probe")
 def bench_modes(task: str, sampler: str, base_steps: int) -> tuple[tuple[str, ...], str | None]:
     """baseline and fasa, plus the fastest kept-success static and adaptive schedules across the committed sweeps
     (and where they came from)."""
-    from fasa.eval.report import fastest_kept, schedule_steps
     from fasa.eval.results import load_run
     from fasa.paths import find_result
+    from fasa.reporting.knee import fastest_kept, schedule_steps
 
     best: dict[str, tuple[float, str]] = {}
     sources = []
@@ -328,11 +328,13 @@ def timing(args: TimingArgs) -> None:
 
 
 def _commands() -> dict:
+    from fasa.bench.costs import TimingCostsArgs, timing_costs
     from fasa.eval.calibrate import CalibrateArgs, calibrate
     from fasa.eval.evaluate import EvalArgs, evaluate
-    from fasa.eval.report import ReportArgs, report
     from fasa.eval.sweep import SweepArgs, sweep
     from fasa.eval.tune import TuneArgs, tune
+    from fasa.reporting.args import ReportArgs
+    from fasa.reporting.build import report
     from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
@@ -355,13 +357,26 @@ def _commands() -> dict:
         "ship": (ship, ShipArgs),
         "sweep": (sweep, SweepArgs),
         "timing": (timing, TimingArgs),
+        "timing-costs": (timing_costs, TimingCostsArgs),
         "tune": (tune, TuneArgs),
     }
+
+
+def check_subcommand(argv: list[str], names: list[str]) -> None:
+    """The first argument that is not an option must name a subcommand, whatever follows it: tyro would print
+    the top-level help and exit 0 for `fasa nosuch --help`, and a boxed message for `fasa nosuch`."""
+    given = next((a for a in argv if not a.startswith("-")), None)
+    if given is None:
+        if not any(a in ("-h", "--help") for a in argv):
+            raise UsageError(f"a subcommand is needed: one of {', '.join(names)} (fasa --help lists them)")
+    elif given not in names:
+        raise UsageError(f"unknown subcommand {given!r}; the subcommands are {', '.join(names)}")
 
 
 def main(argv: list[str] | None = None) -> None:
     commands = _commands()
     try:
+        check_subcommand(sys.argv[1:] if argv is None else list(argv), list(commands))
         args = tyro.extras.subcommand_cli_from_dict(
             {name: cls for name, (_, cls) in commands.items()}, args=argv, prog="fasa", description=__doc__
         )
