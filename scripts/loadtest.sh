@@ -10,6 +10,8 @@
 # act_horizon = 8 control steps at 20 Hz, 2.5 requests per second (RATE). Run it on an otherwise idle
 # machine: the latencies are the point. Every variable below can be set from the environment, e.g. a
 # smoke run: OUT=/tmp/serve-smoke MODES=fasa BATCHES=32 CLIENTS=2 DURATION=3 bash scripts/loadtest.sh
+# ENGINES="traced onnxruntime" runs each configuration under each denoiser engine (`fasa serve --engine`); a
+# configuration under another engine than traced is labelled MODE-batchN-ENGINE.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}
@@ -25,6 +27,7 @@ THREADS=${THREADS:-2}
 BUDGET_MS=${BUDGET_MS:-200}
 PORT=${PORT:-8765}
 OUT=${OUT:-results/serve}
+ENGINES=${ENGINES:-traced}
 
 wait_healthy() {
   for _ in $(seq 1 600); do
@@ -39,10 +42,12 @@ wait_healthy() {
 
 for mode in $MODES; do
   for batch in $BATCHES; do
+   for engine in $ENGINES; do
     label="$mode-batch$batch"
+    [ "$engine" = traced ] || label="$label-$engine"
     mkdir -p "$OUT/$label"
     "$FASA" serve --policy "$POLICY" --sampler ddim --base-steps 16 --mode "$mode" --max-batch "$batch" \
-      --threads "$THREADS" --port "$PORT" > "$OUT/$label/serve.log" 2>&1 &
+      --threads "$THREADS" --port "$PORT" --engine "$engine" > "$OUT/$label/serve.log" 2>&1 &
     server=$!
     trap 'kill $server 2>/dev/null || true' EXIT
     wait_healthy "$server"
@@ -54,6 +59,7 @@ for mode in $MODES; do
     wait "$server" 2>/dev/null || true
     trap - EXIT
     rm -f "$OUT/$label/serve.log"
+   done
   done
 done
 "$PYTHON" -c "import sys; from fasa.serve.loadtest import summarize_results; summarize_results(sys.argv[1], float(sys.argv[2]))" \

@@ -150,3 +150,71 @@ def test_repeated_timesteps_are_refused_not_turned_into_nan():
     scheduler = make_scheduler("dpm", timestep_spacing="linspace", **COMMON)
     with pytest.raises(ValueError, match="repeats timesteps"):
         DiffusersSampler(scheduler).sample(TinyDenoiser(), SHAPE, 100)
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return torch.equal(a.isnan(), b.isnan()) and torch.equal(torch.nan_to_num(a), torch.nan_to_num(b))
+
+
+@pytest.mark.parametrize("bound", [1.0, 0.5, 1.5, 3.0])
+@pytest.mark.parametrize("ratio", [0.995, 0.9, 0.5])
+def test_thresholding_without_quantile_equals_diffusers_bit_for_bit(bound, ratio):
+    """DPM-Solver++'s dynamic thresholding without torch.quantile: diffusers' result, NaN and inf included."""
+    from diffusers import DPMSolverMultistepScheduler
+
+    from fasa.sampling import fast_threshold_dpm_class
+
+    config = dict(num_train_timesteps=100, thresholding=True, sample_max_value=bound, dynamic_thresholding_ratio=ratio)
+    theirs, ours = DPMSolverMultistepScheduler(**config), fast_threshold_dpm_class()(**config)
+    gen = torch.Generator().manual_seed(0)
+    for trial in range(150):
+        batch, horizon, dims = 1 + trial % 4, (16, 8, 32)[trial % 3], (4, 7, 2)[trial % 3]
+        x0 = torch.randn(batch, horizon, dims, generator=gen) * (0.2 + 3 * float(torch.rand(1, generator=gen)))
+        if trial % 7 == 0:
+            x0[0, 1, 0] = float("nan")  # diffusers' quantile is NaN: the whole sample turns NaN
+        if trial % 5 == 0:
+            x0[-1, 2, 1] = float("inf")  # an infinity reaches the interpolated order statistics
+        if trial % 11 == 0:
+            x0[-1, 3, 1] = float("-inf")
+        if trial % 13 == 0:
+            x0[0] = x0[0].round()  # ties between order statistics
+        if trial % 17 == 0:
+            x0 = x0.double()
+        assert _same(ours._threshold_sample(x0.clone()), theirs._threshold_sample(x0.clone())), trial
+    assert type(make_scheduler("dpm", **config)) is fast_threshold_dpm_class()
+    assert type(make_scheduler("dpm")) is DPMSolverMultistepScheduler  # no thresholding: diffusers' own
+
+
+@pytest.mark.parametrize("num_steps", [1, 2, 5, 10])
+def test_thresholded_dpm_sampling_equals_diffusers_own_scheduler(num_steps):
+    from diffusers import DPMSolverMultistepScheduler
+
+    config = dict(
+        num_train_timesteps=100,
+        beta_schedule="squaredcos_cap_v2",
+        thresholding=True,
+        sample_max_value=1.0,
+        timestep_spacing="trailing",
+    )
+    ours = DiffusersSampler(make_scheduler("dpm", **config))
+    theirs = DiffusersSampler(DPMSolverMultistepScheduler(**config))
+    assert ours.scheduler_class is not theirs.scheduler_class
+
+    def denoiser(x, t, c):
+        return torch.sin(3 * x + 0.01 * torch.as_tensor(t, dtype=torch.float32)) * 1.5
+
+    samples = [
+        sampler.sample(denoiser, (2, 16, 4), num_steps, generator=torch.Generator().manual_seed(7))
+        for sampler in (ours, theirs)
+    ]
+    assert torch.equal(samples[0], samples[1])
+
+
+def test_a_cpu_generator_gives_the_same_noise_on_any_device():
+    from fasa.sampling import initial_noise
+
+    device = "cuda" if torch.cuda.is_available() else "meta"
+    noise = initial_noise((2, 3), torch.Generator().manual_seed(4), device=device)
+    assert noise.device.type == device and noise.shape == (2, 3)
+    if device == "cuda":
+        assert torch.equal(noise.cpu(), initial_noise((2, 3), torch.Generator().manual_seed(4)))

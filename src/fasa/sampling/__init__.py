@@ -20,8 +20,8 @@ if TYPE_CHECKING:
         Denoiser,
         DiffusersSampler,
         FlowMatchingSampler,
-        fixed_bound_dpm_class,
-        fixed_bound_threshold,
+        dynamic_threshold,
+        fast_threshold_dpm_class,
         initial_noise,
         make_scheduler,
     )
@@ -31,8 +31,8 @@ __all__ = [
     "Denoiser",
     "DiffusersSampler",
     "FlowMatchingSampler",
-    "fixed_bound_dpm_class",
-    "fixed_bound_threshold",
+    "dynamic_threshold",
+    "fast_threshold_dpm_class",
     "initial_noise",
     "make_scheduler",
 ]

@@ -33,6 +33,7 @@ import io
 import json
 import logging
 import os
+import re
 import statistics
 import sys
 import threading
@@ -471,8 +472,11 @@ def _openvino(module: nn.Module, signature: DenoiserSignature, threads: int, dev
 
 
 def _first_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {text[0] if text else ''}"
+    """The root cause's first line, without terminal colours (an exporter wraps the reason in its own errors)."""
+    while error.__cause__ is not None:
+        error = error.__cause__
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error)).strip().splitlines()
+    return f"{type(error).__name__}: {text[0] if text else ''}"[:300]
 
 
 def _torch(name: str, module: nn.Module, signature: DenoiserSignature, device: str) -> Engine:

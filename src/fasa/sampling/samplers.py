@@ -41,51 +41,62 @@ def make_scheduler(name: str, **config: Any):
         # diffusers' default "linspace" spacing repeats a timestep at some step counts (e.g.
         # 100 of 100), and DPM-Solver divides by the zero step between them; "trailing" never repeats.
         config.setdefault("timestep_spacing", "trailing")
-        if config.get("thresholding") and config.get("sample_max_value", 1.0) <= 1.0:
-            return fixed_bound_dpm_class()(**config)
+        if config.get("thresholding"):
+            return fast_threshold_dpm_class()(**config)
     return classes[name](**config)
 
 
-def fixed_bound_threshold(sample: torch.Tensor, bound: float) -> torch.Tensor:
-    """diffusers' dynamic thresholding where its bound is fixed: ``sample_max_value`` <= 1.
+def dynamic_threshold(sample: torch.Tensor, ratio: float, bound: float) -> torch.Tensor:
+    """diffusers' dynamic thresholding (``_threshold_sample``) without ``torch.quantile``'s full sort.
 
-    diffusers clamps the per-sample quantile of |x0| into [1, sample_max_value]; with
-    sample_max_value <= 1 that interval is the one point ``bound`` for every finite quantile, so
-    the quantile (a sort per sample, most of a DPM-Solver++ step) decides nothing. It still
-    decides NaN: a sample holding a NaN has a NaN quantile, which turns the whole sample NaN,
-    and this keeps that. Same operations on the same values after that, so the result is the
-    same bit for bit (tests/test_sampling.py checks it against diffusers).
+    diffusers takes each sample's ``ratio`` quantile of |x0|, clamps it into [1, ``bound``] and
+    divides the clamped sample by it. The quantile is a linear interpolation between two order
+    statistics just below the top (ranks floor and ceil of ``ratio * (n - 1)``), so a top-k of a few
+    values gives the same two numbers, interpolated by the same ``torch.lerp`` in the same dtype.
+    Where ``bound`` <= 1 the clamp fixes the divisor at ``bound`` for every finite or infinite
+    quantile, and a sample without an infinity needs no order statistic at all: only a NaN, which
+    makes the quantile NaN, still decides, and turns the whole sample NaN as in diffusers. Same
+    values bit for bit (tests/test_sampling.py checks it against diffusers, NaN and inf included).
     """
     dtype = sample.dtype
     batch, channels, *rest = sample.shape
     if dtype not in (torch.float32, torch.float64):
-        sample = sample.float()
+        sample = sample.float()  # as diffusers: quantile and clamp want float32 or float64
     flat = sample.reshape(batch, -1)
-    s = torch.full((batch, 1), float(bound), dtype=flat.dtype, device=flat.device)
-    s = torch.where(flat.isnan().any(dim=1, keepdim=True), torch.full_like(s, float("nan")), s)
+    nan_rows = flat.isnan().any(dim=1)
+    if bound <= 1.0 and not bool(flat.isinf().any()):
+        quantile = torch.full((batch,), float(bound), dtype=flat.dtype, device=flat.device)
+    else:
+        n = flat.shape[1]
+        rank = torch.tensor(ratio, dtype=flat.dtype, device=flat.device) * (n - 1)
+        below, above = int(rank.floor()), int(rank.ceil())
+        top = torch.topk(flat.abs(), n - below, dim=1).values  # descending: rank r is column n - 1 - r
+        low, high = top[:, n - 1 - below], top[:, n - 1 - above]
+        quantile = torch.lerp(low, high, (rank - below).expand_as(low))
+    quantile = torch.where(nan_rows, torch.full_like(quantile, float("nan")), quantile)
+    s = torch.clamp(quantile, min=1, max=bound).unsqueeze(1)
     flat = torch.clamp(flat, -s, s) / s
     return flat.reshape(batch, channels, *rest).to(dtype)
 
 
-_FIXED_BOUND_DPM: type | None = None
+_FAST_DPM: type | None = None
 
 
-def fixed_bound_dpm_class() -> type:
-    """DPM-Solver++ (diffusers' DPMSolverMultistepScheduler) thresholding with :func:`fixed_bound_threshold`."""
-    global _FIXED_BOUND_DPM
-    if _FIXED_BOUND_DPM is None:
+def fast_threshold_dpm_class() -> type:
+    """DPM-Solver++ (diffusers' DPMSolverMultistepScheduler) thresholding with :func:`dynamic_threshold`."""
+    global _FAST_DPM
+    if _FAST_DPM is None:
         from diffusers import DPMSolverMultistepScheduler
 
-        class FixedBoundDPMSolverMultistepScheduler(DPMSolverMultistepScheduler):
-            """DPMSolverMultistepScheduler whose thresholding skips the quantile its fixed bound ignores."""
+        class FastThresholdDPMSolverMultistepScheduler(DPMSolverMultistepScheduler):
+            """DPMSolverMultistepScheduler whose thresholding finds its quantile without a full sort."""
 
             def _threshold_sample(self, sample: torch.Tensor) -> torch.Tensor:
-                if self.config.sample_max_value > 1.0:  # a config changed after construction: diffusers' own
-                    return super()._threshold_sample(sample)
-                return fixed_bound_threshold(sample, self.config.sample_max_value)
+                config = self.config
+                return dynamic_threshold(sample, config.dynamic_thresholding_ratio, config.sample_max_value)
 
-        _FIXED_BOUND_DPM = FixedBoundDPMSolverMultistepScheduler
-    return _FIXED_BOUND_DPM
+        _FAST_DPM = FastThresholdDPMSolverMultistepScheduler
+    return _FAST_DPM
 
 
 def initial_noise(
