@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+from importlib import resources
 from pathlib import Path
 
 import pytest
@@ -367,7 +368,7 @@ def test_the_shipped_paper_rows_load_from_the_data_file():
 
 
 def _rows_file(tmp_path, **changes):
-    data = json.loads((Path(__file__).parents[1] / "src/fasa/reporting" / PAPER_ROWS_FILE).read_text())
+    data = json.loads(resources.files("fasa.reporting").joinpath(PAPER_ROWS_FILE).read_text())  # the shipped one
     row = {**data["rows"]["dpm"], **changes}
     data["rows"]["dpm"] = {k: v for k, v in row.items() if v != "DROP"}
     path = tmp_path / "rows.json"
