@@ -156,23 +156,17 @@ class CalibrateArgs:
     def _own_sampling(self) -> None:
         """--policy-format python: --sampler (default: its own, where it has no use_sampler) and --base-steps (default
         its own K) must name the policy's own unless it has use_sampler."""
-        from fasa.policies.formats import load_python_policy, policy_format
+        from fasa.policies.formats import load_python_policy, resolve_sampling, runs_as_is
 
         if self.policy is None:
             raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
-        policy = load_python_policy(str(self.policy))
-        own = policy_format("python").own_sampling(str(self.policy))
-        switchable = callable(getattr(policy, "use_sampler", None))
-        if not switchable and self.sampler == CalibrateArgs.__dataclass_fields__["sampler"].default:
-            object.__setattr__(self, "sampler", own[0])
-        if self.base_steps is None and self.sampler == own[0]:
-            object.__setattr__(self, "base_steps", own[1])
-        if (self.sampler, self.base_steps) != own and not switchable:
-            raise UsageError(
-                f"--sampler {self.sampler} --base-steps {self.base_steps}: {self.policy} samples with {own[0]} "
-                f"K={own[1]} and has no use_sampler to change that"
-            )
-        if not callable(getattr(policy, "use_engine", None)):
+        fixed = not callable(getattr(load_python_policy(str(self.policy)), "use_sampler", None))
+        default = CalibrateArgs.__dataclass_fields__["sampler"].default  # ddim: a name this policy may not have
+        asked = None if fixed and self.sampler == default else self.sampler
+        sampler, base_steps = resolve_sampling(str(self.policy), asked, self.base_steps)
+        object.__setattr__(self, "sampler", sampler)
+        object.__setattr__(self, "base_steps", base_steps)
+        if runs_as_is(str(self.policy)):
             object.__setattr__(self, "engine", "eager")  # it runs as it is
 
     def _recorded_task(self) -> str | None:

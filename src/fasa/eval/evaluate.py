@@ -22,9 +22,10 @@ from fasa.errors import UsageError
 from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
 from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
-from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS, SAMPLERS, DiffusionPolicyConfig
+from fasa.policies.diffusion_policy.configuration import SAMPLERS
+from fasa.policies.formats import FORMATS, check_sampler, own_sampling, policy_config, policy_format
 
-POLICY_FORMATS = ("fasa", "lerobot")
+POLICY_FORMATS = tuple(FORMATS)
 
 
 def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
@@ -33,40 +34,6 @@ def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
     if own is not None and own[0] == sampler:
         return own[1]
     return 100 if sampler == "ddpm" else 16
-
-
-def policy_config(folder: Path) -> DiffusionPolicyConfig:
-    """The config of the checkpoint in ``folder`` (read without torch), or a UsageError naming the folder."""
-    from fasa.io import read_json_object
-
-    meta = read_json_object(Path(folder) / "config.json")
-    if "policy" not in meta or "config" not in meta:
-        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
-    try:
-        return DiffusionPolicyConfig.from_dict(meta["config"])
-    except (TypeError, ValueError) as error:
-        raise UsageError(f"{folder}/config.json: invalid policy config ({error})") from None
-
-
-def own_sampling(folder: Path) -> tuple[str, int] | None:
-    """The sampler and K a checkpoint names as its own baseline, or None where its config cannot be read
-    (the command then reports the folder when it loads it)."""
-    try:
-        config = policy_config(folder)
-    except Exception:
-        return None
-    return config.sampler, config.num_inference_steps
-
-
-def check_sampler(folder: Path, config: DiffusionPolicyConfig, sampler: str) -> None:
-    """Refuse a sampler the policy's objective does not take (a diffusers scheduler for a flow
-    policy, euler for a diffusion one) in one line, before anything runs."""
-    kind = OBJECTIVE_KINDS.get(config.objective)
-    if kind is not None and sampler not in kind.samplers:
-        raise UsageError(
-            f"--sampler {sampler}: {folder} is a {config.objective} policy, which samples with "
-            f"{', '.join(kind.samplers)}"
-        )
 
 
 @dataclass(frozen=True)
@@ -97,7 +64,9 @@ class EvalArgs:
     pretrained_model folder: config.json, model.safetensors, the processor files; --policy required), trained on
     `fasa export-lerobot` data; it runs wrapped in fasa.adapters.lerobot.FASALeRobotPolicy with LeRobot's own
     pre/postprocessor, sampler ddpm or ddim (LeRobot's noise_scheduler_type) at --base-steps, eagerly, in the same
-    harness. Needs LeRobot's venv with ManiSkill3 (`make lerobot-sim`; .venv-lerobot/bin/fasa eval ...)."""
+    harness. Needs LeRobot's venv with ManiSkill3 (`make lerobot-sim`; .venv-lerobot/bin/fasa eval ...). python: your
+    own FASAPolicy, --policy MODULE:FACTORY or path/to/file.py:FACTORY (the factory is called with no arguments); it
+    samples with its own sampler and K unless it has use_sampler, on its own engine unless it has use_engine."""
     workers: int = 1
     """Episodes run at once, one worker each (a process, or a Ray actor; with processes no more than the
     machine's cores)."""
@@ -152,16 +121,17 @@ class EvalArgs:
                 object.__setattr__(self, "modes", (*self.modes, f"{SCHEDULE_PREFIX}{self.schedule}"))
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.policy_format not in POLICY_FORMATS:
-            raise UsageError(f"--policy-format must be one of {POLICY_FORMATS}, got {self.policy_format!r}")
+        policy_format(self.policy_format, "fasa eval")
         if self.policy_format == "lerobot":
             self._check_lerobot()
+        if policy_format(self.policy_format).fixed_sampling:
+            self._check_fixed_sampling()
         if self.server is not None:  # the server's sampler, K and mode are the run's
             self._check_server()
         own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
         if self.sampler is None:
             object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
-        if self.sampler not in SAMPLERS:
+        if self.sampler not in SAMPLERS and not policy_format(self.policy_format).fixed_sampling:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.base_steps is None:
             object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
@@ -217,6 +187,23 @@ class EvalArgs:
         if self.trace:
             raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
         object.__setattr__(self, "trace", False)
+
+    def _check_fixed_sampling(self) -> None:
+        """--policy-format python: the policy's own sampler and K by default; others only through its use_sampler,
+        another engine only through its use_engine."""
+        from fasa.policies.formats import resolve_sampling, runs_as_is
+
+        if self.policy is None:
+            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
+        sampler, base_steps = resolve_sampling(str(self.policy), self.sampler, self.base_steps)
+        object.__setattr__(self, "sampler", sampler)
+        object.__setattr__(self, "base_steps", base_steps)
+        if runs_as_is(str(self.policy)):
+            if self.engine not in (None, "eager") or self.trace or self.device != "cpu":
+                raise UsageError(
+                    f"--engine/--trace/--device: {self.policy} has no use_engine; it runs as it is (eager, here)"
+                )
+            object.__setattr__(self, "trace", False)
 
     def _check_server(self) -> None:
         """--server: read the server's metadata map; a UsageError names what disagrees with the request."""
@@ -319,6 +306,13 @@ def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
 
         config = read_config(args.policy_dir)
         return {"fasa_stats": read_stats(args.policy_dir), "lerobot_config": config}, config["num_train_timesteps"]
+    if args.policy_format == "python":  # the policy's own members (fasa.runtime.POLICY_DEFAULTS); K unbounded
+        from fasa.policies.formats import load_python_policy
+        from fasa.runtime import policy_option
+
+        policy = load_python_policy(str(args.policy_dir))
+        image_size = policy_option(policy, "image_size") if policy_option(policy, "uses_images") else None
+        return {"fasa_stats": policy_option(policy, "fasa_stats"), "config": {"image_size": image_size}}, None
     from fasa.paths import require_policy, where_looked
 
     folder = require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task))

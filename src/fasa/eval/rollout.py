@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fasa.envs.base import EnvAdapter
-from fasa.runtime import FASARuntime
+from fasa.runtime import FASARuntime, policy_option
 
 
 def _stack(frames, uses_images: bool):
@@ -106,8 +106,8 @@ def run_episode(
     import torch
 
     policy = runtime.policy
-    horizon = policy.config.obs_horizon
-    uses_images = getattr(policy.config, "uses_images", False)
+    horizon = policy_option(policy, "obs_horizon")  # FASAPolicy's optional members, with the harness's defaults
+    uses_images = policy_option(policy, "uses_images")
     env = as_adapter(env, uses_images)
     first = env.reset(seed)
     frames = deque([first] * horizon, maxlen=horizon)

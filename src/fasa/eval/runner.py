@@ -56,32 +56,35 @@ def init_worker(setup: WorkerSetup) -> None:
     import torch
 
     from fasa.envs.registry import make_adapter
-    from fasa.policies.diffusion_policy import DiffusionPolicy
+    from fasa.policies.formats import policy_format, prepare_engine
+    from fasa.runtime import policy_option
 
     torch.set_num_threads(setup.threads)
     if setup.server is not None:
         _init_remote_worker(setup)
         return
     _WORKER.pop("remote", None)
-    if setup.policy_format == "lerobot":  # LeRobot's own policy and processors (fasa.adapters.lerobot_eval)
-        from fasa.adapters.lerobot_eval import load_policy
-
-        _WORKER.update(lerobot=load_policy(setup.policy, setup.sampler, setup.base_steps))
+    entry = policy_format(setup.policy_format)
+    loaded = entry.load(setup.policy, setup.sampler, setup.base_steps)
+    if entry.run_episode is not None:  # a policy in its own episode loop (LeRobot's, with its processors)
         env = make_adapter(setup.task, obs_mode="state", max_episode_steps=setup.max_episode_steps)
-        _WORKER.update(policy=None, env=env)
+        _WORKER.update(policy=None, foreign=(entry.run_episode, loaded), env=env)
         return
-    _WORKER.pop("lerobot", None)
-    policy = DiffusionPolicy.load(setup.policy)
-    policy.use_sampler(setup.sampler, setup.base_steps)
+    _WORKER.pop("foreign", None)
+    policy = loaded
     if setup.engine is not None or setup.device != "cpu":
-        policy.use_engine(setup.engine or ("traced" if setup.trace else "eager"), setup.device)
+        prepare_engine(policy, setup.engine or ("traced" if setup.trace else "eager"), setup.device, setup.policy)
     elif setup.trace:
         policy.trace_for_inference()
-    c = policy.config
-    options = {"onehot_tasks": c.tasks} if c.task_embedding == "onehot" else {}  # a multi-task policy's condition
-    obs_mode = "rgb" if c.uses_images else "state"
+    tasks = policy_option(policy, "onehot_tasks")
+    options = {"onehot_tasks": tasks} if tasks else {}  # a multi-task policy's condition
+    images = policy_option(policy, "uses_images")
     env = make_adapter(
-        setup.task, obs_mode=obs_mode, image_size=c.image_size, max_episode_steps=setup.max_episode_steps, **options
+        setup.task,
+        obs_mode="rgb" if images else "state",
+        image_size=policy_option(policy, "image_size") if images else None,
+        max_episode_steps=setup.max_episode_steps,
+        **options,
     )
     _WORKER.update(policy=policy, env=env)
 
@@ -102,7 +105,7 @@ def _init_remote_worker(setup: WorkerSetup) -> None:
         max_episode_steps=setup.max_episode_steps,
         **options,
     )
-    _WORKER.pop("lerobot", None)
+    _WORKER.pop("foreign", None)
     _WORKER.update(policy=None, remote=RemoteRuntime(client), engine=meta.get("engine", "eager"), env=env)
 
 
@@ -113,7 +116,7 @@ def _round_floats(values: list, digits: int = 4) -> list:
 def run_job(job: dict) -> dict:
     """One episode of one mode: ``job`` has mode, episode, seed, config (a FASAConfig dict), static_steps."""
     from fasa.eval.rollout import run_episode
-    from fasa.runtime import FASARuntime
+    from fasa.runtime import FASARuntime, policy_option
 
     policy = _WORKER["policy"]
     config = FASAConfig.from_dict(job["config"])
@@ -121,18 +124,15 @@ def run_job(job: dict) -> dict:
     if remote is not None:  # every request through the server; the same seeds as in-process
         remote.replies.clear()
         record = run_episode(remote, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
-    elif _WORKER.get("lerobot") is not None:
-        from fasa.adapters.lerobot_eval import run_episode as run_lerobot_episode
-
-        record = run_lerobot_episode(
-            _WORKER["lerobot"], config, _WORKER["env"], job["seed"], use_force=config.w_force > 0
-        )
+    elif _WORKER.get("foreign") is not None:  # the format's own episode loop (fasa.policies.formats)
+        episode, loaded = _WORKER["foreign"]
+        record = episode(loaded, config, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     else:
         record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
-    line["traced"] = policy.traced if policy is not None else False
-    line["engine"] = policy.engine if policy is not None else "eager"
+    line["engine"] = policy_option(policy, "engine") if policy is not None else "eager"
+    line["traced"] = line["engine"] == "traced"
     if remote is not None:  # latency_ms is the round trip; the server's own times beside it
         line["engine"] = _WORKER["engine"]
         line["traced"] = line["engine"] == "traced"

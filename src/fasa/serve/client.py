@@ -110,10 +110,9 @@ class RemoteRuntime:
         self.client = client
         meta = client.get_server_metadata()
         state = meta["observation"]["state"]["shape"]
-        # what run_episode reads of the policy: its observation horizon and whether it takes frames
-        self.policy = SimpleNamespace(
-            config=SimpleNamespace(obs_horizon=int(state[0]), uses_images="rgb" in meta["observation"])
-        )
+        # what run_episode reads of the policy (FASAPolicy's optional members): its observation horizon and
+        # whether it takes frames
+        self.policy = SimpleNamespace(obs_horizon=int(state[0]), uses_images="rgb" in meta["observation"])
         self._reset = True
         self.replies: list[dict] = []
 

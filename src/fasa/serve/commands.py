@@ -44,7 +44,11 @@ class ServeArgs:
     """
 
     policy: Path
-    """Checkpoint folder (model.safetensors + config.json), e.g. checkpoints/PickCube-v1."""
+    """Checkpoint folder (model.safetensors + config.json), e.g. checkpoints/PickCube-v1; with --policy-format python,
+    MODULE:FACTORY or path/to/file.py:FACTORY."""
+    policy_format: str = "fasa"
+    """fasa: a checkpoint of this project. python: your own FASAPolicy, made by FACTORY() (no arguments); served on its
+    own sampler and K unless it has use_sampler, batched where it has batching(), else one request at a time."""
     sampler: str | None = None
     """ddim, ddpm, dpm (DPM-Solver++) or euler (a flow policy's); default ddim, or the policy's own where
     its objective has no ddim (a flow policy: euler)."""
@@ -100,7 +104,9 @@ class ServeArgs:
         from fasa.eval.evaluate import SAMPLERS, default_base_steps, policy_config
         from fasa.eval.modes import parse_mode
         from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
+        from fasa.policies.formats import policy_format
 
+        fixed = policy_format(self.policy_format, "fasa serve", ("fasa", "python")).fixed_sampling
         if self.schedule is not None:  # the tuned schedule's mode, sampler and K (checked below)
             from fasa.tuning.schedule import read_schedule
 
@@ -108,15 +114,17 @@ class ServeArgs:
             object.__setattr__(self, "mode", f"schedule:{self.schedule}")
             object.__setattr__(self, "sampler", self.sampler or tuned.sampler)
             object.__setattr__(self, "base_steps", self.base_steps or tuned.base_steps)
+        if fixed:
+            self._own_sampling()
         try:
-            config = policy_config(self.policy)
+            config = policy_config(self.policy) if not fixed else None
         except Exception:
             config = None  # load_service names what is wrong with the folder
         if self.sampler is None:
             # the protocol's default is ddim; a policy whose objective has none (flow) samples with its own
             takes_ddim = config is None or "ddim" in OBJECTIVE_KINDS[config.objective].samplers
             object.__setattr__(self, "sampler", "ddim" if takes_ddim else config.sampler)
-        if self.sampler not in SAMPLERS:
+        if self.sampler not in SAMPLERS and not fixed:
             raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.base_steps is None:
             own = None if config is None else (config.sampler, config.num_inference_steps)
@@ -150,6 +158,23 @@ class ServeArgs:
             object.__setattr__(self, "api_key", read_api_key(self.api_key_file))
         if self.api_key is None and os.environ.get("FASA_API_KEY"):
             object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+
+    def _own_sampling(self) -> None:
+        """--policy-format python: the policy's own sampler and K unless given (others need its use_sampler), and
+        an engine other than eager only through its use_engine."""
+        from fasa.policies.formats import resolve_sampling, runs_as_is
+
+        sampler, base_steps = resolve_sampling(str(self.policy), self.sampler, self.base_steps)
+        object.__setattr__(self, "sampler", sampler)
+        object.__setattr__(self, "base_steps", base_steps)
+        if self.engine not in (None, "eager", "traced") and runs_as_is(str(self.policy)):
+            raise UsageError(f"--engine {self.engine}: {self.policy} has no use_engine; it runs as it is")
+
+
+def _batching_text(service, max_batch: int) -> str:
+    if service.batch is None:
+        return "one request at a time (the policy has no batching())"
+    return f"batching up to {max_batch}" if max_batch > 1 else "no batching"
 
 
 def read_api_key(path: Path) -> str:
@@ -217,6 +242,7 @@ def serve(args: ServeArgs) -> None:
         print(f"fasa serve: loading {args.policy} ({args.sampler} K={args.base_steps}, mode {args.mode})", flush=True)
         import torch
 
+        from fasa.runtime import policy_option
         from fasa.serve.server import PolicyServer, load_service
 
         if args.threads is not None:
@@ -229,16 +255,20 @@ def serve(args: ServeArgs) -> None:
             max_batch=args.max_batch,
             trace=args.trace and args.engine in (None, "traced"),
             warm_up=args.engine in (None, "traced", "eager"),
+            policy_format=args.policy_format,
         )
         if args.engine not in (None, "traced", "eager"):
             from fasa.serve.batching import use_engine
 
-            use_engine(service.batch, service.policy, args.engine)
+            if service.batch is not None:
+                use_engine(service.batch, service.policy, args.engine)
+            else:  # the unbatched path samples through the policy's own generate
+                service.policy.use_engine(args.engine, "cpu")
             service.warm_up()  # also where auto measures its batch sizes
-            print(f"fasa serve: denoiser engine {service.policy.engine}", flush=True)
+            print(f"fasa serve: denoiser engine {policy_option(service.policy, 'engine')}", flush=True)
         print(
             f"fasa serve: {service.name} on {args.sampler} K={args.base_steps}, mode {args.mode}, "
-            f"{'batching up to ' + str(args.max_batch) if args.max_batch > 1 else 'no batching'}, "
+            f"{_batching_text(service, args.max_batch)}, "
             f"{'API key required' if args.api_key else 'no API key'}; at most {args.max_connections} connections, "
             f"{args.max_buffered_bytes} unread bytes in all, {args.assembly_timeout:g} s per message",
             flush=True,

@@ -207,12 +207,18 @@ def _msgpack_problem(data: bytes, error: Exception) -> str:
 class ArraySpec:
     """An array a request must hold: its shape and dtype."""
 
-    shape: tuple[int, ...]
+    shape: tuple[int | None, ...]
+    """None: any length along that axis (a policy that does not say its state's length checks it itself)."""
     dtype: str
     """A numpy dtype name (``float32``, ``uint8``)."""
 
     def describe(self) -> str:
-        return f"{self.dtype} array of shape {list(self.shape)}"
+        return f"{self.dtype} array of shape {['any' if n is None else n for n in self.shape]}"
+
+    def fits(self, shape: tuple[int, ...]) -> bool:
+        if len(shape) != len(self.shape):
+            return False
+        return all(n is None or n == m for n, m in zip(self.shape, shape, strict=True))
 
     def to_dict(self) -> dict:
         return {"shape": list(self.shape), "dtype": self.dtype}
@@ -252,7 +258,7 @@ def _describe(value: Any) -> str:
 
 
 def _check_array(key: str, value: Any, spec: ArraySpec) -> np.ndarray:
-    if not isinstance(value, np.ndarray) or value.dtype != np.dtype(spec.dtype) or value.shape != spec.shape:
+    if not isinstance(value, np.ndarray) or value.dtype != np.dtype(spec.dtype) or not spec.fits(value.shape):
         raise ProtocolError(f"{key}: expected a {spec.describe()}, got {_describe(value)}")
     return value
 

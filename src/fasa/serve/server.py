@@ -46,7 +46,7 @@ from websockets.http11 import Request as HttpRequest
 from websockets.protocol import OPEN
 
 from fasa.config import FASAConfig
-from fasa.runtime import FASARuntime
+from fasa.runtime import ActionResult, FASARuntime, policy_batching, policy_option
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
@@ -70,14 +70,17 @@ logger = logging.getLogger("fasa.serve")
 
 
 def request_spec(policy: Any) -> RequestSpec:
-    """The observation keys of a DiffusionPolicy's requests: ``state``, and ``rgb`` for a camera policy."""
-    c = policy.config
-    observation = {"state": ArraySpec((c.obs_horizon, c.obs_dim), "float32")}
-    if c.uses_images:
-        observation["rgb"] = ArraySpec((c.obs_horizon, c.image_size, c.image_size, 3), "uint8")
+    """The observation keys of a policy's requests: ``state``, and ``rgb`` for a camera policy (FASAPolicy's optional
+    members: a policy without ``obs_dim`` takes a state of any length, which its encoder checks)."""
+    horizon, obs_dim = policy_option(policy, "obs_horizon"), policy_option(policy, "obs_dim")
+    observation = {"state": ArraySpec((horizon, obs_dim), "float32")}
+    if policy_option(policy, "uses_images"):
+        size = policy_option(policy, "image_size")
+        observation["rgb"] = ArraySpec((horizon, size, size, 3), "uint8")
     bounds = {}
-    normalizer = getattr(policy, "normalizer", None)
-    if normalizer is not None and tuple(normalizer.mean.shape) == (c.obs_dim,):
+    normalizer = getattr(policy, "normalizer", None)  # a DiffusionPolicy's: the states its statistics represent
+    shape = getattr(getattr(normalizer, "mean", None), "shape", None)
+    if hasattr(normalizer, "std") and obs_dim is not None and shape is not None and tuple(shape) == (obs_dim,):
         mean, std = normalizer.mean.numpy().astype(np.float64), normalizer.std.numpy().astype(np.float64)
         limit = np.finfo(np.float32).max
         low = np.clip(mean - STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
@@ -122,14 +125,17 @@ class PolicyService:
         self.use_force = use_force
         self.spec = request_spec(policy)
         FASARuntime(policy, config)  # refuses a config whose K is not the policy's, before anything starts
-        c = policy.config
-        kernel, denoiser = batching_for(
-            policy.sampler,
-            getattr(policy, "_traced", None) or policy.denoiser,
-            getattr(policy.objective, "timestep_dtype", None),
-        )
-        self.batch = ContinuousBatch(denoiser, kernel, (c.pred_horizon, c.act_dim), max_batch)
-        self.worker = BatchWorker(self.batch)
+        batching = policy_batching(policy)
+        self.batch: ContinuousBatch | None = None
+        """The continuous batcher of a policy with ``batching()``; None: one request at a time (SerialWorker)."""
+        self.finish = batching.finish if batching is not None else None
+        if batching is not None:
+            kernel, denoiser = batching_for(batching.sampler, batching.denoiser, batching.timestep_dtype)
+            self.batch = ContinuousBatch(denoiser, kernel, batching.sample_shape, max_batch)
+            self.worker: BatchWorker | SerialWorker = BatchWorker(self.batch)
+        else:
+            self.worker = SerialWorker()
+        self.action_shape = policy_option(policy, "action_shape")
         self._sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
         self._opened = 0
@@ -165,16 +171,22 @@ class PolicyService:
         """
         import torch
 
-        c = self.policy.config
+        if any(None in spec.shape for spec in self.spec.observation.values()):
+            return  # a policy without obs_dim: no observation to warm up with (its first request pays)
         observation = {key: np.zeros(spec.shape, spec.dtype) for key, spec in self.spec.observation.items()}
-        encoding = self.policy.encode(observation if c.uses_images else observation["state"])
+        if self.batch is None:  # the unbatched path: two whole requests, and the chunk's shape for the metadata
+            for _ in range(2):
+                actions = FASARuntime(self.policy, self.config).act(self._observation_of(observation)).actions
+            self.action_shape = tuple(np.shape(actions))
+            return
+        encoding = self.policy.encode(self._observation_of(observation))
         largest = min(batch_sizes, self.max_batch or batch_sizes)
         denoiser = self.batch.denoiser
         with torch.inference_mode():
             for size in range(1, largest + 1):
                 for _ in range(2):
                     denoiser(
-                        torch.zeros(size, c.pred_horizon, c.act_dim),
+                        torch.zeros(size, *self.batch.sample_shape),
                         torch.zeros(size, dtype=self.batch.kernel.timestep_dtype),
                         encoding.condition.repeat(size, 1),
                     )
@@ -183,7 +195,7 @@ class PolicyService:
         """The map a connection gets first."""
         from fasa import __version__
 
-        c = self.policy.config
+        tasks = policy_option(self.policy, "onehot_tasks")
         return {
             "server": "fasa",
             "fasa_version": __version__,
@@ -195,7 +207,7 @@ class PolicyService:
                 "reset": "bool: true at an episode's first request (resets this connection's controller)",
                 "seed": "int in [0, 2**64): this request's sampler noise",
             },
-            "action_shape": [c.act_horizon, c.act_dim],
+            "action_shape": list(self.action_shape) if self.action_shape is not None else None,
             "action_dtype": "float32",
             "base_steps": self.config.base_steps,
             "mode": self.mode,
@@ -203,16 +215,21 @@ class PolicyService:
             "max_batch": self.max_batch,
             "fasa_config": self.config.to_dict(),
             # what `fasa eval --server` records of the run and needs to build the task's env
-            "engine": getattr(self.policy, "engine", "eager"),
+            "engine": policy_option(self.policy, "engine"),
             "weights": self.weights,
-            "tasks": list(c.tasks) if getattr(c, "task_embedding", None) == "onehot" else None,
+            "tasks": list(tasks) if tasks else None,
+            "batching": self.batch is not None,
         }
 
     # -- one request --------------------------------------------------------------------
     def _observation(self, request: Request) -> Any:
-        if self.policy.config.uses_images:
-            return {"state": request.observation["state"], "rgb": request.observation["rgb"]}
-        return request.observation["state"]
+        return self._observation_of(request.observation)
+
+    def _observation_of(self, arrays: dict) -> Any:
+        """What the policy's ``encode`` takes: the state stack, or for a camera policy the state and frames."""
+        if policy_option(self.policy, "uses_images"):
+            return {"state": arrays["state"], "rgb": arrays["rgb"]}
+        return arrays["state"]
 
     def _prepare(self, session: Session, request: Request, seed: int):
         """The job's first half, on the batcher's thread: encode once, then the controller's decision."""
@@ -262,11 +279,13 @@ class PolicyService:
         if not self.worker.alive:
             raise RuntimeError("the batching worker has stopped; restart the server")
         seed = request.seed if request.seed is not None else secrets.randbits(63)
+        if self.batch is None:
+            return await self._infer_alone(session, request, seed, closed)
         received = time.perf_counter()
         first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
         context = first.context
         decision = context["decision"]
-        actions = self.policy.chunk_actions(first.sample)
+        actions = self.finish(first.sample)
         steps, retried, results = decision.steps, False, [first]
         if not np.isfinite(actions).all():
             # as FASARuntime.act: once more at max_steps from the same noise, then give up
@@ -275,7 +294,7 @@ class PolicyService:
                 self.worker.submit(self._retry(context["encoding"].condition, steps, seed)), closed
             )
             results.append(again)
-            actions = self.policy.chunk_actions(again.sample)
+            actions = self.finish(again.sample)
             if not np.isfinite(actions).all():
                 raise FloatingPointError(
                     f"request {context['request']} since reset sampled non-finite actions at {decision.steps} "
@@ -285,34 +304,123 @@ class PolicyService:
         denoise_ms = sum(result.denoise_ms for result in results)
         queue_ms = sum(result.queue_ms for result in results)
         infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
-        return {
-            "actions": np.ascontiguousarray(actions, dtype=np.float32),
-            "fasa": {
-                "steps": int(steps),
-                "fallback": bool(decision.fallback),
-                "s_min": float(decision.s_min),
-                "s_max": float(decision.s_max),
-                "alpha": float(decision.alpha),
-                "motion_index": float(decision.motion_index),
-                "delta_vision": _number(decision.delta_vision),
-                "delta_force": _number(decision.delta_force),
-                "s_opt": float(decision.s_opt),
-                "decided_steps": int(decision.steps),
-                "retried": retried,
-                "request": context["request"],
-                "seed": seed,
-            },
-            "server_timing": {
-                "infer_ms": infer_ms,
-                "queue_ms": queue_ms,
-                "encode_ms": context["encode_ms"],
-                "controller_ms": context["controller_ms"],
-                "denoise_ms": denoise_ms,
-                "batch_mean": float(np.mean(sizes)) if sizes else math.nan,
-                "batch_max": max(sizes, default=0),
-                "denoiser_calls": len(sizes),
-            },
+        timing = {
+            "encode_ms": context["encode_ms"],
+            "controller_ms": context["controller_ms"],
+            "denoise_ms": denoise_ms,
         }
+        return _reply(actions, decision, steps, retried, context["request"], seed, infer_ms, queue_ms, timing, sizes)
+
+    async def _infer_alone(self, session: Session, request: Request, seed: int, closed: asyncio.Future | None) -> dict:
+        """One request of a policy without ``batching()``: the whole of ``FASARuntime.act`` on the worker's thread
+        (encode, decide, ``generate``, the retry at max_steps), one request at a time."""
+        import torch
+
+        runtime = session.runtime
+        received = time.perf_counter()
+
+        def act() -> tuple[float, int, ActionResult]:
+            started = time.perf_counter()
+            if request.reset:
+                runtime.reset()
+            index = runtime.requests
+            force = request.force if self.use_force else None
+            generator = torch.Generator().manual_seed(seed)
+            return started, index, runtime.act(self._observation(request), force, generator=generator)
+
+        started, index, result = await self._await(self.worker.submit(act), closed)
+        queue_ms = (started - received) * 1e3
+        infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
+        t = result.timing_ms
+        timing = {"encode_ms": t["encode"], "controller_ms": t["controller"], "denoise_ms": t["denoise"] + t["retry"]}
+        calls = result.decision.steps + (result.steps if result.retried else 0)
+        return _reply(
+            result.actions,
+            result.decision,
+            result.steps,
+            result.retried,
+            index,
+            seed,
+            infer_ms,
+            queue_ms,
+            timing,
+            [1] * int(calls),
+        )
+
+
+class SerialWorker:
+    """The unbatched path: one thread runs each submitted function in arrival order (all of a policy's torch work on
+    one thread, as the batcher does), for a policy that offers no ``batching()``."""
+
+    def __init__(self, name: str = "fasa-serial") -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._closed = False
+
+    def submit(self, work: Any) -> _SerialJob:
+        if self._closed:
+            raise RuntimeError("the serial worker is stopped")
+        return _SerialJob(self._pool.submit(work))
+
+    @property
+    def alive(self) -> bool:
+        return not self._closed
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop after the request in flight; requests still queued fail."""
+        self._closed = True
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class _SerialJob:
+    future: Any
+
+    def abandon(self) -> None:
+        """The client went away: a request still queued is dropped (one already running finishes unread)."""
+        self.future.cancel()
+
+
+def _reply(
+    actions: Any,
+    decision: Any,
+    steps: int,
+    retried: bool,
+    request: int,
+    seed: int,
+    infer_ms: float,
+    queue_ms: float,
+    timing: dict,
+    sizes: list[int],
+) -> dict:
+    """The reply map of one request (the batched and the unbatched path alike)."""
+    return {
+        "actions": np.ascontiguousarray(actions, dtype=np.float32),
+        "fasa": {
+            "steps": int(steps),
+            "fallback": bool(decision.fallback),
+            "s_min": float(decision.s_min),
+            "s_max": float(decision.s_max),
+            "alpha": float(decision.alpha),
+            "motion_index": float(decision.motion_index),
+            "delta_vision": _number(decision.delta_vision),
+            "delta_force": _number(decision.delta_force),
+            "s_opt": float(decision.s_opt),
+            "decided_steps": int(decision.steps),
+            "retried": retried,
+            "request": request,
+            "seed": seed,
+        },
+        "server_timing": {
+            "infer_ms": infer_ms,
+            "queue_ms": queue_ms,
+            **timing,
+            "batch_mean": float(np.mean(sizes)) if sizes else math.nan,
+            "batch_max": max(sizes, default=0),
+            "denoiser_calls": len(sizes),
+        },
+    }
 
 
 class _GuardedConnection(ServerConnection):
@@ -745,49 +853,86 @@ def load_service(
     max_batch: int | None = 32,
     trace: bool = True,
     warm_up: bool = True,
+    policy_format: str = "fasa",
 ) -> PolicyService:
-    """A service for a checkpoint folder under an evaluation mode (``fasa eval``'s names; not static-match).
+    """A service for a policy under an evaluation mode (``fasa eval``'s names; not static-match).
 
-    Loads through the project's safetensors + JSON loader only. User mistakes are UsageErrors.
+    ``policy_format`` (:mod:`fasa.policies.formats`): ``fasa``, a checkpoint folder, loaded through the project's
+    safetensors + JSON loader only; ``python``, ``MODULE:FACTORY`` or ``path/to/file.py:FACTORY`` returning a
+    FASAPolicy. User mistakes are UsageErrors.
     """
-    from pathlib import Path
-
     from fasa.errors import UsageError
-    from fasa.eval.evaluate import check_sampler, policy_config
-    from fasa.eval.modes import parse_mode, runnable_configs
-    from fasa.io import read_json_object
-    from fasa.paths import require_policy
-    from fasa.policies.diffusion_policy import DiffusionPolicy
+    from fasa.eval.modes import parse_mode
 
-    folder = require_policy(Path(policy_dir))
+    entry = _serve_format(policy_format)
     if parse_mode(mode).kind == "static-match":
         raise UsageError(f"{mode} needs a measured run; serve a fixed schedule with static-N instead")
-    meta = read_json_object(folder / "config.json")
-    trained = policy_config(folder)
-    check_sampler(folder, trained, sampler)
-    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), trained.max_steps)[mode]
-    if config.probe_tau is not None:
-        # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
-        raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
-    policy = DiffusionPolicy.load(folder)
-    policy.use_sampler(sampler, base_steps)
-    if trace:
-        policy.trace_for_inference()
+    if entry.name == "fasa":
+        policy, config, name, weights = _load_checkpoint(policy_dir, sampler, base_steps, mode, trace)
+    else:
+        policy, config, name, weights = _load_python(policy_dir, sampler, base_steps, mode, trace)
     service = PolicyService(
         policy,
         config,
-        name=folder.name,
+        name=name,
         mode=mode,
         sampler=sampler,
         max_batch=max_batch,
         use_force=config.w_force > 0,
     )
-    from fasa.io import weights_digest
-
-    service.weights = weights_digest(folder)
+    service.weights = weights
     if warm_up:
         service.warm_up()
     return service
+
+
+def _serve_format(name: str) -> Any:
+    from fasa.policies.formats import policy_format
+
+    return policy_format(name, "fasa serve", ("fasa", "python"))
+
+
+def _refuse_probe(mode: str, config: FASAConfig) -> None:
+    from fasa.errors import UsageError
+
+    if config.probe_tau is not None:
+        # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
+        raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
+
+
+def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
+    """The project's checkpoint folder: (policy, config, name, weights)."""
+    from pathlib import Path
+
+    from fasa.eval.modes import runnable_configs
+    from fasa.io import read_json_object, weights_digest
+    from fasa.paths import require_policy
+    from fasa.policies.formats import check_sampler, policy_config
+
+    folder = require_policy(Path(policy_dir))
+    meta = read_json_object(folder / "config.json")
+    trained = policy_config(folder)
+    check_sampler(folder, trained, sampler)
+    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), trained.max_steps)[mode]
+    _refuse_probe(mode, config)
+    policy = _serve_format("fasa").load(str(folder), sampler, base_steps)
+    if trace:
+        policy.trace_for_inference()
+    return policy, config, folder.name, weights_digest(folder)
+
+
+def _load_python(spec: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
+    """A user's FASAPolicy from its factory: (policy, config, name, weights). ``trace`` asks for its use_engine's
+    traced engine where it has one (a policy without runs as it is)."""
+    from fasa.eval.modes import runnable_configs
+    from fasa.runtime import policy_option
+
+    policy = _serve_format("python").load(spec, sampler, base_steps)
+    config = runnable_configs([mode], base_steps, policy_option(policy, "fasa_stats"), None)[mode]
+    _refuse_probe(mode, config)
+    if trace and callable(getattr(policy, "use_engine", None)):
+        policy.use_engine("traced", "cpu")
+    return policy, config, spec, None
 
 
 __all__ = ["PolicyServer", "PolicyService", "ServerThread", "Session", "load_service", "request_spec"]

@@ -45,7 +45,7 @@ from fasa.policies.diffusion_policy.registry import build_denoiser, build_object
 from fasa.policies.diffusion_policy.vision import PlainConvEncoder
 from fasa.policies.normalization import Normalizer
 from fasa.probe import ProbeOutcome, sample_probed
-from fasa.runtime import Encoding
+from fasa.runtime import Batching, Encoding
 from fasa.sampling.engines import DEFAULT_ENGINE, DenoiserSignature, Engine, build_engine, check_device
 
 POLICY_NAME = "diffusion_policy"
@@ -171,6 +171,46 @@ class DiffusionPolicy(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.normalizer.mean.device
+
+    # -- FASAPolicy's optional members (fasa.runtime.POLICY_DEFAULTS), read by the harness ----------
+    @property
+    def obs_horizon(self) -> int:
+        return self.config.obs_horizon
+
+    @property
+    def uses_images(self) -> bool:
+        return self.config.uses_images
+
+    @property
+    def image_size(self) -> int | None:
+        return self.config.image_size if self.config.uses_images else None
+
+    @property
+    def obs_dim(self) -> int:
+        return self.config.obs_dim
+
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        return (self.config.act_horizon, self.config.act_dim)
+
+    @property
+    def fasa_stats(self) -> dict | None:
+        return self.extra.get("fasa_stats")
+
+    @property
+    def onehot_tasks(self) -> tuple[str, ...] | None:
+        return tuple(self.config.tasks) if self.config.task_embedding == "onehot" else None
+
+    def batching(self) -> Batching:
+        """What `fasa serve`'s continuous batcher denoises with: the sampler, the engine's denoiser (or the module)."""
+        c = self.config
+        return Batching(
+            sampler=self.sampler,
+            denoiser=self._engine or self.denoiser,
+            sample_shape=(c.pred_horizon, c.act_dim),
+            finish=self.chunk_actions,
+            timestep_dtype=getattr(self.objective, "timestep_dtype", None),
+        )
 
     # -- FASAPolicy -------------------------------------------------------------------
     def condition(self, state: torch.Tensor, frames: torch.Tensor | None = None) -> Conditioning:

@@ -1,0 +1,299 @@
+"""Policy formats: how `fasa eval`, `fasa serve` and `fasa calibrate` turn ``--policy-format F --policy P`` into a
+policy, one registry for every command.
+
+- ``fasa``: a checkpoint folder of this project (config.json + model.safetensors), loaded through the project's
+  safetensors + JSON loader.
+- ``lerobot``: LeRobot's saved DiffusionPolicy folder, run with LeRobot's own processors in its own episode loop
+  (``fasa eval`` only; needs LeRobot's venv).
+- ``python``: ``MODULE:FACTORY`` (a dotted module path) or ``path/to/file.py:FACTORY``; the factory is called with
+  no arguments and must return a :class:`fasa.runtime.FASAPolicy` (base_steps, encode, generate; the optional
+  members of :data:`fasa.runtime.POLICY_DEFAULTS` where it has them). The code is imported and run, nothing is
+  unpickled: a factory is code you trust, as any import is.
+
+Nothing here imports torch or the simulator until a format loads a policy.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fasa.errors import UsageError
+
+
+@dataclass(frozen=True)
+class PolicyFormat:
+    """One way to name a policy on the command line."""
+
+    name: str
+    summary: str
+    load: Callable[[str, str, int], Any]
+    """(source, sampler, base_steps) -> the policy sampling with that sampler at that K (for a format with its own
+    episode loop, what ``run_episode`` takes)."""
+    own_sampling: Callable[[str], tuple[str, int] | None]
+    """The sampler and K the policy at ``source`` names as its own (None: unknown until it loads)."""
+    run_episode: Callable[..., Any] | None = None
+    """A format whose policy is no FASAPolicy runs episodes in its own loop:
+    ``run_episode(loaded, config, env, seed, use_force=...)`` -> an EpisodeRecord. None: FASARuntime's rollout."""
+    fixed_sampling: bool = False
+    """The policy samples with its own sampler (a label, not one of fasa's names) unless it has ``use_sampler``."""
+
+
+# -- fasa ----------------------------------------------------------------------------------
+
+
+def policy_config(folder: Path) -> Any:
+    """The DiffusionPolicyConfig of the checkpoint in ``folder`` (read without torch), or a UsageError naming the
+    folder."""
+    from fasa.io import read_json_object
+    from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
+
+    meta = read_json_object(Path(folder) / "config.json")
+    if "policy" not in meta or "config" not in meta:
+        raise UsageError(f"{folder}: not a fasa policy checkpoint (its config.json names no policy and config)")
+    try:
+        return DiffusionPolicyConfig.from_dict(meta["config"])
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"{folder}/config.json: invalid policy config ({error})") from None
+
+
+def own_sampling(folder: Path) -> tuple[str, int] | None:
+    """The sampler and K a checkpoint names as its own baseline, or None where its config cannot be read
+    (the command then reports the folder when it loads it)."""
+    try:
+        config = policy_config(folder)
+    except Exception:
+        return None
+    return config.sampler, config.num_inference_steps
+
+
+def check_sampler(folder: Path, config: Any, sampler: str) -> None:
+    """Refuse a sampler the policy's objective does not take (a diffusers scheduler for a flow
+    policy, euler for a diffusion one) in one line, before anything runs."""
+    from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
+
+    kind = OBJECTIVE_KINDS.get(config.objective)
+    if kind is not None and sampler not in kind.samplers:
+        raise UsageError(
+            f"--sampler {sampler}: {folder} is a {config.objective} policy, which samples with "
+            f"{', '.join(kind.samplers)}"
+        )
+
+
+def _fasa_load(source: str, sampler: str, base_steps: int) -> Any:
+    from fasa.policies.diffusion_policy import DiffusionPolicy
+
+    policy = DiffusionPolicy.load(source)
+    policy.use_sampler(sampler, base_steps)
+    return policy
+
+
+def _fasa_own(source: str) -> tuple[str, int] | None:
+    return own_sampling(Path(source))
+
+
+# -- lerobot -------------------------------------------------------------------------------
+
+
+def _lerobot_load(source: str, sampler: str, base_steps: int) -> Any:
+    from fasa.adapters.lerobot_eval import load_policy
+
+    return load_policy(Path(source), sampler, base_steps)
+
+
+def _lerobot_own(source: str) -> tuple[str, int] | None:
+    from fasa.adapters.lerobot_eval import own_sampling, read_config
+
+    return own_sampling(read_config(Path(source)))
+
+
+def _lerobot_episode(*args: Any, **kwargs: Any) -> Any:
+    from fasa.adapters.lerobot_eval import run_episode
+
+    return run_episode(*args, **kwargs)
+
+
+# -- python --------------------------------------------------------------------------------
+
+_LOADED: dict[str, Any] = {}
+"""Factories already called in this process, by their --policy text: a command that reads the policy's K before
+its worker runs calls the factory once."""
+
+
+def _import(module_name: str, spec: str) -> Any:
+    path = Path(module_name)
+    if module_name.endswith(".py") or "/" in module_name or "\\" in module_name:
+        if not path.is_file():
+            raise UsageError(f"--policy {spec}: no Python file {path}")
+        name = f"fasa_user_policy_{abs(hash(str(path.resolve())))}"
+        if name in sys.modules:
+            return sys.modules[name]
+        loader_spec = importlib.util.spec_from_file_location(name, path)
+        if loader_spec is None or loader_spec.loader is None:
+            raise UsageError(f"--policy {spec}: {path} cannot be imported as a Python module")
+        module = importlib.util.module_from_spec(loader_spec)
+        sys.modules[name] = module  # dataclasses and pickling by reference look the module up by its name
+        try:
+            loader_spec.loader.exec_module(module)
+        except Exception as error:
+            del sys.modules[name]
+            raise UsageError(f"--policy {spec}: importing {path} raised {_one_line(error)}") from None
+        return module
+    import os
+
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        # as `python -m` and uvicorn's MODULE:APP do: a module beside where the command runs imports
+        sys.path.insert(0, os.getcwd())
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as error:
+        if error.name is not None and (module_name == error.name or module_name.startswith(error.name + ".")):
+            raise UsageError(
+                f"--policy {spec}: no module named {error.name!r} (is it installed, or on PYTHONPATH?)"
+            ) from None
+        raise UsageError(f"--policy {spec}: importing {module_name} raised {_one_line(error)}") from None
+    except Exception as error:
+        raise UsageError(f"--policy {spec}: importing {module_name} raised {_one_line(error)}") from None
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(f"{type(error).__name__}: {error}".split())
+
+
+def load_python_policy(spec: str) -> Any:
+    """The policy ``FACTORY()`` returns for ``spec`` = ``MODULE:FACTORY`` or ``path/to/file.py:FACTORY``, checked
+    to be a FASAPolicy; every mistake (no module, no attribute, not a policy) is a one-line UsageError."""
+    from fasa.runtime import missing_members
+
+    spec = str(spec)
+    if spec in _LOADED:
+        return _LOADED[spec]
+    module_name, colon, attribute = spec.rpartition(":")
+    if not colon or not module_name or not attribute:
+        raise UsageError(f"--policy {spec}: --policy-format python takes MODULE:FACTORY or path/to/file.py:FACTORY")
+    module = _import(module_name, spec)
+    factory = getattr(module, attribute, None)
+    if factory is None:
+        raise UsageError(f"--policy {spec}: {module_name} has no attribute {attribute!r}")
+    if not callable(factory):
+        raise UsageError(f"--policy {spec}: {module_name}.{attribute} is a {type(factory).__name__}, not a factory")
+    try:
+        policy = factory()
+    except Exception as error:
+        raise UsageError(f"--policy {spec}: {attribute}() raised {_one_line(error)}") from None
+    missing = missing_members(policy)
+    if missing:
+        raise UsageError(
+            f"--policy {spec}: {attribute}() returned a {type(policy).__name__}, which is no FASAPolicy: "
+            f"it lacks {', '.join(missing)}"
+        )
+    _LOADED[spec] = policy
+    return policy
+
+
+def resolve_sampling(spec: str, sampler: str | None, base_steps: int | None) -> tuple[str, int | None]:
+    """--policy-format python: the sampler and K a command runs the policy at: its own where not given (K: where the
+    sampler is its own); others only through its ``use_sampler`` (a one-line UsageError otherwise)."""
+    from fasa.runtime import policy_option
+
+    policy = load_python_policy(spec)
+    own = (policy_option(policy, "sampler_name"), policy.base_steps)
+    sampler = own[0] if sampler is None else sampler
+    if base_steps is None and sampler == own[0]:
+        base_steps = own[1]
+    if (sampler, base_steps) != own and not callable(getattr(policy, "use_sampler", None)):
+        raise UsageError(
+            f"--sampler {sampler} --base-steps {base_steps}: {spec} samples with {own[0]} K={own[1]} and has no "
+            "use_sampler to change that"
+        )
+    return sampler, base_steps
+
+
+def runs_as_is(spec: str) -> bool:
+    """--policy-format python: the policy has no ``use_engine`` (it runs eagerly, as it is)."""
+    return not callable(getattr(load_python_policy(spec), "use_engine", None))
+
+
+def _python_load(source: str, sampler: str, base_steps: int) -> Any:
+    from fasa.runtime import policy_option
+
+    policy = load_python_policy(source)
+    if (policy_option(policy, "sampler_name"), policy.base_steps) != (sampler, base_steps):
+        switch = getattr(policy, "use_sampler", None)
+        if not callable(switch):
+            raise UsageError(
+                f"--sampler {sampler} --base-steps {base_steps}: {source} samples with "
+                f"{policy_option(policy, 'sampler_name')} K={policy.base_steps} and has no use_sampler"
+            )
+        switch(sampler, base_steps)
+    return policy
+
+
+def _python_own(source: str) -> tuple[str, int]:
+    from fasa.runtime import policy_option
+
+    policy = load_python_policy(source)
+    return policy_option(policy, "sampler_name"), policy.base_steps
+
+
+FORMATS: dict[str, PolicyFormat] = {
+    entry.name: entry
+    for entry in (
+        PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own),
+        PolicyFormat(
+            "lerobot",
+            "LeRobot's saved DiffusionPolicy folder (fasa eval, in LeRobot's venv)",
+            _lerobot_load,
+            _lerobot_own,
+            run_episode=_lerobot_episode,
+        ),
+        PolicyFormat(
+            "python",
+            "MODULE:FACTORY or path/to/file.py:FACTORY returning a FASAPolicy",
+            _python_load,
+            _python_own,
+            fixed_sampling=True,
+        ),
+    )
+}
+"""Every policy format, by the name --policy-format takes."""
+
+
+def policy_format(name: str, command: str = "this command", allowed: tuple[str, ...] | None = None) -> PolicyFormat:
+    """The format called ``name``; a UsageError lists the names (``allowed``: the ones ``command`` takes)."""
+    names = tuple(FORMATS) if allowed is None else allowed
+    if name not in names:
+        raise UsageError(f"--policy-format must be one of {names} for {command}, got {name!r}")
+    return FORMATS[name]
+
+
+def prepare_engine(policy: Any, engine: str | None, device: str = "cpu", source: str = "the policy") -> str:
+    """Point ``policy`` at ``engine`` on ``device`` through its ``use_engine`` where it has one; a policy without
+    takes only eager on the CPU (it runs as it is). Returns the engine that samples."""
+    from fasa.runtime import policy_option
+
+    use = getattr(policy, "use_engine", None)
+    if callable(use):
+        use(engine, device)
+    elif engine not in (None, "eager") or device != "cpu":
+        raise UsageError(f"--engine {engine} --device {device}: {source} has no use_engine; it runs as it is (eager)")
+    return policy_option(policy, "engine")
+
+
+__all__ = [
+    "FORMATS",
+    "PolicyFormat",
+    "check_sampler",
+    "load_python_policy",
+    "own_sampling",
+    "policy_config",
+    "policy_format",
+    "prepare_engine",
+    "resolve_sampling",
+    "runs_as_is",
+]
