@@ -375,3 +375,38 @@ def test_the_shipped_policy_batched_at_mixed_steps_matches_generate_alone(policy
     lone = ContinuousBatch(policy._traced, kernel_for(policy.sampler), (c.pred_horizon, c.act_dim))
     sample = lone.run([(encodings[2].condition, 5, torch.Generator().manual_seed(102))])[0]
     assert (policy.chunk_actions(sample) == reference[2]).all()
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "auto"])
+def test_the_batcher_runs_the_engine_and_samples_what_generate_does(policy, engine, tmp_path, monkeypatch):
+    """use_engine points the batch at the engine; mixed step counts batched agree with torch's generate alone."""
+    from fasa.policies.diffusion_policy import DiffusionPolicy
+    from fasa.serve.batching import use_engine
+
+    monkeypatch.setenv("FASA_CACHE_DIR", str(tmp_path))
+    served = DiffusionPolicy.load(POLICY)
+    served.use_sampler("ddim", 16)
+    c = served.config
+    batch = ContinuousBatch(served.denoiser, kernel_for(served.sampler), (c.pred_horizon, c.act_dim))
+    use_engine(batch, served, engine)
+    assert served.engine == engine and batch.denoiser is served._engine
+    steps = [16, 3, 8, 16, 1]
+    gen = torch.Generator().manual_seed(5)
+    encodings = [policy.encode(torch.randn(c.obs_horizon, c.obs_dim, generator=gen).numpy()) for _ in steps]
+    reference = [
+        policy.generate(e, n, torch.Generator().manual_seed(i))
+        for i, (e, n) in enumerate(zip(encodings, steps, strict=True))
+    ]
+    samples = batch.run(
+        [
+            (e.condition, n, torch.Generator().manual_seed(i))
+            for i, (e, n) in enumerate(zip(encodings, steps, strict=True))
+        ]
+    )
+    for sample, want in zip(samples, reference, strict=True):
+        assert abs(served.chunk_actions(sample) - want).max() <= 1e-5
+    if engine == "auto":  # the batch sizes it ran were measured, each bucket keeping its fastest candidate
+        assert set(served._engine.choices) <= {1, 2, 4, 8} and served._engine.choices
+    with pytest.raises(RuntimeError, match="in flight"):
+        batch.add(encodings[0].condition, 4)
+        use_engine(batch, served, "traced")
