@@ -161,6 +161,37 @@ def test_openpis_client_gets_the_in_process_actions_from_fasa_serve(served):
     assert client.infer({"state": states[0], "reset": True})["actions"].shape == (8, 4)
 
 
+def test_a_policy_with_batching_is_batched_and_each_connection_gets_its_own_actions():
+    import asyncio
+
+    from fasa import FASARuntime
+    from fasa.policies.formats import load_python_policy
+    from fasa.serve.protocol import Request
+    from fasa.serve.server import load_service
+
+    spec = f"{FIXTURE}:make_batching_policy"
+    service = load_service(spec, sampler="own", base_steps=10, mode="fasa", max_batch=4, policy_format="python")
+    assert service.batch is not None and service.metadata()["action_shape"] == [8, 4]
+    assert service.metadata()["observation"]["state"]["shape"] == [1, 42]  # its obs_dim: checked by the server
+    states = np.random.default_rng(3).normal(0, 0.5, (3, 1, 42)).astype(np.float32)
+    sessions = [service.open_session() for _ in states]
+
+    async def robots() -> list[dict]:  # three connections' requests submitted together
+        requests = [Request({"state": state}, reset=True, seed=40 + i) for i, state in enumerate(states)]
+        return await asyncio.gather(*(service.infer(s, r) for s, r in zip(sessions, requests, strict=True)))
+
+    try:
+        replies = asyncio.run(robots())
+    finally:
+        service.close()
+    policy = load_python_policy(spec)
+    for i, reply in enumerate(replies):
+        alone = FASARuntime(policy).act(states[i], generator=torch.Generator().manual_seed(40 + i))
+        np.testing.assert_allclose(reply["actions"], alone.actions, atol=1e-5)  # the denoiser's reductions alone
+        assert reply["fasa"]["steps"] == alone.steps
+    assert max(reply["server_timing"]["batch_max"] for reply in replies) > 1  # they shared denoiser calls
+
+
 # -- fasa calibrate --------------------------------------------------------------------------
 
 

@@ -297,34 +297,23 @@ EvalArgs.__doc__ = (EvalArgs.__doc__ or "").rstrip() + "\n\nModes (--modes): " +
 
 
 def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
-    """The policy's config.json and the most steps its sampler may take (None: any), checked
-    against the task and the sampler."""
-    from fasa.io import read_json_object
-
-    if args.policy_format == "lerobot":  # LeRobot's config.json; FASA's statistics in fasa_stats.json beside it
-        from fasa.adapters.lerobot_eval import read_config, read_stats
-
-        config = read_config(args.policy_dir)
-        return {"fasa_stats": read_stats(args.policy_dir), "lerobot_config": config}, config["num_train_timesteps"]
-    if args.policy_format == "python":  # the policy's own members (fasa.runtime.POLICY_DEFAULTS); K unbounded
-        from fasa.policies.formats import load_python_policy
-        from fasa.runtime import policy_option
-
-        policy = load_python_policy(str(args.policy_dir))
-        image_size = policy_option(policy, "image_size") if policy_option(policy, "uses_images") else None
-        return {"fasa_stats": policy_option(policy, "fasa_stats"), "config": {"image_size": image_size}}, None
-    from fasa.paths import require_policy, where_looked
-
-    folder = require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task))
-    config = policy_config(folder)
-    meta = read_json_object(folder / "config.json")
+    """What the run records of the policy (its format's ``describe``: for a fasa checkpoint its config.json) and the
+    most steps its sampler may take (None: any), checked against the task and the sampler."""
     from fasa.envs.registry import suite_of
 
+    entry = policy_format(args.policy_format)
+    source = str(args.policy_dir)
+    if entry.name == "fasa":  # a missing shipped checkpoint names where it was looked for
+        from fasa.paths import require_policy, where_looked
+
+        source = str(require_policy(args.policy_dir, None if args.policy is not None else where_looked(args.task)))
+    meta, max_steps = entry.describe(source)
     trained_on = meta.get("training", {}).get("task")
     if trained_on is not None and trained_on not in (args.task, suite_of(args.task)):
-        raise UsageError(f"{folder} is a policy for {trained_on}, not {args.task} (pass its own --task)")
-    check_sampler(folder, config, args.sampler)
-    return meta, config.max_steps
+        raise UsageError(f"{source} is a policy for {trained_on}, not {args.task} (pass its own --task)")
+    if entry.name == "fasa":
+        check_sampler(Path(source), policy_config(Path(source)), args.sampler)
+    return meta, max_steps
 
 
 def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, matched: dict[str, int]) -> list[dict]:

@@ -37,6 +37,9 @@ class PolicyFormat:
     episode loop, what ``run_episode`` takes)."""
     own_sampling: Callable[[str], tuple[str, int] | None]
     """The sampler and K the policy at ``source`` names as its own (None: unknown until it loads)."""
+    describe: Callable[[str], tuple[dict, int | None]]
+    """What a run records of the policy at ``source`` (``fasa_stats``; ``config.image_size`` of a camera policy;
+    ``training.task`` where known) and the most steps its sampler may take (None: any)."""
     run_episode: Callable[..., Any] | None = None
     """A format whose policy is no FASAPolicy runs episodes in its own loop:
     ``run_episode(loaded, config, env, seed, use_force=...)`` -> an EpisodeRecord. None: FASARuntime's rollout."""
@@ -97,6 +100,13 @@ def _fasa_own(source: str) -> tuple[str, int] | None:
     return own_sampling(Path(source))
 
 
+def _fasa_describe(source: str) -> tuple[dict, int | None]:
+    from fasa.io import read_json_object
+
+    config = policy_config(Path(source))
+    return read_json_object(Path(source) / "config.json"), config.max_steps
+
+
 # -- lerobot -------------------------------------------------------------------------------
 
 
@@ -110,6 +120,14 @@ def _lerobot_own(source: str) -> tuple[str, int] | None:
     from fasa.adapters.lerobot_eval import own_sampling, read_config
 
     return own_sampling(read_config(Path(source)))
+
+
+def _lerobot_describe(source: str) -> tuple[dict, int | None]:
+    # LeRobot's config.json; FASA's statistics in fasa_stats.json beside it
+    from fasa.adapters.lerobot_eval import read_config, read_stats
+
+    config = read_config(Path(source))
+    return {"fasa_stats": read_stats(Path(source)), "lerobot_config": config}, config["num_train_timesteps"]
 
 
 def _lerobot_episode(*args: Any, **kwargs: Any) -> Any:
@@ -241,15 +259,25 @@ def _python_own(source: str) -> tuple[str, int]:
     return policy_option(policy, "sampler_name"), policy.base_steps
 
 
+def _python_describe(source: str) -> tuple[dict, int | None]:
+    # the policy's own members (fasa.runtime.POLICY_DEFAULTS); its K is unbounded as far as fasa knows
+    from fasa.runtime import policy_option
+
+    policy = load_python_policy(source)
+    image_size = policy_option(policy, "image_size") if policy_option(policy, "uses_images") else None
+    return {"fasa_stats": policy_option(policy, "fasa_stats"), "config": {"image_size": image_size}}, None
+
+
 FORMATS: dict[str, PolicyFormat] = {
     entry.name: entry
     for entry in (
-        PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own),
+        PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own, _fasa_describe),
         PolicyFormat(
             "lerobot",
             "LeRobot's saved DiffusionPolicy folder (fasa eval, in LeRobot's venv)",
             _lerobot_load,
             _lerobot_own,
+            _lerobot_describe,
             run_episode=_lerobot_episode,
         ),
         PolicyFormat(
@@ -257,6 +285,7 @@ FORMATS: dict[str, PolicyFormat] = {
             "MODULE:FACTORY or path/to/file.py:FACTORY returning a FASAPolicy",
             _python_load,
             _python_own,
+            _python_describe,
             fixed_sampling=True,
         ),
     )
