@@ -231,6 +231,19 @@ def _served_by_openpi(url: str) -> bool:
         client._ws.close()
 
 
+def _served_by_openpi_retrying(url: str, within: float) -> bool:
+    """A well-behaved robot: a 503 (the server holds its most connections: try again later) is retried
+    until ``within`` seconds are over; any other refusal fails at once."""
+    deadline = time.monotonic() + within
+    while True:
+        try:
+            return _served_by_openpi(url)
+        except InvalidStatus as refused:
+            if refused.response.status_code != 503 or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def _rss_bytes(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -271,14 +284,16 @@ def test_the_fragmented_message_attack_leaves_memory_bounded():
     """200 clients each send 960 KiB of a fragmented message they never finish, answering pings: at the
     default limits (64 connections, 32 MiB buffered) the server's RSS grows by no more than the buffer
     bound and some slack, every attacker is refused (503) or closed (1013 over the bound, 1008 once the
-    message times out), and a well-behaved openpi client is served in the middle of the attack."""
+    message times out), and a well-behaved openpi client is served while the attack runs: the attackers
+    may hold every slot when it arrives, so it retries on 503 as the reply asks; slots come free as the
+    attackers over the bound are closed, at the latest when their messages time out."""
     timeout = 4.0
     process, url, log = start_serve("--max-batch", "1", "--assembly-timeout", str(timeout))
+    sampling = threading.Event()
     try:
         assert _served_by_openpi(url)  # warm: the policy ran once before the baseline is read
         baseline = _rss_bytes(process.pid)
         peak = [baseline]
-        sampling = threading.Event()
 
         def sample() -> None:
             while not sampling.is_set():
@@ -292,7 +307,7 @@ def test_the_fragmented_message_attack_leaves_memory_bounded():
             hold = asyncio.Event()
             attackers = [asyncio.ensure_future(_hold_fragments(url, 15, 64 << 10, hold)) for _ in range(200)]
             await asyncio.sleep(1.0)  # the attack under way: connections taken, fragments sent
-            good = await asyncio.to_thread(_served_by_openpi, url)
+            good = await asyncio.to_thread(_served_by_openpi_retrying, url, timeout + 10)
             outcomes = await asyncio.gather(*attackers)
             hold.set()
             return outcomes, good
@@ -314,5 +329,6 @@ def test_the_fragmented_message_attack_leaves_memory_bounded():
         text = log.read_text()
         assert "Traceback" not in text and "refusing connections (503)" in text
     finally:
+        sampling.set()  # the sampler stops reading /proc before the process goes
         process.terminate()
         process.wait(TIMEOUT)

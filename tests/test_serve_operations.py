@@ -3,6 +3,7 @@ during start-up (one line), the warning for a non-loopback bind without a key, -
 when the batching worker is gone, and one log line per connection and per error. `fasa serve` runs as a
 subprocess of the shipped PickCube checkpoint where a signal or the process's output is tested."""
 
+import asyncio
 import http.client
 import logging
 import signal
@@ -116,17 +117,37 @@ def test_the_api_key_can_come_from_a_file(tmp_path, capsys):
     key = tmp_path / "key"
     key.write_text("sesame\n")
     assert ServeArgs(policy=POLICY, api_key_file=key).api_key == "sesame"
+    windows = tmp_path / "windows"
+    windows.write_bytes("\ufeffsesame\r\n".encode())  # a byte order mark and CRLF, as Notepad saves it
+    assert ServeArgs(policy=POLICY, api_key_file=windows).api_key == "sesame"
     (tmp_path / "empty").write_text("\n")
     for argv, message in [
         (["--api-key-file", str(tmp_path / "empty")], "holds no key"),
         (["--api-key-file", str(tmp_path / "missing")], "cannot read it"),
         (["--api-key-file", str(key), "--api-key", "other"], "give the API key once"),
+        # an empty key would admit a bare `Authorization: Api-Key`; a padded one could never match
+        (["--api-key", ""], "must be a non-empty key"),
+        (["--api-key", "sesame "], "without surrounding whitespace"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["serve", "--policy", str(POLICY), *argv])
         assert exit_info.value.code == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
+
+
+def test_a_buffer_bound_below_two_messages_is_refused():
+    """A robot's largest request, arriving, counts against --max-buffered-bytes: a bound below two of them
+    would close that robot with 1013 ("try again later") every time, so it is refused up front."""
+    from fasa.errors import UsageError
+
+    with pytest.raises(UsageError) as refused:
+        ServeArgs(policy=POLICY, max_message_bytes=64 << 20)  # over the 32 MiB default bound
+    text = str(refused.value)
+    assert "--max-buffered-bytes 33554432 must be at least twice --max-message-bytes 67108864" in text
+    assert "\n" not in text
+    args = ServeArgs(policy=POLICY, max_message_bytes=64 << 20, max_buffered_bytes=128 << 20)
+    assert args.max_buffered_bytes == 2 * args.max_message_bytes
 
 
 def _health(port: int) -> tuple[int, str]:
@@ -205,3 +226,40 @@ def test_the_bounds_keep_the_shipped_policys_actions_finite():
             assert np.isfinite(actions).all()
     finally:
         service.close()
+
+
+def test_shutdown_drops_a_client_silent_to_the_close_frame_and_a_handshake_still_arriving():
+    """A client that never answers the 1001 close frame, and one whose handshake never ends, would each
+    hold the exit for websockets' 10 s timeouts (past `docker stop`'s kill); both are dropped after
+    SHUTDOWN_CLOSE_S, and the silent one still received the 1001 close frame."""
+    from fasa.serve.protocol import SHUTDOWN_CLOSE_S
+
+    service = load_service(str(POLICY), sampler="ddim", base_steps=4, mode="fasa", max_batch=1, warm_up=False)
+
+    async def main() -> tuple[float, bytes]:
+        server = PolicyServer(service)
+        async with server.running("127.0.0.1", 0) as ws_server:
+            port = ws_server.sockets[0].getsockname()[1]
+            silent_in, silent_out = await asyncio.open_connection("127.0.0.1", port)
+            silent_out.write(
+                b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+            )
+            assert (await silent_in.readuntil(b"\r\n\r\n")).startswith(b"HTTP/1.1 101")
+            _, half_out = await asyncio.open_connection("127.0.0.1", port)
+            half_out.write(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # and nothing more
+            await asyncio.sleep(0.2)
+            started = time.monotonic()
+            await asyncio.wait_for(server.shutdown(ws_server, grace=0), TIMEOUT)
+            took = time.monotonic() - started
+            received = await asyncio.wait_for(silent_in.read(), TIMEOUT)  # up to the dropped connection's end
+            half_out.close()
+            silent_out.close()
+        return took, received
+
+    try:
+        took, received = asyncio.run(main())
+    finally:
+        service.close()
+    assert SHUTDOWN_CLOSE_S <= took < SHUTDOWN_CLOSE_S + 4, took
+    assert b"\x03\xe9the server is shutting down" in received  # the close frame: code 1001 and its reason

@@ -146,6 +146,12 @@ class ServeArgs:
                 f"--max-connections and --max-buffered-bytes must be >= 1, got {self.max_connections}, "
                 f"{self.max_buffered_bytes}"
             )
+        if self.max_buffered_bytes < 2 * self.max_message_bytes:
+            # a robot's largest message, arriving, counts against the bound: below it that robot is always closed
+            raise UsageError(
+                f"--max-buffered-bytes {self.max_buffered_bytes} must be at least twice --max-message-bytes "
+                f"{self.max_message_bytes}, else one robot's largest request alone fills it (closed with 1013)"
+            )
         if not self.assembly_timeout > 0 or not self.grace >= 0:
             raise UsageError(
                 f"--assembly-timeout must be > 0 and --grace >= 0, got {self.assembly_timeout}, {self.grace}"
@@ -158,6 +164,9 @@ class ServeArgs:
             object.__setattr__(self, "api_key", read_api_key(self.api_key_file))
         if self.api_key is None and os.environ.get("FASA_API_KEY"):
             object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+        if self.api_key is not None and (not self.api_key.strip() or self.api_key != self.api_key.strip()):
+            # the server strips what a client sends: an empty key would admit `Api-Key` alone, a padded one nobody
+            raise UsageError("--api-key (or $FASA_API_KEY) must be a non-empty key without surrounding whitespace")
 
     def _own_sampling(self) -> None:
         """--policy-format python: the policy's own sampler and K unless given (others need its use_sampler), and
@@ -180,7 +189,7 @@ def _batching_text(service, max_batch: int) -> str:
 def read_api_key(path: Path) -> str:
     """The key in ``path``: its first line without surrounding whitespace; a UsageError names what is wrong."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8-sig")  # a byte order mark (Windows editors) is not the key
     except (OSError, UnicodeDecodeError) as error:
         raise UsageError(f"--api-key-file {path}: cannot read it ({type(error).__name__}: {error})") from None
     key = text.strip().split("\n")[0].strip() if text.strip() else ""

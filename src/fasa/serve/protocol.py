@@ -44,6 +44,11 @@ messages of the largest size at once). Above it the connection holding the most 
 DEFAULT_SHUTDOWN_GRACE_S = 5.0
 """Seconds requests in flight get to finish after SIGTERM or SIGINT (``docker stop`` kills after 10)."""
 
+SHUTDOWN_CLOSE_S = 2.0
+"""Seconds a client gets, after the grace period, to answer the server's 1001 close frame; then its TCP
+connection is dropped, as is any handshake still arriving (else one silent client would hold the exit
+for websockets' 10 s close and open timeouts, past ``docker stop``'s kill)."""
+
 FORCE_SHAPE = (6,)
 """The force a request may carry: the two fingers' net contact forces, 3 numbers each (newtons)."""
 
@@ -346,6 +351,7 @@ __all__ = [
     "DEFAULT_SHUTDOWN_GRACE_S",
     "FORCE_SHAPE",
     "MSGPACK_MAX_DEPTH",
+    "SHUTDOWN_CLOSE_S",
     "STATE_LIMIT_STD",
     "OPTIONAL_KEYS",
     "ArraySpec",

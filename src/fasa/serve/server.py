@@ -55,6 +55,7 @@ from fasa.serve.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
     DEFAULT_SHUTDOWN_GRACE_S,
     FORCE_SHAPE,
+    SHUTDOWN_CLOSE_S,
     STATE_LIMIT_STD,
     ArraySpec,
     ProtocolError,
@@ -744,10 +745,16 @@ class PolicyServer:
         if self.in_flight:
             logger.warning("shutting down: %d requests still in flight are cancelled", self.in_flight)
         open_now = [c for c in list(self._admitted) if c.protocol.state is OPEN]
-        await asyncio.gather(
-            *(c.close(CloseCode.GOING_AWAY, "the server is shutting down") for c in open_now),
-            return_exceptions=True,
-        )
+        reason = "the server is shutting down"
+        closing = [asyncio.ensure_future(c.close(CloseCode.GOING_AWAY, reason)) for c in open_now]
+        # every close handshake, the handlers' own included, gets SHUTDOWN_CLOSE_S; then what is left is dropped
+        lost = [c.connection_lost_waiter for c in list(self._admitted)]
+        if lost:
+            await asyncio.wait(lost, timeout=SHUTDOWN_CLOSE_S)
+        for connection in list(self._connections):  # a client silent to the close frame, a handshake still arriving
+            if not connection.connection_lost_waiter.done():
+                connection.transport.abort()
+        await asyncio.gather(*closing, return_exceptions=True)
         await server.wait_closed()
         logger.warning("shut down: %d requests served, %d connections closed with 1001", self.requests, len(open_now))
 
