@@ -234,7 +234,7 @@ def run(name: str) -> dict:
     config = json.loads((RUNS / name / "policy" / "config.json").read_text())
     losses = [json.loads(line)["loss"] for line in (RUNS / name / "train_log.jsonl").read_text().splitlines()]
     episodes = [json.loads(line) for line in (out / "eval" / "episodes.jsonl").read_text().splitlines() if line]
-    outcomes = [e["success_once"] for e in episodes if e["mode"] == "baseline"]
+    outcomes = [e["success"] for e in episodes if e["mode"] == "baseline"]  # success_once, as the summary counts it
     successes = sum(bool(o) for o in outcomes)
     low, high = wilson(successes, len(outcomes))
     record = {
