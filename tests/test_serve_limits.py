@@ -91,6 +91,23 @@ def test_connections_above_the_limit_get_503_logged_once(service, caplog):
             ws.close()
 
 
+def test_fasas_client_waits_for_a_free_slot_within_its_connect_timeout(service):
+    """A full server answers 503 (try again later): fasa's client (`fasa eval --server`'s) retries until its
+    connect_timeout, so a robot started while every slot is taken is served once one comes free."""
+    from fasa.serve.client import WebsocketClientPolicy
+
+    with ServerThread(PolicyServer(service, max_connections=1)) as thread:
+        held = _open(thread.url)
+        started = time.monotonic()
+        with pytest.raises(InvalidStatus) as refused:
+            WebsocketClientPolicy(thread.url, connect_timeout=0.5)  # nothing comes free: it gives up
+        assert refused.value.response.status_code == 503 and time.monotonic() - started >= 0.5
+        threading.Timer(1.0, held.close).start()
+        client = WebsocketClientPolicy(thread.url, connect_timeout=TIMEOUT, timeout=TIMEOUT)
+        assert client.infer(GOOD)["actions"].shape == (8, 4)
+        client.close()
+
+
 def test_a_duplicate_authorization_header_gets_401_not_a_crash(service, caplog):
     caplog.set_level(logging.INFO)
     with ServerThread(PolicyServer(service, api_key="sesame")) as thread:
@@ -112,6 +129,8 @@ def test_a_duplicate_authorization_header_gets_401_not_a_crash(service, caplog):
             assert _served(ws)
             ws.close()
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]  # no traceback for a client's header
+    refusals = [r.getMessage() for r in caplog.records if "missing or wrong API key" in r.getMessage()]
+    assert refusals and all(line.startswith("refused a connection from 127.0.0.1:") for line in refusals)
     assert not [r for r in caplog.records if r.exc_info]
 
 

@@ -4,8 +4,8 @@
 compression, no size limit on replies, ``Authorization: Api-Key KEY`` when a key is given),
 reads the server's metadata map, and ``infer(obs)`` sends one msgpack request and returns the
 reply map; a text frame from the server (its error message) raises :class:`ServerError`,
-a RuntimeError as openpi's client raises. Unlike openpi's client it gives up after
-``connect_timeout`` seconds instead of retrying forever.
+a RuntimeError as openpi's client raises. A server not up yet, or full (HTTP 503), is retried;
+unlike openpi's client it gives up after ``connect_timeout`` seconds instead of retrying forever.
 
 :class:`RemoteRuntime` puts a connection where ``fasa.eval.rollout.run_episode`` expects a
 ``FASARuntime``, so a closed-loop episode can run through the server with the same seeds.
@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import websockets.sync.client
+from websockets.exceptions import InvalidStatus
 
 from fasa.serve.protocol import packb, unpackb
 
@@ -67,8 +68,10 @@ class WebsocketClientPolicy:
                     self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=connect_timeout
                 )
                 break
-            except ConnectionRefusedError:
-                if time.monotonic() >= deadline:
+            except (ConnectionRefusedError, InvalidStatus) as refused:
+                # not up yet, or up and full (503: its most connections, or shutting down): both say try again
+                busy = isinstance(refused, InvalidStatus) and refused.response.status_code == 503
+                if not (busy or isinstance(refused, ConnectionRefusedError)) or time.monotonic() >= deadline:
                     raise
                 time.sleep(0.2)
         self._metadata = unpackb(self._ws.recv(timeout=connect_timeout))

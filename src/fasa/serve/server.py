@@ -33,7 +33,6 @@ import secrets
 import signal
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit
@@ -41,13 +40,14 @@ from urllib.parse import urlsplit
 import numpy as np
 import websockets
 from websockets.asyncio.server import ServerConnection, serve
-from websockets.frames import DATA_OPCODES, CloseCode, Frame
+from websockets.frames import CloseCode
 from websockets.http11 import Request as HttpRequest
 from websockets.protocol import OPEN
 
 from fasa.config import FASAConfig
 from fasa.runtime import ActionResult, FASARuntime, policy_batching, policy_option
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
+from fasa.serve.limits import ConnectionLimits, GuardedConnection
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
     DEFAULT_MAX_BUFFERED_BYTES,
@@ -426,82 +426,6 @@ def _reply(
     }
 
 
-class _GuardedConnection(ServerConnection):
-    """A connection whose unread bytes the server accounts, so that limits can hold them.
-
-    ``buffered``: bytes of messages received but not read by the handler yet: the fragments of
-    one still being assembled, complete ones queued, and a frame still arriving. ``guard`` (the
-    :class:`PolicyServer`) is set on the subclass each server makes.
-    """
-
-    guard: PolicyServer
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.partial = 0  # bytes of the message being assembled
-        self.complete: deque[int] = deque()  # sizes of whole messages the handler has not read
-        self.held = 0  # what the guard counts for this connection now
-        self.started: float | None = None  # when the unfinished message began (loop time)
-        self.timer: asyncio.TimerHandle | None = None
-        self.failed = False
-        self.number = 0  # the session number, once the handler runs
-
-    def _frame_bytes(self) -> int:
-        # a frame whose payload is still arriving waits in the protocol's reader (websockets' StreamReader)
-        return len(getattr(getattr(self.protocol, "reader", None), "buffer", b""))
-
-    def buffered(self) -> int:
-        if self.failed:
-            return 0
-        return self.partial + sum(self.complete) + self._frame_bytes()
-
-    def process_event(self, event: Any) -> None:
-        super().process_event(event)
-        if isinstance(event, Frame) and event.opcode in DATA_OPCODES:
-            self.partial += len(event.data)
-            if event.fin:
-                self.complete.append(self.partial)
-                self.partial, self.started = 0, None
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        super().connection_made(transport)
-        self.guard._connections.add(self)
-
-    def data_received(self, data: bytes) -> None:
-        super().data_received(data)
-        self.guard._account(self)
-
-    def message_read(self) -> None:
-        """The handler took the oldest whole message."""
-        if self.complete:
-            self.complete.popleft()
-        self.guard._account(self)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        super().connection_lost(exc)
-        self.partial, self.started = 0, None
-        self.complete.clear()
-        if self.timer is not None:
-            self.timer.cancel()
-        self.guard._lost(self)
-
-    def fail(self, code: int, reason: str) -> None:
-        """Close with ``code`` now and drop what it buffered (websockets' own way for a protocol error)."""
-        if self.failed or self.protocol.state is not OPEN:
-            return
-        self.failed = True
-        self.protocol.fail(code, reason)  # sends the close frame; further input is discarded unread
-        self.send_data()
-        self.recv_messages.close()  # frees the fragments assembled so far (the handler's read ends)
-        self.partial = 0
-        self.complete.clear()
-        self.loop.call_later(self.close_timeout or 10.0, self._abort)
-
-    def _abort(self) -> None:
-        if not self.connection_lost_waiter.done():
-            self.transport.abort()
-
-
 def _close_text(connection: ServerConnection) -> str:
     """The close code (and reason) of a closed connection, as its log line names it."""
     close = connection.protocol.close_sent or connection.protocol.close_rcvd
@@ -510,7 +434,7 @@ def _close_text(connection: ServerConnection) -> str:
     return f"code {close.code}" + (f" ({close.reason})" if close.reason else "")
 
 
-class PolicyServer:
+class PolicyServer(ConnectionLimits):
     """The websocket server around a :class:`PolicyService`.
 
     ``api_key``: refuse a handshake without exactly one ``Authorization: Api-Key KEY`` header (what
@@ -537,87 +461,14 @@ class PolicyServer:
                 "max_message_bytes, max_connections and max_buffered_bytes must be >= 1 and assembly_timeout > 0, "
                 f"got {max_message_bytes}, {max_connections}, {max_buffered_bytes}, {assembly_timeout}"
             )
+        super().__init__(max_connections, assembly_timeout, max_buffered_bytes)
         self.service = service
         self.api_key = api_key
         self.max_message_bytes = max_message_bytes
-        self.max_connections = max_connections
-        self.assembly_timeout = assembly_timeout
-        self.max_buffered_bytes = max_buffered_bytes
         self.requests = 0
         self.errors = 0
-        self.buffered = 0
-        """Bytes all connections hold now of messages not read yet (what ``max_buffered_bytes`` bounds)."""
-        self.peak_buffered = 0
-        self.refused = 0
-        """Handshakes answered 503 because ``max_connections`` were open."""
         self.in_flight = 0
         self.stopping = False
-        self._connections: set[_GuardedConnection] = set()
-        self._admitted: set[_GuardedConnection] = set()
-        self._full_logged = False
-
-    # -- limits ---------------------------------------------------------------------------
-    def _account(self, connection: _GuardedConnection) -> None:
-        if connection not in self._connections:  # gone already: it holds nothing
-            return
-        now = connection.buffered()
-        self.buffered += now - connection.held
-        connection.held = now
-        # the handshake has its own timeout (websockets' open_timeout): only an open connection's messages are timed
-        opened = connection.protocol.state is OPEN
-        mid_message = opened and (connection.partial > 0 or connection._frame_bytes() > 0)
-        if not mid_message or connection.failed:
-            connection.started = None
-        elif connection.started is None:
-            connection.started = connection.loop.time()
-            self._watch(connection, connection.started)
-        while self.buffered > self.max_buffered_bytes:
-            largest = max(self._connections, key=lambda c: c.held)
-            if largest.held == 0:
-                break
-            logger.warning(
-                "connection %d: closed (1013): all connections hold %d unread bytes, over --max-buffered-bytes %d; "
-                "it held the most (%d)",
-                largest.number,
-                self.buffered,
-                self.max_buffered_bytes,
-                largest.held,
-            )
-            largest.fail(CloseCode.TRY_AGAIN_LATER, "the server's receive buffers are full; send again later")
-            self.buffered -= largest.held
-            largest.held = 0
-        self.peak_buffered = max(self.peak_buffered, self.buffered)
-
-    def _watch(self, connection: _GuardedConnection, started: float) -> None:
-        def check() -> None:
-            connection.timer = None
-            if connection.started is None or connection.failed or connection.protocol.state is not OPEN:
-                return
-            if connection.started != started:  # that message ended; another one is arriving
-                self._watch(connection, connection.started)
-                return
-            logger.warning(
-                "connection %d: closed (1008): a message was not finished within %g s (%d bytes received)",
-                connection.number,
-                self.assembly_timeout,
-                connection.held,
-            )
-            connection.fail(
-                CloseCode.POLICY_VIOLATION, f"a message was not finished within {self.assembly_timeout:g} s"
-            )
-            self._account(connection)
-
-        if connection.timer is not None:
-            connection.timer.cancel()
-        connection.timer = connection.loop.call_at(started + self.assembly_timeout, check)
-
-    def _lost(self, connection: _GuardedConnection) -> None:
-        self.buffered -= connection.held
-        connection.held = 0
-        self._connections.discard(connection)
-        self._admitted.discard(connection)
-        if len(self._admitted) < self.max_connections:
-            self._full_logged = False
 
     # -- the handshake --------------------------------------------------------------------
     def _authorized(self, request: HttpRequest) -> bool:
@@ -643,31 +494,18 @@ class PolicyServer:
         if path != "/":
             return connection.respond(http.HTTPStatus.NOT_FOUND, f"no endpoint {path}; the policy is at /\n")
         if self.api_key is not None and not self._authorized(request):
-            logger.info("refused a connection from %s: missing or wrong API key", connection.remote_address)
+            logger.info("refused a connection from %s: missing or wrong API key", _address(connection))
             return connection.respond(
                 http.HTTPStatus.UNAUTHORIZED,
                 "missing or wrong API key (send one header Authorization: Api-Key KEY)\n",
             )
-        if len(self._admitted) >= self.max_connections:
-            self.refused += 1
-            if not self._full_logged:  # once each time the server fills up, not once per refused robot
-                logger.warning(
-                    "refusing connections (503): %d are open, the most --max-connections allows", self.max_connections
-                )
-                self._full_logged = True
-            return connection.respond(
-                http.HTTPStatus.SERVICE_UNAVAILABLE,
-                f"the server holds its most connections ({self.max_connections}); try again later\n",
-            )
-        if isinstance(connection, _GuardedConnection):
-            self._admitted.add(connection)
-        return None
+        return self._admit(connection)
 
     # -- one connection -------------------------------------------------------------------
     async def _handler(self, connection: ServerConnection) -> None:
         service = self.service
         session = service.open_session()
-        if isinstance(connection, _GuardedConnection):
+        if isinstance(connection, GuardedConnection):
             connection.number = session.number
         closed = asyncio.ensure_future(connection.wait_closed())
         served = 0
@@ -675,7 +513,7 @@ class PolicyServer:
         try:
             await connection.send(packb(service.metadata()))
             async for message in connection:
-                if isinstance(connection, _GuardedConnection):
+                if isinstance(connection, GuardedConnection):
                     connection.message_read()
                 if self.stopping:  # a request that arrives after SIGTERM is not started
                     await connection.close(CloseCode.GOING_AWAY, "the server is shutting down")
@@ -719,7 +557,7 @@ class PolicyServer:
     @contextlib.asynccontextmanager
     async def running(self, host: str = "127.0.0.1", port: int = 8000):
         """Serve while inside the block; yields the websockets server (its port: ``sockets[0]``)."""
-        connection_class = type("Connection", (_GuardedConnection,), {"guard": self})
+        connection_class = type("Connection", (GuardedConnection,), {"guard": self})
         async with serve(
             self._handler,
             host,
