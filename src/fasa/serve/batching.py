@@ -301,9 +301,13 @@ def use_engine(batch: ContinuousBatch, policy: Any, engine: str, device: str = "
     """
     if batch.lanes:
         raise RuntimeError("use_engine() on a batch with samples in flight")
+    from fasa.runtime import policy_batching
+
     policy.use_engine(engine, device)
-    denoiser = getattr(policy, "_engine", None) or policy.denoiser
-    _, batch.denoiser = batching_for(policy.sampler, denoiser, getattr(policy.objective, "timestep_dtype", None))
+    batching = policy_batching(policy)  # what the policy batches with now that the engine changed
+    if batching is None:
+        raise TypeError(f"{type(policy).__name__} offers no batching(): the batcher cannot run it")
+    _, batch.denoiser = batching_for(batching.sampler, batching.denoiser, batching.timestep_dtype)
 
 
 def _plain(timestep: Any) -> Any:
