@@ -5,6 +5,7 @@ run episode for episode; the summary holds the round trip beside the server's ow
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("websockets")
@@ -64,6 +65,7 @@ def test_eval_through_a_server_repeats_the_in_process_episodes(maniskill, server
     )
     run = json.loads((tmp_path / "remote" / "run.json").read_text())
     assert run["through_server"] is True and run["policy"] == "PickCube-v1"
+    assert run["modes"] == ["fasa"] and remote["server"]["mode"] == "fasa"  # --modes left out: the server's
 
 
 @pytest.mark.parametrize(
@@ -79,8 +81,70 @@ def test_eval_through_a_server_repeats_the_in_process_episodes(maniskill, server
 )
 def test_eval_refuses_what_the_server_does_not_run(server, options, message):
     with pytest.raises(UsageError) as refused:
-        EvalArgs(server=server.url, **({"api_key": "sesame"} | options))
+        EvalArgs(server=server.url, **({"api_key": "sesame"} | options)).resolve_server()
     assert message in str(refused.value) and "\n" not in str(refused.value)
+
+
+def test_an_explicit_modes_list_is_not_taken_for_the_default(server):
+    """`--modes baseline fasa` typed out was once taken for the default and silently replaced by the server's
+    mode; now it is refused, while leaving --modes out runs (and records) the server's mode."""
+    import tyro
+
+    given = tyro.cli(EvalArgs, args=["--server", server.url, "--api-key", "sesame", "--modes", "baseline", "fasa"])
+    with pytest.raises(UsageError, match="--modes baseline fasa: the server at .* serves one mode, fasa") as refused:
+        given.resolve_server()
+    assert "\n" not in str(refused.value)
+    left_out = tyro.cli(EvalArgs, args=["--server", server.url, "--api-key", "sesame"])
+    assert left_out.resolve_server()["mode"] == "fasa"
+    assert left_out.modes == ("fasa",) and left_out.request()["modes"] == ["fasa"]
+    assert (left_out.sampler, left_out.base_steps) == ("ddim", 4)
+
+
+def test_reading_the_arguments_does_not_connect(server, monkeypatch):
+    """EvalArgs is built while a command line is parsed (`fasa sweep --dry-run` parses its commands): it connects
+    only when the run starts; the API key comes from $FASA_API_KEY through the one helper."""
+    monkeypatch.setenv("FASA_API_KEY", "sesame")
+    before = server.server.service._opened
+    args = EvalArgs(server=server.url, modes=("fasa",))
+    assert server.server.service._opened == before  # no connection yet
+    assert args.api_key == "sesame" and args.served is None
+    assert args.resolve_server()["policy"] == "PickCube-v1"
+    assert server.server.service._opened == before + 1
+    args.resolve_server()  # read once
+    assert server.server.service._opened == before + 1
+
+
+def test_a_worker_stops_with_one_line_when_the_server_stalls(server):
+    """A worker once waited for ever (timeout=None) on a server that stopped answering: now its reply timeout
+    raises ServerTimeout, one line naming the server and the wait."""
+    import threading
+
+    from fasa.eval.runner import WorkerSetup, remote_client
+    from fasa.serve.client import ServerTimeout
+
+    release = threading.Event()
+    service = server.server.service
+    stall = service.worker.submit(lambda: release.wait(30) and None)  # the batching thread holds here
+    setup = WorkerSetup("PickCube-v1", "ddim", 4, "PickCube-v1", 1, False, server=server.url, api_key="sesame")
+    client = remote_client(WorkerSetup(**{**setup.__dict__, "server_timeout": 0.5}))
+    outcome: dict = {}
+
+    def ask() -> None:
+        try:
+            client.infer({"state": np.zeros((2, 42), np.float32), "reset": True, "seed": 1})
+        except Exception as error:
+            outcome["error"] = error
+
+    asker = threading.Thread(target=ask, daemon=True)
+    asker.start()
+    asker.join(10)
+    release.set()
+    stall.future.exception(timeout=30)  # the stalled job ends (its prepare returned no request)
+    assert not asker.is_alive(), "the worker still waits on the stalled server"
+    error = outcome["error"]
+    expected = f"{server.url}: no reply within 0.5 s (the server is stalled or overloaded)"
+    assert isinstance(error, ServerTimeout) and str(error) == expected
+    client.close()
 
 
 def test_eval_without_a_server_there_says_so(tmp_path):
@@ -89,5 +153,7 @@ def test_eval_without_a_server_there_says_so(tmp_path):
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
+    args = EvalArgs(server=f"ws://127.0.0.1:{port}")  # reading the arguments connects to nothing
     with pytest.raises(UsageError, match=f"--server ws://127.0.0.1:{port}: cannot connect"):
-        EvalArgs(server=f"ws://127.0.0.1:{port}")
+        evaluate(args)
+    assert not (Path("runs/eval") / "PickCube-v1-None-None").exists()

@@ -351,3 +351,61 @@ def test_the_fragmented_message_attack_leaves_memory_bounded():
         sampling.set()  # the sampler stops reading /proc before the process goes
         process.terminate()
         process.wait(TIMEOUT)
+
+
+def test_idle_connections_are_closed_so_they_cannot_hold_every_slot(service, caplog):
+    """Silent sockets without an API key once held every slot for ever (503 to each robot after them): now each
+    closes with 1008 after --idle-timeout, in one log line, while a robot that keeps asking stays connected."""
+    caplog.set_level(logging.INFO, logger="fasa.serve")
+    with ServerThread(PolicyServer(service, max_connections=2, idle_timeout=1.0)) as thread:
+        robot, silent = _open(thread.url), _open(thread.url)
+        with pytest.raises(InvalidStatus):  # both slots taken
+            _open(thread.url)
+        started = time.monotonic()
+        while time.monotonic() - started < 2.5:  # the robot asks every 0.2 s, well past the timeout
+            assert _served(robot)
+            time.sleep(0.2)
+        with pytest.raises(ConnectionClosed) as closed:
+            silent.recv(timeout=TIMEOUT)
+        assert closed.value.rcvd.code == 1008 and "--idle-timeout 1 s" in closed.value.rcvd.reason
+        newcomer = _open(thread.url)  # the silent one's slot came free
+        assert _served(newcomer) and _served(robot)
+        for ws in (robot, newcomer):
+            ws.close()
+        assert _wait_for(lambda: not thread.server._connections)
+    idle = [r.getMessage() for r in caplog.records if "--idle-timeout" in r.getMessage()]
+    assert len(idle) == 1 and "closed, code 1008" in idle[0], idle  # one line, for the silent one only
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_a_handshake_flood_holds_a_bounded_number_of_sockets_and_a_robot_gets_in(service, caplog):
+    """TCP connections that never send their HTTP request once lived websockets' 10 s open timeout each, beyond
+    any limit (a flood ran the process out of file handles): at most --max-connections of them wait now, the
+    one waiting longest dropped for each new one, logged once; a robot's handshake still succeeds."""
+    caplog.set_level(logging.INFO)
+    flood = 40
+    with ServerThread(PolicyServer(service, max_connections=4)) as thread:
+        raws = [socket.create_connection(("127.0.0.1", thread.port), timeout=TIMEOUT) for _ in range(flood)]
+        # what the server holds of the flood (before: all 40, each for websockets' 10 s open timeout)
+        assert _wait_for(lambda: len(thread.server._connections) == 4, timeout=5)
+        assert thread.server.dropped_handshakes == flood - 4
+        dropped = 0
+        for raw in raws:
+            raw.settimeout(0.05)
+            try:
+                dropped += raw.recv(1) == b""
+            except ConnectionResetError:
+                dropped += 1
+            except TimeoutError:
+                pass  # still waiting: one of the newest four
+        assert dropped == flood - 4
+        from fasa.serve.client import WebsocketClientPolicy
+
+        client = WebsocketClientPolicy(thread.url, connect_timeout=TIMEOUT, timeout=TIMEOUT)
+        assert client.infer(GOOD)["actions"].shape == (8, 4)
+        client.close()
+        for raw in raws:
+            raw.close()
+    lines = [r.getMessage() for r in caplog.records if "dropping handshakes" in r.getMessage()]
+    assert len(lines) == 1, lines
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]

@@ -28,6 +28,18 @@ from fasa.policies.formats import FORMATS, check_sampler, own_sampling, policy_c
 POLICY_FORMATS = tuple(FORMATS)
 
 
+class _DefaultModes(tuple):
+    """The modes run when --modes is left out; its own type, so that an explicit ``--modes baseline fasa`` (a plain
+    tuple) is told apart from the default (--server then runs the server's mode instead)."""
+
+
+DEFAULT_MODES = _DefaultModes(("baseline", "fasa"))
+
+SERVER_REPLY_TIMEOUT_S = 60.0
+"""--server: seconds a worker waits for one reply by default (a request takes milliseconds; a loaded server
+queues it for a few batches at most)."""
+
+
 def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
     """K when none is given: the policy's own K with its own sampler (``own``: its sampler and
     K); otherwise 100 for DDPM (the U-Net's trained steps) and 16 for the fast samplers."""
@@ -43,7 +55,7 @@ class EvalArgs:
     task: str = "PickCube-v1"
     """ManiSkill3 env id (PickCube-v1, PushCube-v1, StackCube-v1) or Meta-World MT10 task (pick-place-v3, ...;
     metaworld/pick-place-v3 is the same)."""
-    modes: tuple[str, ...] = ("baseline", "fasa")
+    modes: tuple[str, ...] = DEFAULT_MODES
     """Evaluation modes (see the list above); static-match:MODE runs after MODE at its mean steps."""
     episodes: int = 100
     seed: int = 1000
@@ -80,9 +92,12 @@ class EvalArgs:
     """Send every request to a running `fasa serve` at this URL (ws://HOST:PORT) instead of running the policy
     here: the same paired episodes (env seeds, request seeds) on the server's policy, mode, sampler and K
     (--modes, --sampler and --base-steps default to the server's and must agree with it). latency_ms is then
-    the round trip; the episode lines and the summary hold the server's own infer_ms and queue_ms beside it."""
+    the round trip; the episode lines and the summary hold the server's own infer_ms and queue_ms beside it.
+    The server is first asked when the run starts (not while the arguments are read)."""
     api_key: str | None = None
     """--server: sent as `Authorization: Api-Key KEY`; default $FASA_API_KEY when set."""
+    server_timeout: float = SERVER_REPLY_TIMEOUT_S
+    """--server: seconds a worker waits for one reply; a server silent that long stops the run with one line."""
     max_episode_steps: int | None = None
     """Cap on an episode's env steps; default the task's own horizon (ManiSkill3's per task,
     Meta-World's 500). Every mode of a run shares it, so the comparison stays paired."""
@@ -107,6 +122,8 @@ class EvalArgs:
     def __post_init__(self) -> None:
         from fasa.envs.registry import check_task
 
+        object.__setattr__(self, "_modes_given", not isinstance(self.modes, _DefaultModes))
+
         object.__setattr__(self, "task", check_task(self.task))
         if self.schedule is not None:  # the tuned schedule is one more mode, on its own sampler and K by default
             from fasa.eval.modes import SCHEDULE_PREFIX
@@ -126,16 +143,17 @@ class EvalArgs:
             self._check_lerobot()
         if policy_format(self.policy_format).fixed_sampling:
             self._check_fixed_sampling()
-        if self.server is not None:  # the server's sampler, K and mode are the run's
-            self._check_server()
-        own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
-        if self.sampler is None:
-            object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
-        if self.sampler not in SAMPLERS and not policy_format(self.policy_format).fixed_sampling:
-            raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
-        if self.base_steps is None:
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
-        if self.base_steps < 1:
+        if self.server is not None:  # the server's sampler, K and mode are the run's: read in resolve_server
+            self._check_server_options()
+        if self.server is None:
+            own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
+            if self.sampler is None:
+                object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
+            if self.sampler not in SAMPLERS and not policy_format(self.policy_format).fixed_sampling:
+                raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+            if self.base_steps is None:
+                object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
+        if self.base_steps is not None and self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         if self.workers < 1 or self.threads < 1:
             raise UsageError(f"--workers and --threads must be >= 1, got {self.workers}, {self.threads}")
@@ -205,25 +223,32 @@ class EvalArgs:
                 )
             object.__setattr__(self, "trace", False)
 
-    def _check_server(self) -> None:
-        """--server: read the server's metadata map; a UsageError names what disagrees with the request."""
-        import os
+    def _check_server_options(self) -> None:
+        """--server, without connecting (a sweep's --dry-run parses its commands): what can be checked here."""
+        from fasa.serve.commands import api_key_or_env
 
-        from fasa.envs.registry import suite_of
-        from fasa.serve.client import WebsocketClientPolicy
-
-        url = self.server
-        if not url.startswith(("ws://", "wss://")):
-            raise UsageError(f"--server must start with ws:// or wss://, got {url!r}")
+        if not self.server.startswith(("ws://", "wss://")):
+            raise UsageError(f"--server must start with ws:// or wss://, got {self.server!r}")
         if self.policy_format != "fasa" or self.backend != "process":
             raise UsageError("--server runs the server's policy on --backend process (no --policy-format, no ray)")
-        if self.api_key is None and os.environ.get("FASA_API_KEY"):
-            object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+        if not self.server_timeout > 0:
+            raise UsageError(f"--server-timeout must be > 0 seconds, got {self.server_timeout}")
+        object.__setattr__(self, "api_key", api_key_or_env(self.api_key))
+
+    def resolve_server(self) -> dict:
+        """--server: read the server's metadata map once (when the run starts) and take its sampler, K and mode;
+        a UsageError names what disagrees with the request. Returns the map."""
+        from fasa.envs.registry import suite_of
+        from fasa.serve.client import WebsocketClientPolicy
+        from fasa.serve.protocol import one_line
+
+        if self.served is not None:
+            return self.served
+        url = self.server
         try:
             client = WebsocketClientPolicy(url, api_key=self.api_key, connect_timeout=10.0, timeout=10.0)
         except Exception as error:
-            reason = " ".join(f"{type(error).__name__}: {error}".split())
-            raise UsageError(f"--server {url}: cannot connect ({reason})") from None
+            raise UsageError(one_line(f"--server {url}: cannot connect ({type(error).__name__}: {error})")) from None
         meta = client.get_server_metadata()
         client.close()
         if not isinstance(meta, dict) or meta.get("server") != "fasa":
@@ -236,19 +261,19 @@ class EvalArgs:
                 raise UsageError(
                     f"{option} {asked}: the server at {url} samples with {meta['sampler']} K={meta['base_steps']}"
                 )
-        object.__setattr__(self, "sampler", meta["sampler"])
-        object.__setattr__(self, "base_steps", meta["base_steps"])
-        if tuple(self.modes) == EvalArgs.__dataclass_fields__["modes"].default:
-            object.__setattr__(self, "modes", (meta["mode"],))
-        if tuple(self.modes) != (meta["mode"],):
+        if getattr(self, "_modes_given", True) and tuple(self.modes) != (meta["mode"],):
             raise UsageError(
                 f"--modes {' '.join(self.modes)}: the server at {url} serves one mode, {meta['mode']} "
-                "(start one server per mode)"
+                "(start one server per mode, or leave --modes out to run the server's)"
             )
+        object.__setattr__(self, "sampler", meta["sampler"])
+        object.__setattr__(self, "base_steps", meta["base_steps"])
+        object.__setattr__(self, "modes", (meta["mode"],))  # left out: the server's mode is the run's, recorded
         trained_on = meta.get("task")
         if trained_on is not None and trained_on not in (self.task, suite_of(self.task)):
             raise UsageError(f"--server {url} serves a policy for {trained_on}, not {self.task} (pass its --task)")
         object.__setattr__(self, "_served", meta)
+        return meta
 
     @property
     def served(self) -> dict | None:
@@ -364,13 +389,22 @@ def evaluate(args: EvalArgs) -> dict:
 
 
 def _evaluate_through_server(args: EvalArgs) -> dict:
-    """--server: the run's policy is the server's (its metadata stands for the checkpoint folder)."""
-    served = args.served
+    """--server: the run's policy is the server's (its metadata stands for the checkpoint folder), read now."""
+    from websockets.exceptions import ConnectionClosed
+
+    from fasa.serve.client import ServerError, ServerTimeout
+    from fasa.serve.protocol import one_line
+
+    served = args.resolve_server()
     rgb = served["observation"].get("rgb")
     meta = {"fasa_stats": None, "config": {"image_size": rgb["shape"][1] if rgb else None}}
     folder: RunFolder = open_run(args.out_dir, args.request(), served.get("engine", "eager"), served.get("weights"))
     try:
         return _evaluate_in(folder, args, meta)
+    except (ServerTimeout, ServerError, ConnectionClosed) as error:
+        # a stalled, failing or vanished server stops the run in one line; the episodes so far stay (it resumes)
+        text = error.message if isinstance(error, ServerError) else f"{type(error).__name__}: {error}"
+        raise UsageError(one_line(f"--server {args.server}: {text}")) from None
     finally:
         folder.release()
 
@@ -424,6 +458,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
         max_episode_steps=args.max_episode_steps,
         server=args.server,
         api_key=args.api_key,
+        server_timeout=args.server_timeout,
     )
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
@@ -477,7 +512,11 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
         if mode in summary["modes"]
     }
     if args.server is not None:  # latency_ms is the round trip there; the server's own times beside it
-        summary["server"] = {"policy": args.served["policy"], "timing_ms": server_timing(lines)}
+        summary["server"] = {
+            "policy": args.served["policy"],
+            "mode": args.served["mode"],
+            "timing_ms": server_timing(lines),
+        }
         summary["mode_configs"] = {mode: args.served["fasa_config"] for mode in summary["modes"]}
     folder.write_summary(summary)
     print("\n" + format_summary(summary))
@@ -485,6 +524,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
 
 
 __all__ = [
+    "DEFAULT_MODES",
     "SAMPLERS",
     "EvalArgs",
     "check_sampler",

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
+from typing import Any
 
 from fasa.config import FASAConfig
 
@@ -47,6 +48,8 @@ class WorkerSetup:
     """A running `fasa serve` that answers every request (its URL); the policy is then not loaded here."""
     api_key: str | None = None
     """Sent to ``server`` as ``Authorization: Api-Key KEY``."""
+    server_timeout: float = 60.0
+    """Seconds a worker waits for one reply of ``server``; then fasa.serve.client.ServerTimeout (one line)."""
 
 
 _WORKER: dict = {}
@@ -92,9 +95,9 @@ def init_worker(setup: WorkerSetup) -> None:
 def _init_remote_worker(setup: WorkerSetup) -> None:
     """A worker whose requests go to a running `fasa serve`: one connection, the env built from its metadata."""
     from fasa.envs.registry import make_adapter
-    from fasa.serve.client import RemoteRuntime, WebsocketClientPolicy
+    from fasa.serve.client import RemoteRuntime
 
-    client = WebsocketClientPolicy(setup.server, api_key=setup.api_key)
+    client = remote_client(setup)
     meta = client.get_server_metadata()
     rgb = meta["observation"].get("rgb")
     options = {"onehot_tasks": tuple(meta["tasks"])} if meta.get("tasks") else {}  # a multi-task policy's one-hot
@@ -107,6 +110,14 @@ def _init_remote_worker(setup: WorkerSetup) -> None:
     )
     _WORKER.pop("foreign", None)
     _WORKER.update(policy=None, remote=RemoteRuntime(client), engine=meta.get("engine", "eager"), env=env)
+
+
+def remote_client(setup: WorkerSetup) -> Any:
+    """A worker's connection to ``setup.server``: a reply not there within ``setup.server_timeout`` raises
+    ServerTimeout (a stalled server would otherwise hold every worker for ever)."""
+    from fasa.serve.client import WebsocketClientPolicy
+
+    return WebsocketClientPolicy(setup.server, api_key=setup.api_key, timeout=setup.server_timeout)
 
 
 def _round_floats(values: list, digits: int = 4) -> list:
@@ -168,4 +179,4 @@ class EpisodePool:
             self._pool.join()
 
 
-__all__ = ["EpisodePool", "WorkerSetup", "init_worker", "run_job"]
+__all__ = ["EpisodePool", "WorkerSetup", "init_worker", "remote_client", "run_job"]

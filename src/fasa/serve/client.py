@@ -4,8 +4,9 @@
 compression, no size limit on replies, ``Authorization: Api-Key KEY`` when a key is given),
 reads the server's metadata map, and ``infer(obs)`` sends one msgpack request and returns the
 reply map; a text frame from the server (its error message) raises :class:`ServerError`,
-a RuntimeError as openpi's client raises. A server not up yet, or full (HTTP 503), is retried;
-unlike openpi's client it gives up after ``connect_timeout`` seconds instead of retrying forever.
+a RuntimeError as openpi's client raises; no reply within ``timeout`` seconds raises :class:`ServerTimeout`.
+A server not up yet, full (HTTP 503), or dropping handshakes under a flood is retried; unlike openpi's
+client it gives up after ``connect_timeout`` seconds instead of retrying forever.
 
 :class:`RemoteRuntime` puts a connection where ``fasa.eval.rollout.run_episode`` expects a
 ``FASARuntime``, so a closed-loop episode can run through the server with the same seeds.
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import websockets.sync.client
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import InvalidMessage, InvalidStatus
 
 from fasa.serve.protocol import packb, unpackb
 
@@ -42,6 +43,14 @@ class ServerError(RuntimeError):
     def __init__(self, message: str) -> None:
         super().__init__(f"Error in inference server:\n{message}")
         self.message = message
+
+    def __reduce__(self) -> tuple:
+        # rebuilt from the server's message alone when it crosses from a worker process (else the prefix doubles)
+        return (ServerError, (self.message,))
+
+
+class ServerTimeout(TimeoutError):
+    """The server sent no reply within the client's ``timeout`` (one line: which server, how long)."""
 
 
 class WebsocketClientPolicy:
@@ -68,10 +77,11 @@ class WebsocketClientPolicy:
                     self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=connect_timeout
                 )
                 break
-            except (ConnectionRefusedError, InvalidStatus) as refused:
-                # not up yet, or up and full (503: its most connections, or shutting down): both say try again
+            except (ConnectionRefusedError, ConnectionResetError, InvalidMessage, InvalidStatus) as refused:
+                # not up yet, up and full (503: its most connections, or shutting down), or dropping handshakes
+                # under a flood (the TCP connection closed before any HTTP response): all say try again
                 busy = isinstance(refused, InvalidStatus) and refused.response.status_code == 503
-                if not (busy or isinstance(refused, ConnectionRefusedError)) or time.monotonic() >= deadline:
+                if (isinstance(refused, InvalidStatus) and not busy) or time.monotonic() >= deadline:
                     raise
                 time.sleep(0.2)
         self._metadata = unpackb(self._ws.recv(timeout=connect_timeout))
@@ -82,7 +92,12 @@ class WebsocketClientPolicy:
     def infer(self, obs: dict) -> dict:
         """One request; returns the reply map (``actions``, ``fasa``, ``server_timing``)."""
         self._ws.send(packb(obs))
-        reply = self._ws.recv(timeout=self._timeout)
+        try:
+            reply = self._ws.recv(timeout=self._timeout)
+        except TimeoutError:
+            raise ServerTimeout(
+                f"{self._uri}: no reply within {self._timeout:g} s (the server is stalled or overloaded)"
+            ) from None
         if isinstance(reply, str):
             raise ServerError(reply)
         return unpackb(reply)
@@ -165,4 +180,4 @@ class RemoteRuntime:
         )
 
 
-__all__ = ["RemoteRuntime", "ServerError", "WebsocketClientPolicy", "connect"]
+__all__ = ["RemoteRuntime", "ServerError", "ServerTimeout", "WebsocketClientPolicy", "connect"]

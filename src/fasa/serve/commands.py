@@ -9,6 +9,7 @@ from pathlib import Path
 from fasa.errors import UsageError
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
+    DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_BUFFERED_BYTES,
     DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -77,7 +78,11 @@ class ServeArgs:
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
     """Largest request read (1 MiB); a bigger one closes its connection with code 1009."""
     max_connections: int = DEFAULT_MAX_CONNECTIONS
-    """Connections held at most (one per robot); a handshake above it is answered HTTP 503."""
+    """Connections held at most (one per robot); a handshake above it is answered HTTP 503. As many TCP
+    connections again may wait to send their HTTP request; one more drops the one waiting longest."""
+    idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S
+    """Seconds a connection may send no request (one being answered does not count; a robot asks several
+    times a second); then it is closed with code 1008, so silent sockets cannot hold every slot."""
     assembly_timeout: float = DEFAULT_ASSEMBLY_TIMEOUT_S
     """Seconds a message may take from its first byte to its last; after that its connection is closed
     with code 1008."""
@@ -156,14 +161,15 @@ class ServeArgs:
             raise UsageError(
                 f"--assembly-timeout must be > 0 and --grace >= 0, got {self.assembly_timeout}, {self.grace}"
             )
+        if not self.idle_timeout > 0:
+            raise UsageError(f"--idle-timeout must be > 0 seconds, got {self.idle_timeout}")
         if self.threads is not None and self.threads < 1:
             raise UsageError(f"--threads must be >= 1, got {self.threads}")
         if self.api_key_file is not None:
             if self.api_key is not None:
                 raise UsageError("give the API key once: --api-key or --api-key-file")
             object.__setattr__(self, "api_key", read_api_key(self.api_key_file))
-        if self.api_key is None and os.environ.get("FASA_API_KEY"):
-            object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+        object.__setattr__(self, "api_key", api_key_or_env(self.api_key))
         if self.api_key is not None and (not self.api_key.strip() or self.api_key != self.api_key.strip()):
             # the server strips what a client sends: an empty key would admit `Api-Key` alone, a padded one nobody
             raise UsageError("--api-key (or $FASA_API_KEY) must be a non-empty key without surrounding whitespace")
@@ -184,6 +190,40 @@ def _batching_text(service, max_batch: int) -> str:
     if service.batch is None:
         return "one request at a time (the policy has no batching())"
     return f"batching up to {max_batch}" if max_batch > 1 else "no batching"
+
+
+API_KEY_VARIABLE = "FASA_API_KEY"
+
+
+def api_key_or_env(given: str | None) -> str | None:
+    """The API key of fasa serve, loadtest and eval --server: ``given``, else $FASA_API_KEY when set and not
+    empty, else None."""
+    if given is not None:
+        return given
+    return os.environ.get(API_KEY_VARIABLE) or None
+
+
+def file_handles_for(max_connections: int) -> str | None:
+    """Raise this process's soft limit on open files to what ``max_connections`` connections and as many
+    handshakes need (else a handshake flood meets the limit first, and asyncio logs an error per accept
+    retry); the one-line warning when the hard limit is lower, else None."""
+    import resource
+
+    from fasa.serve.limits import HANDSHAKE_BURST
+
+    # open connections, handshakes under way at their most, and the process's own files
+    needed = (1 + HANDSHAKE_BURST) * max_connections + 64
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= needed:
+        return None
+    raised = needed if hard == resource.RLIM_INFINITY else min(needed, hard)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (raised, hard))
+    if raised < needed:
+        return (
+            f"fasa serve: warning: the open-file limit is {raised} (hard), below the {needed} that --max-connections "
+            f"{max_connections} needs under a handshake flood; lower --max-connections or raise `ulimit -n`"
+        )
+    return None
 
 
 def read_api_key(path: Path) -> str:
@@ -279,12 +319,13 @@ def serve(args: ServeArgs) -> None:
             f"fasa serve: {service.name} on {args.sampler} K={args.base_steps}, mode {args.mode}, "
             f"{_batching_text(service, args.max_batch)}, "
             f"{'API key required' if args.api_key else 'no API key'}; at most {args.max_connections} connections, "
-            f"{args.max_buffered_bytes} unread bytes in all, {args.assembly_timeout:g} s per message",
+            f"{args.max_buffered_bytes} unread bytes in all, {args.assembly_timeout:g} s per message, "
+            f"{args.idle_timeout:g} s idle",
             flush=True,
         )
-        warning = exposure_warning(args.host, args.api_key)
-        if warning:
-            print(warning, file=sys.stderr, flush=True)
+        for warning in (exposure_warning(args.host, args.api_key), file_handles_for(args.max_connections)):
+            if warning:
+                print(warning, file=sys.stderr, flush=True)
         server = PolicyServer(
             service,
             api_key=args.api_key,
@@ -292,6 +333,7 @@ def serve(args: ServeArgs) -> None:
             max_connections=args.max_connections,
             assembly_timeout=args.assembly_timeout,
             max_buffered_bytes=args.max_buffered_bytes,
+            idle_timeout=args.idle_timeout,
         )
         # from here the event loop handles both signals (serve_forever): stop accepting, drain, close with 1001
         stopped_by = asyncio.run(server.serve_forever(args.host, args.port, grace=args.grace))
@@ -346,8 +388,7 @@ class LoadtestArgs:
                 f"need --clients >= 1, --duration > 0, --warmup >= 0 and --rate >= 0, got {self.clients}, "
                 f"{self.duration}, {self.warmup}, {self.rate}"
             )
-        if self.api_key is None and os.environ.get("FASA_API_KEY"):
-            object.__setattr__(self, "api_key", os.environ["FASA_API_KEY"])
+        object.__setattr__(self, "api_key", api_key_or_env(self.api_key))
 
 
 def _redacted(argv: list[str]) -> list[str]:
@@ -401,4 +442,13 @@ def loadtest(args: LoadtestArgs) -> dict:
     return report
 
 
-__all__ = ["LoadtestArgs", "ServeArgs", "exposure_warning", "loadtest", "read_api_key", "serve"]
+__all__ = [
+    "LoadtestArgs",
+    "ServeArgs",
+    "api_key_or_env",
+    "exposure_warning",
+    "file_handles_for",
+    "loadtest",
+    "read_api_key",
+    "serve",
+]

@@ -1,11 +1,15 @@
-"""`fasa serve`'s limits on what clients may hold: open connections, the time one message may take to
-arrive, and the bytes all connections together hold unread.
+"""`fasa serve`'s limits on what clients may hold: open connections, handshakes under way, the time one
+message may take to arrive, the time a connection may stay silent, and the bytes all connections together
+hold unread.
 
 :class:`GuardedConnection` counts, per connection, what websockets holds that the handler has not read
 (a frame still arriving, the fragments of a message being assembled, whole messages queued);
 :class:`ConnectionLimits` (the server's base) sums it over all connections and closes the largest
 holder with 1013 above ``max_buffered_bytes``, closes a connection whose message takes longer than
-``assembly_timeout`` with 1008, and answers a handshake above ``max_connections`` with 503.
+``assembly_timeout`` with 1008, closes a connection that sent no message for ``idle_timeout`` with 1008,
+answers a handshake above ``max_connections`` with 503, and drops the oldest TCP connection still to send
+its HTTP request when more than ``max_connections`` of them wait (a handshake flood then holds a bounded
+number of file handles).
 """
 
 from __future__ import annotations
@@ -19,9 +23,17 @@ from typing import Any
 from websockets.asyncio.server import ServerConnection
 from websockets.frames import DATA_OPCODES, CloseCode, Frame
 from websockets.http11 import Response
-from websockets.protocol import OPEN
+from websockets.protocol import CONNECTING, OPEN
 
 logger = logging.getLogger("fasa.serve")
+
+HANDSHAKE_PATIENCE_S = 1.0
+"""Seconds a TCP connection may wait to send its HTTP request before it may be dropped to keep at most
+``max_connections`` of them (a robot sends it within one round trip)."""
+
+HANDSHAKE_BURST = 4
+"""Above this many times ``max_connections`` TCP connections without their HTTP request, the oldest is dropped
+at once, however short it waited (a burst of robots connecting together stays below it)."""
 
 
 class GuardedConnection(ServerConnection):
@@ -43,6 +55,9 @@ class GuardedConnection(ServerConnection):
         self.timer: asyncio.TimerHandle | None = None
         self.failed = False
         self.number = 0  # the session number, once the handler runs
+        self.last_active = 0.0  # when it last sent a message, or was last answered (loop time)
+        self.busy = False  # a request of it is being answered: its silence is the server's, not idleness
+        self.idle_timer: asyncio.TimerHandle | None = None
 
     def _frame_bytes(self) -> int:
         # a frame whose payload is still arriving waits in the protocol's reader (websockets' StreamReader)
@@ -55,7 +70,11 @@ class GuardedConnection(ServerConnection):
 
     def process_event(self, event: Any) -> None:
         super().process_event(event)
+        if not isinstance(event, Frame):  # the HTTP request: its handshake is no longer waiting for it
+            self.guard._handshaking.pop(self, None)
         if isinstance(event, Frame) and event.opcode in DATA_OPCODES:
+            # only messages count as activity: pongs answer the server's own pings, which any idle client does
+            self.last_active = self.loop.time()
             self.partial += len(event.data)
             if event.fin:
                 self.complete.append(self.partial)
@@ -64,6 +83,7 @@ class GuardedConnection(ServerConnection):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         super().connection_made(transport)
         self.guard._connections.add(self)
+        self.guard._handshake_started(self)
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
@@ -75,12 +95,19 @@ class GuardedConnection(ServerConnection):
             self.complete.popleft()
         self.guard._account(self)
 
+    def answering(self, busy: bool) -> None:
+        """The handler starts (True) or ends (False) answering a request; the idle clock restarts at its end."""
+        self.busy = busy
+        self.last_active = self.loop.time()
+
     def connection_lost(self, exc: Exception | None) -> None:
         super().connection_lost(exc)
         self.partial, self.started = 0, None
         self.complete.clear()
         if self.timer is not None:
             self.timer.cancel()
+        if self.idle_timer is not None:
+            self.idle_timer.cancel()
         self.guard._lost(self)
 
     def fail(self, code: int, reason: str) -> None:
@@ -103,16 +130,22 @@ class GuardedConnection(ServerConnection):
 class ConnectionLimits:
     """The limits' state and checks, shared by every connection of one server (its base class).
 
-    ``max_connections``: connections held at most; a handshake above it is answered 503.
+    ``max_connections``: connections held at most; a handshake above it is answered 503. As many TCP
+    connections again may wait to send their HTTP request; one more drops the one waiting longest.
     ``assembly_timeout``: seconds a message may take to arrive whole, else its connection closes with
     1008. ``max_buffered_bytes``: what all connections together may hold of messages not read yet;
-    above it the connection holding the most closes with 1013 (try again later).
+    above it the connection holding the most closes with 1013 (try again later). ``idle_timeout``:
+    seconds an open connection may send no message (a request being answered does not count), else it
+    closes with 1008.
     """
 
-    def __init__(self, max_connections: int, assembly_timeout: float, max_buffered_bytes: int) -> None:
+    def __init__(
+        self, max_connections: int, assembly_timeout: float, max_buffered_bytes: int, idle_timeout: float
+    ) -> None:
         self.max_connections = max_connections
         self.assembly_timeout = assembly_timeout
         self.max_buffered_bytes = max_buffered_bytes
+        self.idle_timeout = idle_timeout
         self.buffered = 0
         """Bytes all connections hold now of messages not read yet (what ``max_buffered_bytes`` bounds)."""
         self.peak_buffered = 0
@@ -123,6 +156,60 @@ class ConnectionLimits:
         self._admitted: set[GuardedConnection] = set()
         """The connections past the handshake, until their loss: what ``max_connections`` counts."""
         self._full_logged = False
+        self._handshaking: dict[GuardedConnection, float] = {}
+        """TCP connections whose HTTP request has not arrived, oldest first (websockets gives them 10 s)."""
+        self.dropped_handshakes = 0
+        """Connections dropped because ``max_connections`` others were waiting to send their HTTP request."""
+        self._flood_logged = False
+        self._trim_timer: asyncio.TimerHandle | None = None
+
+    def _handshake_started(self, connection: GuardedConnection) -> None:
+        self._handshaking[connection] = connection.loop.time()
+        self._trim_handshakes(connection.loop)
+
+    def _trim_handshakes(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Above ``max_connections`` TCP connections waiting to send their HTTP request, drop the oldest of them
+        that waited HANDSHAKE_PATIENCE_S (a robot sends its request within a round trip: what waits that long is
+        a flood's), and above HANDSHAKE_BURST times as many, the oldest at once. Each costs a file handle for
+        websockets' 10 s open timeout without sending a byte, so a flood would run the process out of them."""
+        if self._trim_timer is not None:  # one look-again at a time
+            self._trim_timer.cancel()
+            self._trim_timer = None
+        now = loop.time()
+        while len(self._handshaking) > self.max_connections:
+            oldest, since = next(iter(self._handshaking.items()))
+            if len(self._handshaking) <= HANDSHAKE_BURST * self.max_connections and now - since < HANDSHAKE_PATIENCE_S:
+                # a burst of robots connecting at once: look again when the oldest has waited long enough
+                self._trim_timer = loop.call_at(since + HANDSHAKE_PATIENCE_S, self._trim_handshakes, loop)
+                return
+            del self._handshaking[oldest]
+            self.dropped_handshakes += 1
+            if not self._flood_logged:  # once per flood, not once per dropped socket
+                logger.warning(
+                    "dropping handshakes: more than %d connections (--max-connections) sent no HTTP request; "
+                    "the ones waiting longest are dropped",
+                    self.max_connections,
+                )
+                self._flood_logged = True
+            oldest.transport.abort()
+
+    def _watch_idle(self, connection: GuardedConnection) -> None:
+        """Close ``connection`` with 1008 once it has sent no message for ``idle_timeout`` (its close line, logged
+        by the handler, names why)."""
+
+        def check() -> None:
+            connection.idle_timer = None
+            if connection.failed or connection.protocol.state not in (OPEN, CONNECTING):
+                return
+            due = connection.last_active + self.idle_timeout
+            if connection.busy or connection.loop.time() < due or connection.protocol.state is CONNECTING:
+                connection.idle_timer = connection.loop.call_at(max(due, connection.loop.time() + 0.01), check)
+                return
+            connection.fail(CloseCode.POLICY_VIOLATION, f"no request within --idle-timeout {self.idle_timeout:g} s")
+            self._account(connection)
+
+        connection.last_active = connection.loop.time()
+        connection.idle_timer = connection.loop.call_at(connection.last_active + self.idle_timeout, check)
 
     def _account(self, connection: GuardedConnection) -> None:
         if connection not in self._connections:  # gone already: it holds nothing
@@ -183,8 +270,14 @@ class ConnectionLimits:
         connection.held = 0
         self._connections.discard(connection)
         self._admitted.discard(connection)
+        self._handshaking.pop(connection, None)
         if len(self._admitted) < self.max_connections:
             self._full_logged = False
+        if not self._handshaking:
+            self._flood_logged = False
+            if self._trim_timer is not None:
+                self._trim_timer.cancel()
+                self._trim_timer = None
 
     def _admit(self, connection: ServerConnection) -> Response | None:
         """The handshake's last check: None admits ``connection``; the server full, a 503 response."""
@@ -201,7 +294,8 @@ class ConnectionLimits:
             )
         if isinstance(connection, GuardedConnection):
             self._admitted.add(connection)
+            self._watch_idle(connection)
         return None
 
 
-__all__ = ["ConnectionLimits", "GuardedConnection"]
+__all__ = ["HANDSHAKE_BURST", "HANDSHAKE_PATIENCE_S", "ConnectionLimits", "GuardedConnection"]

@@ -41,6 +41,11 @@ DEFAULT_MAX_BUFFERED_BYTES = 32 << 20
 messages of the largest size at once). Above it the connection holding the most is closed with
 1013 (try again later), so a crowd of half-sent messages cannot grow the server's memory."""
 
+DEFAULT_IDLE_TIMEOUT_S = 120.0
+"""Seconds an open connection may send no message (a robot asks several times a second; a request being
+answered does not count); then it is closed with 1008, so silent sockets cannot hold every slot of
+``--max-connections`` for ever."""
+
 DEFAULT_SHUTDOWN_GRACE_S = 5.0
 """Seconds requests in flight get to finish after SIGTERM or SIGINT (``docker stop`` kills after 10)."""
 
@@ -345,6 +350,7 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
 
 __all__ = [
     "DEFAULT_ASSEMBLY_TIMEOUT_S",
+    "DEFAULT_IDLE_TIMEOUT_S",
     "DEFAULT_MAX_BUFFERED_BYTES",
     "DEFAULT_MAX_CONNECTIONS",
     "DEFAULT_MAX_MESSAGE_BYTES",

@@ -50,6 +50,7 @@ from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, Sam
 from fasa.serve.limits import ConnectionLimits, GuardedConnection
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
+    DEFAULT_IDLE_TIMEOUT_S,
     DEFAULT_MAX_BUFFERED_BYTES,
     DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -443,7 +444,9 @@ class PolicyServer(ConnectionLimits):
     ``max_connections``: connections held at most; a handshake above it is answered 503.
     ``assembly_timeout``: seconds a message may take to arrive whole, else its connection closes
     with 1008. ``max_buffered_bytes``: what all connections together may hold of messages not read
-    yet; above it the connection holding the most closes with 1013 (try again later).
+    yet; above it the connection holding the most closes with 1013 (try again later). ``idle_timeout``:
+    seconds a connection may send no message, else it closes with 1008. As many TCP connections as
+    ``max_connections`` may wait to send their HTTP request; one more drops the one waiting longest.
     """
 
     def __init__(
@@ -455,13 +458,16 @@ class PolicyServer(ConnectionLimits):
         max_connections: int = DEFAULT_MAX_CONNECTIONS,
         assembly_timeout: float = DEFAULT_ASSEMBLY_TIMEOUT_S,
         max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES,
+        idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S,
     ) -> None:
         if max_message_bytes < 1 or max_connections < 1 or max_buffered_bytes < 1 or not assembly_timeout > 0:
             raise ValueError(
                 "max_message_bytes, max_connections and max_buffered_bytes must be >= 1 and assembly_timeout > 0, "
                 f"got {max_message_bytes}, {max_connections}, {max_buffered_bytes}, {assembly_timeout}"
             )
-        super().__init__(max_connections, assembly_timeout, max_buffered_bytes)
+        if not idle_timeout > 0:
+            raise ValueError(f"idle_timeout must be > 0, got {idle_timeout}")
+        super().__init__(max_connections, assembly_timeout, max_buffered_bytes, idle_timeout)
         self.service = service
         self.api_key = api_key
         self.max_message_bytes = max_message_bytes
@@ -519,6 +525,8 @@ class PolicyServer(ConnectionLimits):
                     await connection.close(CloseCode.GOING_AWAY, "the server is shutting down")
                     break
                 self.in_flight += 1
+                if isinstance(connection, GuardedConnection):
+                    connection.answering(True)
                 try:
                     if isinstance(message, str):
                         raise ProtocolError("expected a binary msgpack message, got a text frame")
@@ -541,6 +549,8 @@ class PolicyServer(ConnectionLimits):
                     continue
                 finally:
                     self.in_flight -= 1
+                    if isinstance(connection, GuardedConnection):
+                        connection.answering(False)
                 self.requests += 1
                 served += 1
                 await connection.send(reply)
