@@ -355,13 +355,14 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
             "success_rate": by_mode[name]["success_rate"],
         }
     base_eps = by_mode["baseline"]["episodes"] if "baseline" in by_mode else 0
+    latency_pairs, latency_note = 0, "the baseline itself"
     if answer == "baseline":
         pairs, diff, lower, upper = base_eps, 0.0, 0.0, 0.0
         calls, latency_ratio = float(args.base_steps), 1.0
     else:
         c, b = search.candidates[answer], search.evidence(answer)
         pairs, diff, lower, upper, calls = len(c.d), b.mean, b.lower, b.upper, float(c.calls)
-        latency_ratio = by_mode[answer]["speedup"]
+        latency_ratio, latency_pairs, latency_note = latency(lines, answer, by_mode[answer]["speedup"])
     wins = {m: {x["episode"]: bool(x["success"]) for x in lines if x["mode"] == m} for m in ran}
     base_on_pairs = [wins["baseline"][i] for i in range(pairs) if i in wins.get("baseline", {})]
     check = monotonicity({m: w for m, w in wins.items() if m.startswith("static-")})
@@ -394,6 +395,8 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
             "mean_calls": calls,
             "step_ratio": args.base_steps / calls,
             "latency_ratio": latency_ratio,
+            "latency_pairs": latency_pairs,
+            "latency_note": latency_note,
             "episodes_spent": len(lines),
         },
         "search": {
@@ -418,6 +421,28 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
     return schedule, summary
 
 
+def latency(lines: list[dict], answer: str, overall: float) -> tuple[float, int, str]:
+    """The baseline's mean request latency over the answer's, on the pairs whose two episodes ran in the same
+    rounds (interleaved, as `fasa eval` runs modes, so that a shared machine's drift hits both alike). The search
+    runs its candidates one after another; where no pair ran together, the ratio over all episodes, said so."""
+    import numpy as np
+
+    where = {(x["mode"], x["episode"]): k for k, x in enumerate(lines)}
+    own = [k for (mode, _), k in where.items() if mode == answer]
+    first, last = min(own), max(own)
+    together = sorted(
+        i for (mode, i), k in where.items() if mode == "baseline" and first <= k <= last and (answer, i) in where
+    )
+    if not together:
+        return overall, 0, "over all episodes of both (they ran at different times: a shared machine's drift enters)"
+
+    def mean_latency(mode: str) -> float:
+        return float(np.mean([v for i in together for v in lines[where[(mode, i)]]["latency_ms"]]))
+
+    ratio = mean_latency("baseline") / mean_latency(answer)
+    return ratio, len(together), "on the pairs whose baseline and answer episodes ran in the same rounds"
+
+
 def _baseline_config(base_steps: int) -> dict:
     from fasa.eval.modes import mode_config
 
@@ -433,7 +458,9 @@ def _write(folder, schedule: dict, summary: dict) -> None:
 
 
 def plot(schedule: dict, summary: dict, path: Path) -> None:
-    """Success against mean denoiser calls per request for every mode run, the answer marked."""
+    """Left: success against mean denoiser calls per request for every mode run (each on its own episodes),
+    the answer marked. Right: what decides, the paired difference to the baseline on the same episodes with
+    its always-valid lower bound, against the -margin line."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -441,49 +468,42 @@ def plot(schedule: dict, summary: dict, path: Path) -> None:
 
     from fasa.eval.stats import wilson_interval
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 4.2))
+    margin = schedule["evidence"]["margin_points"]
     for mode, m in summary["modes"].items():
         wins = round(m["success_rate"] * m["episodes"])
         lo, hi = wilson_interval(wins, m["episodes"])
         c = schedule["candidates"].get(mode, {})
         color = "tab:blue" if mode == "baseline" else "tab:green" if c.get("kept") else "tab:gray"
-        ax.errorbar(
-            m["mean_steps"],
-            100 * m["success_rate"],
-            yerr=[[100 * max(0.0, m["success_rate"] - lo)], [100 * max(0.0, hi - m["success_rate"])]],
-            fmt="o",
-            color=color,
-            capsize=2,
-        )
-        ax.annotate(
-            f"{mode} ({m['episodes']})",
-            (m["mean_steps"], 100 * m["success_rate"]),
-            fontsize=6,
-            xytext=(3, 3),
-            textcoords="offset points",
-        )
+        y = 100 * m["success_rate"]
+        errors = [[100 * max(0.0, m["success_rate"] - lo)], [100 * max(0.0, hi - m["success_rate"])]]
+        ax.errorbar(m["mean_steps"], y, yerr=errors, fmt="o", color=color, capsize=2)
+        ax.annotate(f"{mode} ({m['episodes']})", (m["mean_steps"], y), fontsize=6, xytext=(3, 3),
+                    textcoords="offset points")  # fmt: skip
+        if c:
+            diff, lower = 100 * c["paired_difference"], 100 * max(c["lower_bound"], -0.25)
+            bx.errorbar(c["mean_calls"], diff, yerr=[[diff - lower], [0]], fmt="o", color=color, capsize=2)
+            bx.annotate(f"{mode} ({c['pairs']} pairs)", (c["mean_calls"], diff), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")  # fmt: skip
     chosen = summary["modes"][schedule["mode"]]
-    ax.plot(
-        chosen["mean_steps"],
-        100 * chosen["success_rate"],
-        marker="*",
-        markersize=16,
-        color="tab:red",
-        linestyle="none",
-        label=f"chosen: {schedule['mode']}",
-    )
+    ax.plot(chosen["mean_steps"], 100 * chosen["success_rate"], marker="*", markersize=16, color="tab:red",
+            linestyle="none", label=f"chosen: {schedule['mode']}")  # fmt: skip
     base = summary["modes"]["baseline"]["success_rate"]
     ax.axhline(
-        100 * base - schedule["evidence"]["margin_points"],
-        color="tab:red",
-        linewidth=0.6,
-        linestyle="--",
-        label=f"baseline - {schedule['evidence']['margin_points']:g} points",
+        100 * base - margin, color="tab:red", linewidth=0.6, linestyle="--", label=f"baseline - {margin:g} points"
     )
+    e = schedule["evidence"]
+    bx.plot(e["mean_calls"], 100 * e["paired_difference"], marker="*", markersize=16, color="tab:red",
+            linestyle="none", label=f"chosen: {schedule['mode']}")  # fmt: skip
+    bx.axhline(-margin, color="tab:red", linewidth=0.6, linestyle="--", label=f"-{margin:g} points (kept above)")
+    bx.axhline(0, color="k", linewidth=0.4)
     ax.set_xlabel("mean denoiser calls per request")
     ax.set_ylabel("success (%), Wilson 95 % interval; (episodes)")
-    ax.set_title(f"fasa tune: {schedule['task']} {schedule['sampler']} K={schedule['base_steps']}", fontsize=9)
+    bx.set_xlabel("mean denoiser calls per request")
+    bx.set_ylabel("paired difference (points), whisker: always-valid lower bound")
+    fig.suptitle(f"fasa tune: {schedule['task']} {schedule['sampler']} K={schedule['base_steps']}", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
+    bx.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
