@@ -263,3 +263,45 @@ def test_shutdown_drops_a_client_silent_to_the_close_frame_and_a_handshake_still
         service.close()
     assert SHUTDOWN_CLOSE_S <= took < SHUTDOWN_CLOSE_S + 4, took
     assert b"\x03\xe9the server is shutting down" in received  # the close frame: code 1001 and its reason
+
+
+def test_idle_timeout_default_refusal_and_one_api_key_helper(monkeypatch):
+    """--idle-timeout defaults to 120 s and must be > 0 (one line); serve, loadtest and eval --server read
+    $FASA_API_KEY through one helper (an empty variable is no key), a key given wins."""
+    from fasa.errors import UsageError
+    from fasa.eval.evaluate import EvalArgs
+    from fasa.serve.commands import LoadtestArgs, api_key_or_env
+    from fasa.serve.protocol import DEFAULT_IDLE_TIMEOUT_S
+
+    assert ServeArgs(policy=POLICY).idle_timeout == DEFAULT_IDLE_TIMEOUT_S == 120.0
+    with pytest.raises(UsageError, match=r"^--idle-timeout must be > 0 seconds, got 0\.0$"):
+        ServeArgs(policy=POLICY, idle_timeout=0.0)
+    monkeypatch.setenv("FASA_API_KEY", "")
+    assert api_key_or_env(None) is None and ServeArgs(policy=POLICY).api_key is None
+    monkeypatch.setenv("FASA_API_KEY", "sesame")
+    assert api_key_or_env("given") == "given"
+    assert ServeArgs(policy=POLICY).api_key == LoadtestArgs().api_key == "sesame"
+    assert EvalArgs(server="ws://127.0.0.1:9").api_key == "sesame"  # read without connecting
+    assert EvalArgs(server="ws://127.0.0.1:9", api_key="mine").api_key == "mine"
+
+
+def test_the_open_file_limit_is_raised_to_what_the_limits_need():
+    """A handshake flood once met the process's open-file limit (1024 is common) before any of fasa's limits, and
+    asyncio logged an error per accept retry: fasa serve raises its soft limit to what --max-connections open
+    connections and their handshakes need, and warns in one line when the hard limit is lower."""
+    script = (
+        "import resource\n"
+        "from fasa.serve.commands import file_handles_for\n"
+        "from fasa.serve.limits import HANDSHAKE_BURST\n"
+        "soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)\n"
+        "resource.setrlimit(resource.RLIMIT_NOFILE, (100, hard))\n"
+        "assert file_handles_for(64) is None\n"
+        "assert resource.getrlimit(resource.RLIMIT_NOFILE)[0] == (1 + HANDSHAKE_BURST) * 64 + 64\n"
+        "resource.setrlimit(resource.RLIMIT_NOFILE, (100, 200))\n"
+        "warning = file_handles_for(64)\n"
+        "assert resource.getrlimit(resource.RLIMIT_NOFILE)[0] == 200\n"
+        "assert 'the open-file limit is 200' in warning and '\\n' not in warning, warning\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
