@@ -409,3 +409,52 @@ def test_a_handshake_flood_holds_a_bounded_number_of_sockets_and_a_robot_gets_in
     lines = [r.getMessage() for r in caplog.records if "dropping handshakes" in r.getMessage()]
     assert len(lines) == 1, lines
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_out_of_file_handles_is_one_log_line_not_a_traceback_a_second():
+    """A process out of file handles once had asyncio log an ERROR with a traceback at every accept retry (each
+    second): now one line names it, with a count, and the failures go on being counted."""
+    import textwrap
+
+    script = textwrap.dedent(
+        f"""
+        import logging, os, resource, sys
+        import torch
+        from fasa.serve.server import PolicyServer, ServerThread, load_service
+
+        logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s %(message)s")
+        torch.set_num_threads(1)
+        service = load_service({str(POLICY)!r}, sampler="ddim", base_steps=4, mode="fasa", max_batch=1,
+                               warm_up=False)
+        with ServerThread(PolicyServer(service)) as thread:
+            hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+            resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 1, hard))
+            print(thread.port, flush=True)
+            sys.stdin.readline()  # the test's connections waited in the backlog for a few accept retries
+            errors = getattr(thread.server, "accept_errors", None)
+            print("failed accepts", errors.total if errors is not None else -1, flush=True)
+        service.close()
+        """
+    )
+    process = subprocess.Popen(
+        [sys.executable, "-c", script],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        port = int(process.stdout.readline())
+        raws = [socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT) for _ in range(20)]
+        time.sleep(3.5)
+        out, err = process.communicate("\n", timeout=TIMEOUT)
+        for raw in raws:
+            raw.close()
+    finally:
+        if process.poll() is None:
+            process.kill()
+    lines = [line for line in err.splitlines() if "accept" in line]
+    assert len(lines) == 1 and "cannot accept connections: OSError" in lines[0], err
+    assert "Traceback" not in err, err
+    assert int(out.split("failed accepts")[1]) >= 2, (out, err)  # asyncio retried, and failed, more than once

@@ -36,6 +36,51 @@ HANDSHAKE_BURST = 4
 at once, however short it waited (a burst of robots connecting together stays below it)."""
 
 
+ACCEPT_ERROR_EVERY_S = 60.0
+"""Seconds between two log lines about accept() failing for want of file handles (asyncio retries every second)."""
+
+
+class AcceptErrors:
+    """An event loop's exception handler that turns asyncio's ERROR with a traceback for every accept() retry when
+    the process is out of file handles (EMFILE: once a second) into one line per ACCEPT_ERROR_EVERY_S with a count;
+    every other context goes to the handler it replaces."""
+
+    MESSAGE = "socket.accept() out of system resource"
+
+    def __init__(self, previous: Any = None) -> None:
+        self.previous = previous
+        self.count = 0  # failed accepts since the last line
+        self.total = 0
+        self._logged_at: float | None = None
+
+    def __call__(self, loop: asyncio.AbstractEventLoop, context: dict) -> None:
+        handle = context.get("handle")
+        callback = getattr(getattr(handle, "_callback", None), "__name__", None)
+        if callback == "_start_serving" and isinstance(context.get("exception"), ValueError):
+            # asyncio's accept retry, fired after the server closed its socket (fd -1): nothing is lost
+            logger.debug("an accept retry after the server closed: %s", context.get("exception"))
+            return
+        if context.get("message") != self.MESSAGE:
+            if self.previous is not None:
+                self.previous(loop, context)
+            else:
+                loop.default_exception_handler(context)
+            return
+        self.count += 1
+        self.total += 1
+        now = loop.time()
+        if self._logged_at is not None and now - self._logged_at < ACCEPT_ERROR_EVERY_S:
+            return
+        error = context.get("exception")
+        logger.error(
+            "cannot accept connections: %s (%d times since the last line; retried every second; lower "
+            "--max-connections or raise `ulimit -n`)",
+            f"{type(error).__name__}: {error}" if error is not None else "out of file handles",
+            self.count,
+        )
+        self.count, self._logged_at = 0, now
+
+
 class GuardedConnection(ServerConnection):
     """A connection whose unread bytes the server accounts, so that limits can hold them.
 
@@ -298,4 +343,11 @@ class ConnectionLimits:
         return None
 
 
-__all__ = ["HANDSHAKE_BURST", "HANDSHAKE_PATIENCE_S", "ConnectionLimits", "GuardedConnection"]
+__all__ = [
+    "ACCEPT_ERROR_EVERY_S",
+    "HANDSHAKE_BURST",
+    "HANDSHAKE_PATIENCE_S",
+    "AcceptErrors",
+    "ConnectionLimits",
+    "GuardedConnection",
+]

@@ -47,7 +47,7 @@ from websockets.protocol import OPEN
 from fasa.config import FASAConfig
 from fasa.runtime import ActionResult, FASARuntime, policy_batching, policy_option
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
-from fasa.serve.limits import ConnectionLimits, GuardedConnection
+from fasa.serve.limits import AcceptErrors, ConnectionLimits, GuardedConnection
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
     DEFAULT_IDLE_TIMEOUT_S,
@@ -475,6 +475,8 @@ class PolicyServer(ConnectionLimits):
         self.errors = 0
         self.in_flight = 0
         self.stopping = False
+        self.accept_errors: AcceptErrors | None = None
+        """What ``running`` counts of accept() failing for want of file handles (logged one line a minute)."""
 
     # -- the handshake --------------------------------------------------------------------
     def _authorized(self, request: HttpRequest) -> bool:
@@ -568,6 +570,11 @@ class PolicyServer(ConnectionLimits):
     async def running(self, host: str = "127.0.0.1", port: int = 8000):
         """Serve while inside the block; yields the websockets server (its port: ``sockets[0]``)."""
         connection_class = type("Connection", (GuardedConnection,), {"guard": self})
+        loop = asyncio.get_running_loop()
+        # out of file handles: one line a minute, not a traceback a second; it stays the loop's handler after the
+        # block, as an accept retry asyncio scheduled may still fire once the server has closed
+        self.accept_errors = AcceptErrors(loop.get_exception_handler())
+        loop.set_exception_handler(self.accept_errors)
         async with serve(
             self._handler,
             host,
