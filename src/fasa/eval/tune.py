@@ -482,7 +482,14 @@ def plot(schedule: dict, summary: dict, path: Path) -> None:
                     textcoords="offset points")  # fmt: skip
         if c:
             diff, lower = 100 * c["paired_difference"], 100 * max(c["lower_bound"], -0.25)
-            bx.errorbar(c["mean_calls"], diff, yerr=[[diff - lower], [0]], fmt="o", color=color, capsize=2)
+            bx.errorbar(
+                c["mean_calls"],
+                diff,
+                yerr=[[max(0.0, diff - lower)], [max(0.0, lower - diff)]],
+                fmt="o",
+                color=color,
+                capsize=2,
+            )
             bx.annotate(f"{mode} ({c['pairs']} pairs)", (c["mean_calls"], diff), fontsize=6, xytext=(3, 3),
                         textcoords="offset points")  # fmt: skip
     chosen = summary["modes"][schedule["mode"]]
