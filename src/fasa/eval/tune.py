@@ -275,6 +275,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     configs = {mode: mode_config(mode, args.base_steps, stats) for mode in ev.modes}
     lines = folder.lines
     known = _known(lines)
+    ran_before = len(lines)
     search = Search(_plan(args))
     setup_fields = dict(
         policy=str(ev.policy_dir),
@@ -321,6 +322,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
         bar.close()
     schedule, summary = results(folder, args, search, lines, configs)
     summary["wall_time_s"] = round(time.time() - started, 1)
+    summary["episodes_run_in_wall_time"] = len(lines) - ran_before  # a resumed run's wall time covers these only
     summary["workers"] = args.workers
     summary["backend"] = args.backend
     _write(folder, schedule, summary)
