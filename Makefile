@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup vulkan bench test lint timing lerobot lerobot-sim test-lerobot
+.PHONY: setup vulkan bench test test-fast lint docs timing lerobot lerobot-sim test-lerobot
 
 setup: vulkan $(STAMP)
 
@@ -25,6 +25,14 @@ bench: setup
 
 test: setup lint
 	$(BIN)/python -m pytest -q
+
+# Everyday work: the tests that need no simulator (no ManiSkill3, no MuJoCo).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not sim" -x
+
+# The docs site (MkDocs, Material, the API pages from the docstrings); --strict turns every warning into a failure.
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict --quiet --site-dir site
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests

@@ -117,7 +117,7 @@ ENGINE_REQUESTS = (("unet", "ddim", 16), ("unet", "dpm", 5), ("dit", "dpm", 5), 
 """The whole requests timed: (network, sampler, steps)."""
 REFERENCE_ENGINE = "traced"
 """The ratios' denominator: what every command used before the engines existed."""
-README_BEGIN = "<!-- engine-timing:begin (fasa timing --readme README.md) -->"
+README_BEGIN = "<!-- engine-timing:begin (fasa timing --readme docs/speed.md) -->"
 README_END = "<!-- engine-timing:end -->"
 
 
