@@ -116,3 +116,42 @@ def test_actions_non_finite_twice_raise_naming_the_request():
 def test_rejects_objects_that_are_not_policies():
     with pytest.raises(TypeError, match="FASAPolicy"):
         FASARuntime(object())
+
+
+@pytest.mark.parametrize(
+    ("chunk", "message"),
+    [
+        (
+            lambda: __import__("torch").zeros(8, 2),
+            r"request 0 since reset: generate returned a torch.Tensor of shape \(8, 2\)",
+        ),
+        (
+            lambda: np.zeros((1, 8, 2)),
+            r"request 0 since reset: generate returned a float64 numpy array of shape \(1, 8, 2\)",
+        ),
+        (lambda: np.zeros((8, 2), dtype=np.int64), "generate returned a int64 numpy array"),
+        (lambda: [[0.0, 0.0]] * 8, "generate returned a builtins.list"),
+    ],
+)
+def test_a_chunk_that_is_not_a_2d_float_array_is_a_one_line_error_naming_the_request(chunk, message):
+    class Wrong(RecordingPolicy):
+        def generate(self, encoding, num_steps, generator=None):
+            return chunk()
+
+    with pytest.raises(TypeError, match=message):
+        FASARuntime(Wrong()).act(np.zeros(5))
+
+
+def test_a_chunk_whose_shape_changes_is_refused_naming_both_shapes():
+    class Growing(RecordingPolicy):
+        def generate(self, encoding, num_steps, generator=None):
+            return np.zeros((8 + len(self.generated), 2)) if self.generated.append(num_steps) is None else None
+
+    runtime = FASARuntime(Growing())
+    assert runtime.act(np.zeros(5)).actions.shape == (9, 2)
+    with pytest.raises(
+        ValueError,
+        match=r"request 1 since reset: generate returned a chunk of shape \(10, 2\), "
+        r"the policy's first chunk had \(9, 2\)",
+    ):
+        runtime.act(np.zeros(5))

@@ -193,6 +193,26 @@ def _rewinder(generator: Any) -> Callable[[], None]:
     return lambda: None
 
 
+def _checked_chunk(actions: Any, request: int, expected: tuple[int, ...] | None) -> np.ndarray:
+    """``actions`` if it is what ``generate`` promises (a 2-D float numpy array of the shape the policy's first
+    chunk had), else a one-line error naming the request: a tensor or a batch passed on would fail later, far away."""
+    if not isinstance(actions, np.ndarray) or actions.ndim != 2 or not np.issubdtype(actions.dtype, np.floating):
+        shape = getattr(actions, "shape", None)
+        got = f"a {type(actions).__module__}.{type(actions).__name__}" + (f" of shape {tuple(shape)}" if shape else "")
+        if isinstance(actions, np.ndarray):
+            got = f"a {actions.dtype} numpy array of shape {actions.shape}"
+        raise TypeError(
+            f"request {request} since reset: generate returned {got}; it must return the chunk to execute as a "
+            "float numpy array (actions, action_dim) (a torch tensor: .detach().cpu().numpy(); a batch: its row)"
+        )
+    if expected is not None and actions.shape != expected:
+        raise ValueError(
+            f"request {request} since reset: generate returned a chunk of shape {actions.shape}, "
+            f"the policy's first chunk had {expected}"
+        )
+    return actions
+
+
 def _finite(actions: Any) -> bool:
     return bool(np.isfinite(np.asarray(actions)).all())
 
@@ -217,6 +237,8 @@ class FASARuntime:
         self.controller = FASAController(self.config)
         self.requests = 0
         """Action requests since the last reset (the next request's 0-based index)."""
+        self.chunk_shape: tuple[int, ...] | None = None
+        """The shape of the policy's first chunk: every later one must have it."""
 
     @classmethod
     def from_schedule(
@@ -301,12 +323,14 @@ class FASARuntime:
         else:
             actions = self.policy.generate(encoding, decision.steps, generator)
             steps = decision.steps
+        actions = _checked_chunk(actions, request, self.chunk_shape)
+        self.chunk_shape = actions.shape
         denoised = clock()
         retried = not _finite(actions)
         if retried:
             rewind()
             steps = self.config.max_steps
-            actions = self.policy.generate(encoding, steps, generator)
+            actions = _checked_chunk(self.policy.generate(encoding, steps, generator), request, self.chunk_shape)
             if not _finite(actions):
                 first = probe.steps if probe is not None else decision.steps
                 raise FloatingPointError(
