@@ -303,7 +303,50 @@ def table() -> str:
             f"{o['mean_abs_error']:.4f} ± {o['sem']:.4f} | "
             f"{r['final_loss_mean_last_10_logs']:.4f} | {r['train_minutes']} |"
         )
+    full = [r for r in records if "@" in r["name"]]
+    if full:
+        lines += [
+            "",
+            "Full-budget runs against the shipped U-Net and LeRobot's own Diffusion Policy on the same env seeds "
+            "(paired by seed; each policy draws its own sampler noise): success difference in points, 95 % interval.",
+            "",
+            "| run | " + " | ".join(REFERENCES) + " |",
+            "|---|" + "---|" * len(REFERENCES),
+        ]
+        for r in full:
+            cells = [
+                paired_difference(RESULTS / r["name"] / "eval" / "episodes.jsonl", Path(path))
+                for path in REFERENCES.values()
+            ]
+            lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+REFERENCES = {
+    "shipped checkpoints/PickCube-v1 (DDIM 16)": "results/knee/PickCube-v1-ddim-16/episodes.jsonl",
+    "LeRobot's lerobot-train DP (DDIM 16)": "results/lerobot/eval/PickCube-v1-lerobot-dp-ddim-16/episodes.jsonl",
+}
+"""The committed baselines of the same task, sampler and seeds that a full-budget run is held against."""
+
+
+def paired_difference(ours: Path, theirs: Path) -> str:
+    """Our baseline's success minus theirs on their common env seeds, with a normal 95 % interval."""
+
+    def outcomes(path: Path) -> dict[int, bool]:
+        lines = [json.loads(line) for line in path.read_text().splitlines() if line]
+        return {e["seed"]: bool(e["success"]) for e in lines if e["mode"] == "baseline"}
+
+    a, b = outcomes(ours), outcomes(theirs)
+    seeds = sorted(set(a) & set(b))
+    diffs = [a[s] - b[s] for s in seeds]
+    n = len(diffs)
+    mean = sum(diffs) / n
+    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1)) if n > 1 else 0.0
+    half = 1.96 * sd / math.sqrt(n)
+    return (
+        f"{100 * mean:+.0f} [{100 * (mean - half):+.1f}, {100 * (mean + half):+.1f}] "
+        f"({100 * sum(b[s] for s in seeds) / n:.0f} % there, {n} seeds)"
+    )
 
 
 def main() -> None:
