@@ -225,7 +225,7 @@ class EvalArgs:
 
     def _check_server_options(self) -> None:
         """--server, without connecting (a sweep's --dry-run parses its commands): what can be checked here."""
-        from fasa.serve.commands import api_key_or_env
+        from fasa.serve.client import api_key_or_env
 
         if not self.server.startswith(("ws://", "wss://")):
             raise UsageError(f"--server must start with ws:// or wss://, got {self.server!r}")
@@ -374,7 +374,7 @@ def evaluate(args: EvalArgs) -> dict:
     if args.server is not None:
         return _evaluate_through_server(args)
     meta, timesteps = _load_policy_meta(args)
-    from fasa.tuning.schedule import check_schedule_modes
+    from fasa.eval.modes import check_schedule_modes
 
     check_schedule_modes(args.modes, args.sampler, args.base_steps, args.policy_dir, args.force)
     runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists

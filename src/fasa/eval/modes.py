@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from fasa.config import FASAConfig
 from fasa.errors import UsageError
@@ -279,3 +280,19 @@ __all__ = [
     "runnable_configs",
     "schedule_config",
 ]
+
+
+def check_schedule_modes(
+    modes: tuple[str, ...] | list[str], sampler: str, base_steps: int, policy: str | Path, force: bool = False
+) -> None:
+    """Every ``schedule:PATH`` mode among ``modes`` is readable, tuned on this sampler and K, and (unless
+    ``force``) for the weights in the checkpoint folder ``policy``; else a one-line UsageError."""
+    from fasa.tuning.schedule import check_sampling, check_weights, folder_sha256, read_schedule
+
+    paths = [parse_mode(m).schedule for m in modes if parse_mode(m).kind == "schedule"]
+    digest = folder_sha256(policy) if paths and not force else None
+    for path in paths:
+        schedule = read_schedule(path)
+        check_sampling(schedule, sampler, base_steps)
+        if digest is not None:
+            check_weights(schedule, digest, str(policy), force)

@@ -17,6 +17,7 @@ Needs numpy, msgpack and websockets; no torch.
 from __future__ import annotations
 
 import inspect
+import os
 import time
 from types import SimpleNamespace
 from typing import Any
@@ -26,6 +27,16 @@ import websockets.sync.client
 from websockets.exceptions import InvalidMessage, InvalidStatus
 
 from fasa.serve.protocol import packb, unpackb
+
+API_KEY_VARIABLE = "FASA_API_KEY"
+
+
+def api_key_or_env(given: str | None) -> str | None:
+    """The API key of fasa serve, loadtest and eval --server: ``given``, else $FASA_API_KEY when set and not
+    empty, else None."""
+    if given is not None:
+        return given
+    return os.environ.get(API_KEY_VARIABLE) or None
 
 # websockets 17 deprecates holding a connection outside a with-block unless legacy=True says so; older
 # versions hold it that way without the flag (and refuse it)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from fasa.errors import UsageError
+from fasa.serve.client import api_key_or_env
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
     DEFAULT_IDLE_TIMEOUT_S,
@@ -137,7 +137,7 @@ class ServeArgs:
         if self.base_steps < 1:
             raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
         parse_mode(self.mode)
-        from fasa.tuning.schedule import check_schedule_modes
+        from fasa.eval.modes import check_schedule_modes
 
         check_schedule_modes([self.mode], self.sampler, self.base_steps, self.policy, self.force)
         if not 0 <= self.port <= 65535:
@@ -190,17 +190,6 @@ def _batching_text(service, max_batch: int) -> str:
     if service.batch is None:
         return "one request at a time (the policy has no batching())"
     return f"batching up to {max_batch}" if max_batch > 1 else "no batching"
-
-
-API_KEY_VARIABLE = "FASA_API_KEY"
-
-
-def api_key_or_env(given: str | None) -> str | None:
-    """The API key of fasa serve, loadtest and eval --server: ``given``, else $FASA_API_KEY when set and not
-    empty, else None."""
-    if given is not None:
-        return given
-    return os.environ.get(API_KEY_VARIABLE) or None
 
 
 def file_handles_for(max_connections: int) -> str | None:

@@ -157,22 +157,6 @@ def check_sampling(schedule: Schedule, sampler: str, base_steps: int) -> None:
         )
 
 
-def check_schedule_modes(
-    modes: tuple[str, ...] | list[str], sampler: str, base_steps: int, policy: str | Path, force: bool = False
-) -> None:
-    """Every ``schedule:PATH`` mode among ``modes`` is readable, tuned on this sampler and K, and (unless
-    ``force``) for the weights in the checkpoint folder ``policy``; else a one-line UsageError."""
-    from fasa.eval.modes import parse_mode
-
-    paths = [parse_mode(m).schedule for m in modes if parse_mode(m).kind == "schedule"]
-    digest = folder_sha256(policy) if paths and not force else None
-    for path in paths:
-        schedule = read_schedule(path)
-        check_sampling(schedule, sampler, base_steps)
-        if digest is not None:
-            check_weights(schedule, digest, str(policy), force)
-
-
 def write_schedule(path: str | Path, data: dict) -> None:
     """Write a schedule file atomically (``data`` as :func:`fasa.eval.tune.schedule_data` builds it)."""
     from fasa.io import write_json_atomic
@@ -185,7 +169,6 @@ __all__ = [
     "SCHEDULE_FILE",
     "Schedule",
     "check_sampling",
-    "check_schedule_modes",
     "check_weights",
     "folder_sha256",
     "module_sha256",
