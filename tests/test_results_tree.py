@@ -106,14 +106,20 @@ def test_finished_run_holds_every_paired_episode_once(folder):
     """Each mode ran episodes 0..N-1 on env seeds seed + episode; run.json asked for what the summary says."""
     summary, lines = load_run(folder)
     n = summary["episodes"]
+    sequential = (folder / "schedule.json").exists()  # `fasa tune` stops each candidate where its evidence suffices
     for mode in summary["modes"]:
         own = sorted((x["episode"], x["seed"]) for x in lines if x["mode"] == mode)
-        assert own == [(i, summary["seed"] + i) for i in range(n)], mode
+        ran = len(own) if sequential else n
+        assert own == [(i, summary["seed"] + i) for i in range(ran)], mode
+        assert ran <= n, mode
     assert {x["mode"] for x in lines} == set(summary["modes"])
     if (folder / RUN_FILE).exists():
         run = json.loads((folder / RUN_FILE).read_text())
         assert {key: run.get(key) for key in REQUEST} == {key: summary[key] for key in REQUEST}
-        assert run["modes"] == list(summary["modes"])
+        if sequential:  # run.json declares every candidate; the summary holds those the search ran
+            assert set(summary["modes"]) <= set(run["modes"])
+        else:
+            assert run["modes"] == list(summary["modes"])
 
 
 @pytest.mark.parametrize("manifest_path", MANIFESTS, ids=[_rel(p) for p in MANIFESTS])
