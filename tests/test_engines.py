@@ -273,3 +273,16 @@ def test_a_run_folder_records_its_engine_and_refuses_another_on_resume(tmp_path)
     open_run(tmp_path / "run", request, None).release()  # leaving the option out resumes with the recorded one
     with pytest.raises(UsageError, match="measured with the U-Net onnxruntime; resuming it traced would mix"):
         open_run(tmp_path / "run", request, True)
+
+
+def test_a_cache_another_user_could_write_is_refused(tmp_path):
+    from fasa.sampling.engines import EngineError, check_private
+
+    graph = tmp_path / "graph.onnx"
+    graph.write_bytes(b"planted")
+    graph.chmod(0o600)
+    check_private(graph)  # private: accepted
+    for mode in (0o666, 0o620):
+        graph.chmod(mode)
+        with pytest.raises(EngineError, match="owned by another user or writable by others"):
+            check_private(graph)

@@ -36,6 +36,7 @@ import os
 import re
 import statistics
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -348,8 +349,11 @@ def export_onnx(module: nn.Module, signature: DenoiserSignature, path: Path) -> 
     """
     # the dynamo exporter: the legacy one fails on the DiT's rms_norm
     batch = torch.export.Dim("batch", min=1, max=4096)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    # a fresh private file (O_EXCL, 0600): a guessable name could be a link another user planted
+    handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    os.close(handle)
+    partial = Path(name)
     try:
         with torch.inference_mode(False), _quiet():
             program = torch.onnx.export(
@@ -411,11 +415,25 @@ def max_difference(engine: Engine, module: nn.Module, signature: DenoiserSignatu
     return float((got.float().cpu() - expected.float().cpu()).abs().max())
 
 
+def check_private(path: Path) -> None:
+    """Refuse a cache folder or file that another user owns or may write: a graph planted there could pass the
+    check on the check inputs and compute other actions elsewhere."""
+    info = path.stat()
+    if info.st_uid != os.getuid() or info.st_mode & 0o022:
+        raise EngineError(
+            f"{path} is owned by another user or writable by others; fasa runs only graphs from a private cache "
+            f"(set ${CACHE_ENV} to a folder of your own)"
+        )
+
+
 def onnx_graph(module: nn.Module, signature: DenoiserSignature, directory: Path | None = None) -> tuple[Path, bool]:
     """The cached ONNX graph of ``module`` (exported now when missing); returns (path, exported now)."""
     directory = (directory or cache_dir()) / "onnx"
+    directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+    check_private(directory)
     path = directory / f"{type(module).__name__}-{weights_key(module, signature)}.onnx"
     if path.exists():
+        check_private(path)
         return path, False
     export_onnx(module, signature, path)
     meta = {"versions": exporter_versions(), "signature": str(signature), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
