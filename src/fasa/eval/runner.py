@@ -38,10 +38,11 @@ class WorkerSetup:
     threads: int
     trace: bool
     policy_format: str = "fasa"
+    """A name in fasa.policies.formats (fasa, lerobot, python)."""
     engine: str | None = None
     """The denoiser's engine (fasa.sampling.engines); None: traced or eager as ``trace`` says."""
     device: str = "cpu"
-    """fasa (the project's checkpoint) or lerobot (LeRobot's saved DiffusionPolicy, in FASALeRobotPolicy)."""
+    """Where torch samples (cpu or cuda)."""
     max_episode_steps: int | None = None
     """None: the task's own horizon."""
     server: str | None = None

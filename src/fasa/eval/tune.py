@@ -277,19 +277,17 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     known = _known(lines)
     ran_before = len(lines)
     search = Search(_plan(args))
-    setup_fields = dict(
+    setup = WorkerSetup(
         policy=str(ev.policy_dir),
         sampler=args.sampler,
         base_steps=args.base_steps,
         task=args.task,
         threads=args.threads,
         trace=folder.run.get("unet", "eager") == "traced",
+        engine=folder.run.get("unet", "eager"),  # the engine a resumed run recorded
         policy_format=ev.policy_format,
         max_episode_steps=args.max_episode_steps,
     )
-    if "engine" in WorkerSetup.__dataclass_fields__:  # the engine a resumed run recorded
-        setup_fields["engine"] = folder.run.get("unet", "eager")
-    setup = WorkerSetup(**setup_fields)
 
     def job(mode: str, episode: int) -> dict:
         return {
