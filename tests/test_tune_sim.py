@@ -38,7 +38,7 @@ def test_tune_writes_a_schedule_resumes_after_a_kill_and_the_schedule_runs_in_ev
     # every pair tied: kept once the always-valid lower bound passed -20 points, at the look of 25 pairs
     assert evidence["pairs"] == 25 and evidence["paired_difference"] == 0.0
     assert -0.2 <= evidence["lower_bound"] <= 0.0 and evidence["episodes_spent"] == len(lines) == 50
-    assert evidence["seeds"] == [1000, 1024] and evidence["step_ratio"] == 2.0 and evidence["latency_ratio"] > 0
+    assert evidence["seeds"] == [5000, 5024] and evidence["step_ratio"] == 2.0 and evidence["latency_ratio"] > 0
     assert schedule.data["candidates"]["static-8"]["kept"]
     assert schedule.data["monotonicity"]["monotone"]
     assert (out / "tune.png").stat().st_size > 0

@@ -435,7 +435,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     from tqdm import tqdm
 
     from fasa.eval.backends import make_backend
-    from fasa.eval.runner import WorkerSetup
+    from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
 
     stats = meta.get("fasa_stats")
@@ -445,21 +445,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     lines = folder.lines
     done = {(line["mode"], line["episode"]) for line in lines}
 
-    setup = WorkerSetup(
-        policy=str(args.policy_dir),
-        sampler=args.sampler,
-        base_steps=args.base_steps,
-        task=args.task,
-        threads=args.threads,
-        trace=folder.run.get("unet", "eager") == "traced",
-        engine=folder.run.get("unet", "eager"),
-        device=args.device,
-        policy_format=args.policy_format,
-        max_episode_steps=args.max_episode_steps,
-        server=args.server,
-        api_key=args.api_key,
-        server_timeout=args.server_timeout,
-    )
+    setup = worker_setup(args, folder.run)
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
     bar = tqdm(total=args.episodes * len(args.modes), initial=len(done), desc=f"eval {args.task}", unit="ep")

@@ -53,6 +53,27 @@ class WorkerSetup:
     """Seconds a worker waits for one reply of ``server``; then fasa.serve.client.ServerTimeout (one line)."""
 
 
+def worker_setup(args: Any, run: dict) -> WorkerSetup:
+    """What every worker of an eval-like run (``fasa eval``, ``fasa tune``) loads: ``args`` is the run's
+    EvalArgs, ``run`` its run.json, whose recorded engine wins so that a resumed run keeps its engine."""
+    engine = run.get("unet", "eager")
+    return WorkerSetup(
+        policy=str(args.policy_dir),
+        sampler=args.sampler,
+        base_steps=args.base_steps,
+        task=args.task,
+        threads=args.threads,
+        trace=engine == "traced",
+        engine=engine,
+        device=args.device,
+        policy_format=args.policy_format,
+        max_episode_steps=args.max_episode_steps,
+        server=args.server,
+        api_key=args.api_key,
+        server_timeout=args.server_timeout,
+    )
+
+
 _WORKER: dict = {}
 
 

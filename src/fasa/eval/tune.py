@@ -84,8 +84,10 @@ class TuneArgs:
     block: int = 10
     """Paired episodes between two decisions (the test is valid at every look; a block of at least the
     number of workers keeps them busy)."""
-    seed: int = 1000
-    """Pair i runs on env seed SEED + i in every mode."""
+    seed: int = 5000
+    """Pair i runs on env seed SEED + i in every mode. The default keeps the search's episodes apart from
+    `fasa eval`'s (from 1000): the chosen schedule was selected on these seeds, so its success here is biased
+    upward, and `fasa eval --schedule` on eval's seeds checks it on episodes the search never saw."""
     workers: int = 1
     """Episodes at once (as `fasa eval --workers`)."""
     backend: str = "process"
@@ -96,6 +98,11 @@ class TuneArgs:
     """torch threads per worker."""
     trace: bool | None = None
     """Traced (default) or eager denoiser (as `fasa eval --trace`)."""
+    engine: str | None = None
+    """What computes the denoiser calls (as `fasa eval --engine`: eager, traced, onnxruntime, openvino, auto);
+    a resumed run keeps the engine it recorded."""
+    device: str = "cpu"
+    """Where torch samples (as `fasa eval --device`): cpu or cuda."""
     max_episode_steps: int | None = None
     """Cap on an episode's env steps; default the task's horizon."""
     out: Path | None = None
@@ -132,6 +139,8 @@ class TuneArgs:
             max_episode_steps=self.max_episode_steps,
             threads=self.threads,
             trace=self.trace,
+            engine=self.engine,
+            device=self.device,
         )
 
     def _resolve_candidates(self, probe) -> tuple[str, ...]:
@@ -176,7 +185,8 @@ class TuneArgs:
         parts.append(f"--sampler {self.sampler} --base-steps {self.base_steps}")
         if self.candidates != TuneArgs(**{**self._fields(), "candidates": None}).candidates:
             parts.append("--candidates " + " ".join(f"'{c}'" if "[" in c else c for c in self.candidates))
-        for name in ("margin", "max_episodes", "max_pairs", "block", "seed", "workers", "max_episode_steps"):
+        options = ("margin", "max_episodes", "max_pairs", "block", "seed", "workers", "max_episode_steps", "engine")
+        for name in (*options, "device"):
             value = getattr(self, name)
             if value != defaults[name].default:
                 parts.append(
@@ -263,7 +273,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
 
     from fasa.eval.backends import make_backend
     from fasa.eval.modes import mode_config, parse_mode
-    from fasa.eval.runner import WorkerSetup
+    from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
     from fasa.tuning.schedule import SCHEDULE_FILE
     from fasa.tuning.sequential import Search, resume
@@ -277,17 +287,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     known = _known(lines)
     ran_before = len(lines)
     search = Search(_plan(args))
-    setup = WorkerSetup(
-        policy=str(ev.policy_dir),
-        sampler=args.sampler,
-        base_steps=args.base_steps,
-        task=args.task,
-        threads=args.threads,
-        trace=folder.run.get("unet", "eager") == "traced",
-        engine=folder.run.get("unet", "eager"),  # the engine a resumed run recorded
-        policy_format=ev.policy_format,
-        max_episode_steps=args.max_episode_steps,
-    )
+    setup = worker_setup(ev, folder.run)
 
     def job(mode: str, episode: int) -> dict:
         return {
