@@ -133,6 +133,61 @@ def test_a_graph_with_custom_operators_is_refused_before_it_loads(tmp_path):
         check_graph(_graph_with(tmp_path, "com.example.custom"))
 
 
+def _external(tensor):
+    from onnx import TensorProto
+
+    tensor.data_location = TensorProto.EXTERNAL
+    entry = tensor.external_data.add()
+    entry.key, entry.value = "location", "../../elsewhere.bin"
+    return tensor
+
+
+@pytest.mark.parametrize("where", ["initializer", "constant", "subgraph"])
+def test_a_graph_reading_tensors_from_other_files_is_refused_wherever_the_tensor_sits(tmp_path, where):
+    """External data would make the runtime read files the graph names; refused whether the tensor is an
+    initializer, a Constant node's value, or a constant inside a subgraph (an If branch)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    def tensor(name, value, kind=TensorProto.FLOAT, dims=(1,)):
+        return helper.make_tensor(name, kind, list(dims), [value])
+
+    def info(name):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, [1])
+
+    multiply = helper.make_node("Mul", ["x", "w"], ["y"])
+    if where == "initializer":
+        graph = helper.make_graph([multiply], "g", [info("x")], [info("y")], initializer=[_external(tensor("w", 2.0))])
+    else:
+        value = _external(tensor("w", 2.0)) if where == "constant" else tensor("w", 2.0)
+        nodes = [helper.make_node("Constant", [], ["w"], value=value), multiply]
+        if where == "subgraph":
+            inner = helper.make_node("Constant", [], ["c"], value=_external(tensor("c", 1.0)))
+            branch = helper.make_graph([inner], "b", [], [info("c")])
+            condition = helper.make_node("Constant", [], ["k"], value=tensor("k", True, TensorProto.BOOL, ()))
+            choose = helper.make_node("If", ["k"], ["w"], then_branch=branch, else_branch=branch)
+            nodes = [condition, choose, multiply]
+        graph = helper.make_graph(nodes, "g", [info("x")], [info("y")])
+    path = tmp_path / f"{where}.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
+    with pytest.raises(EngineError, match="keeps tensors in external files"):
+        check_graph(path)
+
+
+def test_a_missing_cuda_provider_leaves_the_cached_graph_alone(engine_cache, monkeypatch):
+    """Asking for ONNX Runtime on a GPU it cannot drive is a fallback, not a reason to export the graph again."""
+    import onnxruntime
+
+    policy = DiffusionPolicy.load(CHECKPOINTS / "PickCube-v1-dit")
+    signature = signature_of(policy)
+    path, _ = onnx_graph(policy.denoiser, signature)
+    before = path.stat().st_mtime_ns
+    monkeypatch.setattr(onnxruntime, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    with pytest.raises(EngineError, match="no CUDAExecutionProvider"):
+        engines._onnxruntime(policy.denoiser, signature, 1, "cuda", None)
+    assert path.exists() and path.stat().st_mtime_ns == before
+
+
 @torch.library.custom_op("fasa_test::soft_clip", mutates_args=())
 def soft_clip(x: torch.Tensor) -> torch.Tensor:
     return torch.tanh(x)
@@ -286,3 +341,16 @@ def test_a_cache_another_user_could_write_is_refused(tmp_path):
         graph.chmod(mode)
         with pytest.raises(EngineError, match="owned by another user or writable by others"):
             check_private(graph)
+
+
+@pytest.mark.sim
+def test_an_auto_run_records_which_engine_each_batch_size_ran_on(maniskill, tmp_path):
+    out = tmp_path / "run"
+    main(
+        ["eval", "--task", "PickCube-v1", "--policy", str(CHECKPOINTS / "PickCube-v1-dit"), "--modes", "baseline",
+         "--episodes", "1", "--max-episode-steps", "3", "--engine", "auto", "--out", str(out)]
+    )  # fmt: skip
+    line = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
+    assert line["engine"] == "auto"
+    assert list(line["engine_choices"]) == ["1"]  # one robot: batch 1 only
+    assert line["engine_choices"]["1"] in ("traced", "onnxruntime", "openvino")

@@ -166,6 +166,9 @@ def run_job(job: dict) -> dict:
     line["static_steps"] = job.get("static_steps")
     line["engine"] = policy_option(policy, "engine") if policy is not None else "eager"
     line["traced"] = line["engine"] == "traced"
+    choices = getattr(policy, "engine_choices", None) if policy is not None else None
+    if choices:  # auto: which engine each batch size ran on, as measured in this worker
+        line["engine_choices"] = {str(bucket): name for bucket, name in sorted(choices.items())}
     if remote is not None:  # latency_ms is the round trip; the server's own times beside it
         line["engine"] = _WORKER["engine"]
         line["traced"] = line["engine"] == "traced"

@@ -274,10 +274,14 @@ class AutoEngine(Engine):
         times: dict[str, list[float]] = {name: [] for name in self.candidates}
         for engine in self.candidates.values():  # warm-up: a first call at a new shape builds kernels
             engine(sample, timestep, condition)
+        # a GPU returns before it has computed: wait for it, or the clock reads the launch only
+        synchronize = torch.cuda.synchronize if sample.device.type == "cuda" else (lambda: None)
         for _ in range(self.rounds):
             for name, engine in self.candidates.items():
+                synchronize()
                 start = time.perf_counter()
                 engine(sample, timestep, condition)
+                synchronize()
                 times[name].append((time.perf_counter() - start) * 1e3)
         return {name: statistics.median(values) for name, values in times.items()}
 
@@ -349,6 +353,8 @@ def export_onnx(module: nn.Module, signature: DenoiserSignature, path: Path) -> 
     """
     # the dynamo exporter: the legacy one fails on the DiT's rms_norm
     batch = torch.export.Dim("batch", min=1, max=4096)
+    parameter = next(module.parameters(), None)
+    device = parameter.device if parameter is not None else torch.device("cpu")
     path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
     # a fresh private file (O_EXCL, 0600): a guessable name could be a link another user planted
     handle, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
@@ -358,7 +364,7 @@ def export_onnx(module: nn.Module, signature: DenoiserSignature, path: Path) -> 
         with torch.inference_mode(False), _quiet():
             program = torch.onnx.export(
                 module.eval(),
-                signature.example(batch=2),
+                signature.example(batch=2, device=device),  # a module on a GPU exports from inputs there
                 dynamo=True,
                 input_names=["sample", "timestep", "condition"],
                 output_names=["output"],
@@ -388,19 +394,38 @@ def check_graph(path: Path) -> None:
     if domains:
         raise EngineError(f"{path}: imports operator domains {sorted(domains)} beyond the standard ones")
 
-    def nodes(graph):
+    def graphs(graph):
+        yield graph
         for node in graph.node:
-            yield node
             for attribute in node.attribute:
                 for sub in ([attribute.g] if attribute.HasField("g") else []) + list(attribute.graphs):
-                    yield from nodes(sub)
+                    yield from graphs(sub)
 
-    custom = sorted({node.domain for node in nodes(model.graph)} - set(STANDARD_DOMAINS))
+    def tensors(graph):
+        # every place a tensor's bytes may live: initializers (dense and sparse) and constant attributes
+        yield from graph.initializer
+        for sparse in graph.sparse_initializer:
+            yield from (sparse.values, sparse.indices)
+        for node in graph.node:
+            for attribute in node.attribute:
+                yield from ([attribute.t] if attribute.HasField("t") else []) + list(attribute.tensors)
+                for sparse in ([attribute.sparse_tensor] if attribute.HasField("sparse_tensor") else []) + list(
+                    attribute.sparse_tensors
+                ):
+                    yield from (sparse.values, sparse.indices)
+
+    every = list(graphs(model.graph))
+    custom = sorted({node.domain for graph in every for node in graph.node} - set(STANDARD_DOMAINS))
     if custom:
         raise EngineError(f"{path}: uses operators of domains {custom}")
-    external = [t.name for t in model.graph.initializer if t.data_location == onnx.TensorProto.EXTERNAL]
+    external = [
+        t.name or "(unnamed)"
+        for graph in every
+        for t in tensors(graph)
+        if t.data_location == onnx.TensorProto.EXTERNAL or len(t.external_data)
+    ]
     if external:
-        raise EngineError(f"{path}: keeps weights in external files ({external[0]}, ...)")
+        raise EngineError(f"{path}: keeps tensors in external files ({external[0]}, ...)")
 
 
 def max_difference(engine: Engine, module: nn.Module, signature: DenoiserSignature) -> float:
@@ -445,9 +470,12 @@ def _onnxruntime(
     module: nn.Module, signature: DenoiserSignature, threads: int, device: str, directory: Path | None
 ) -> OnnxRuntimeEngine:
     try:
-        import onnxruntime  # noqa: F401
+        import onnxruntime
     except ImportError as error:
         raise EngineError(f"onnxruntime is not installed ({error}); pip install 'fasa[engines]'") from None
+    if device == "cuda" and "CUDAExecutionProvider" not in onnxruntime.get_available_providers():
+        # said before the cache is touched: a missing provider is no reason to export a good graph again
+        raise EngineError("onnxruntime has no CUDAExecutionProvider here (pip install onnxruntime-gpu)")
     for attempt in range(2):
         try:
             path, fresh = onnx_graph(module, signature, directory)
@@ -481,9 +509,9 @@ def _openvino(module: nn.Module, signature: DenoiserSignature, threads: int, dev
         raise EngineError(f"openvino is not installed ({error}); pip install 'fasa[engines]'") from None
     try:
         engine = OpenVINOEngine(module, signature, threads)
+        difference = max_difference(engine, module, signature)
     except Exception as error:
         raise EngineError(f"converting {type(module).__name__} with OpenVINO failed ({_first_line(error)})") from None
-    difference = max_difference(engine, module, signature)
     if not difference <= CHECK_TOLERANCE:
         raise EngineError(f"OpenVINO's {type(module).__name__} differs from torch by {difference:.2e}")
     return engine

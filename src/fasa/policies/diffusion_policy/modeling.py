@@ -160,6 +160,11 @@ class DiffusionPolicy(nn.Module):
         return self._engine.name if self._engine is not None else "eager"
 
     @property
+    def engine_choices(self) -> dict[int, str]:
+        """Under ``auto``: the engine each batch-size bucket measured so far runs on (else empty)."""
+        return dict(getattr(self._engine, "choices", {}) or {})
+
+    @property
     def _traced(self) -> Engine | None:
         # the name the serving code reads the inference denoiser by
         return self._engine
