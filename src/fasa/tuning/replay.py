@@ -32,6 +32,25 @@ def sweep_folders(roots: tuple[str, ...] = DEFAULT_ROOTS) -> list[Path]:
     return found
 
 
+def kept_by_sweep(summary: dict, mode: str, margin: float = 0.05) -> bool:
+    """The contract's "kept" on a sweep's fixed-n paired interval (`fasa eval`'s), with no correction."""
+    diff = summary["modes"][mode].get("success_diff_vs_baseline")
+    return diff is not None and diff["ci95"][0] >= -margin
+
+
+def sweep_answer(summary: dict, margin: float = 0.05, statics_only: bool = True) -> str:
+    """A sweep's fastest kept mode (its static N only, or any mode), by mean calls; the baseline where none is."""
+    k = summary["base_steps"]
+    modes = [
+        m
+        for m in summary["modes"]
+        if m != "baseline"
+        and (not statics_only or (m.startswith("static-") and m[7:].isdigit() and int(m[7:]) < k))
+        and kept_by_sweep(summary, m, margin)
+    ]
+    return min(modes, key=lambda m: summary["modes"][m]["mean_steps"], default="baseline")
+
+
 def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int = 10, max_episodes: int = 3000):
     """The search's answer on one sweep, beside the sweep's own."""
     from fasa.eval.results import load_run
@@ -53,17 +72,11 @@ def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int 
     search = run_search(plan, lambda mode, i: wins[mode][i])
     answer = search.answer()
 
-    def kept_by_sweep(mode: str) -> bool:
-        diff = summary["modes"][mode].get("success_diff_vs_baseline")
-        return diff is not None and diff["ci95"][0] >= -margin
-
     def calls(mode: str) -> float:
         return summary["modes"][mode]["mean_steps"]
 
-    static_kept = [f"static-{n}" for n in statics if kept_by_sweep(f"static-{n}")]
-    any_kept = [m for m in summary["modes"] if m != "baseline" and kept_by_sweep(m)]
-    sweep_static = min(static_kept, key=calls, default="baseline")
-    sweep_any = min(any_kept, key=calls, default="baseline")
+    sweep_static = sweep_answer(summary, margin)
+    sweep_any = sweep_answer(summary, margin, statics_only=False)
     tune_calls = float(k) if answer == "baseline" else calls(answer)
     sweep_calls = float(k) if sweep_static == "baseline" else calls(sweep_static)
     agreement = "same" if answer == sweep_static else "slower (safer)" if tune_calls > sweep_calls else "faster"

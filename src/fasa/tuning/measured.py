@@ -1,0 +1,203 @@
+"""Every committed `fasa tune` run beside the committed sweep of the same policy, sampler and K.
+
+For each ``results/tune/*/schedule.json``: the schedule tune chose, its evidence (paired difference, always-valid
+lower bound, pairs, seeds, step and latency ratios) and the episodes it spent; beside it the sweeps of the same
+(task, policy, sampler, K) under ``results/``, the one with the longest static curve: the sweep's own answer
+(its fastest static N whose fixed-n paired 95 % interval clears -margin, no correction for its many
+comparisons), the N it tested, and the episodes all its modes spent (other sweeps of the same policy, a probe
+sweep say, are listed but not counted). Agreement: "same", "slower (safer)" when
+tune's schedule takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran
+(tune tests every N in 1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
+
+    python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from fasa.tuning.replay import DEFAULT_ROOTS, sweep_answer, sweep_folders
+
+TUNE_ROOT = Path("results/tune")
+BLOCK = "tune"
+"""The docs page's generated block: ``<!-- fasa report tune: begin -->`` ... ``end -->``."""
+
+
+def _calls(summary: dict, mode: str) -> float:
+    return float(summary["base_steps"]) if mode == "baseline" else float(summary["modes"][mode]["mean_steps"])
+
+
+def _policy_key(path: str) -> str:
+    return Path(path).as_posix().rstrip("/")
+
+
+def _statics(summary: dict) -> list[int]:
+    k = summary["base_steps"]
+    return sorted(
+        int(m[7:]) for m in summary["modes"] if m.startswith("static-") and m[7:].isdigit() and int(m[7:]) < k
+    )
+
+
+def row(schedule_path: Path, sweeps: list[Path]) -> dict:
+    """One tune run and the sweeps of its (task, policy, sampler, K)."""
+    schedule = json.loads(schedule_path.read_text())
+    evidence = schedule["evidence"]
+    task, sampler, k = schedule["task"], schedule["sampler"], schedule["base_steps"]
+    policy = _policy_key(schedule["policy"]["path"])
+    matching = []
+    for folder in sweeps:
+        summary = json.loads((folder / "summary.json").read_text())
+        if (summary["task"], _policy_key(summary["policy"]), summary["sampler"], summary["base_steps"]) == (
+            task,
+            policy,
+            sampler,
+            k,
+        ):
+            matching.append((folder, summary))
+    entry = {
+        "folder": str(schedule_path.parent),
+        "task": task,
+        "policy": policy,
+        "sampler": sampler,
+        "base_steps": k,
+        "engine": json.loads((schedule_path.parent / "run.json").read_text()).get("unet"),
+        "answer": schedule["mode"],
+        "mean_calls": evidence["mean_calls"],
+        "step_ratio": evidence["step_ratio"],
+        "latency_ratio": evidence.get("latency_ratio"),
+        "paired_difference": evidence["paired_difference"],
+        "lower_bound": evidence["lower_bound"],
+        "pairs": evidence["pairs"],
+        "seeds": evidence["seeds"],
+        "success_rate": evidence["success_rate"],
+        "baseline_success_rate": evidence["baseline_success_rate"],
+        "episodes": evidence["episodes_spent"],
+        "command": schedule.get("command"),
+        "candidates": {
+            name: {
+                key: c.get(key) for key in ("status", "kept", "pairs", "mean_calls", "paired_difference", "lower_bound")
+            }
+            for name, c in schedule.get("candidates", {}).items()
+        },
+        "monotone": schedule.get("monotonicity", {}).get("monotone"),
+        "monotonicity_pairs": schedule.get("monotonicity", {}).get("pairs_checked"),
+        "sweeps": [str(folder) for folder, _ in matching],
+    }
+    if not matching:
+        return {**entry, "sweep_answer": None, "agreement": "no sweep"}
+    # the sweep with the longest static curve answers, and its episodes are the sweep's cost
+    curves = [(f, s) for f, s in matching if len(_statics(s)) >= 2] or matching
+    folder, summary = max(curves, key=lambda fs: len(_statics(fs[1])))
+    answer = sweep_answer(summary)
+    tune_calls, sweep_calls = entry["mean_calls"], _calls(summary, answer)
+    agreement = "same" if answer == entry["answer"] else "slower (safer)" if tune_calls > sweep_calls else "faster"
+    with (folder / "episodes.jsonl").open() as lines:
+        episodes = sum(1 for _ in lines)  # all the sweep's modes: what finding its answer cost
+    return {
+        **entry,
+        "sweep": str(folder),
+        "sweep_statics": _statics(summary),
+        "sweep_pairs": summary["episodes"],
+        "sweep_answer": answer,
+        "sweep_episodes": episodes,
+        "episodes_ratio": entry["episodes"] / episodes,
+        "agreement": agreement,
+    }
+
+
+def measure(root: Path = TUNE_ROOT, roots: tuple[str, ...] = DEFAULT_ROOTS) -> dict:
+    sweeps = sweep_folders(roots)
+    rows = [row(path, sweeps) for path in sorted(root.glob("*/schedule.json"))]
+    compared = [r for r in rows if r.get("episodes_ratio") is not None]
+    return {
+        "command": "python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md",
+        "note": "each committed fasa tune run beside the committed sweep(s) of the same task, policy, sampler and K; "
+        "the sweep's answer is its fastest static N whose fixed-n paired 95 % interval clears -5 points",
+        "runs": len(rows),
+        "agreement": {
+            k: sum(r["agreement"] == k for r in rows) for k in ("same", "slower (safer)", "faster", "no sweep")
+        },
+        "mean_episodes_ratio": sum(r["episodes_ratio"] for r in compared) / len(compared) if compared else None,
+        "target_mean_episodes_ratio": 1 / 3,
+        "rows": rows,
+    }
+
+
+def _label(r: dict) -> str:
+    policy = Path(r["policy"]).name
+    kind = "DiT" if policy.endswith("-dit") else "flow" if policy.endswith("-flow") else "U-Net"
+    where = r["task"] if policy != "MT10" else f"{r['task']} (MT10)"
+    return f"{where} {kind}"
+
+
+def table(result: dict) -> str:
+    lines = [
+        "| policy | sampler, K | tune's schedule | step ratio | success (baseline), pairs | paired difference "
+        "[always-valid lower bound] | episodes | sweep's schedule (N tested) | sweep's episodes | ratio | agreement |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        sweep = (
+            f"{r['sweep_answer']} (N {', '.join(map(str, r['sweep_statics']))}; {r['sweep_pairs']} pairs)"
+            if r.get("sweep_answer")
+            else "none"
+        )
+        lines.append(
+            f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
+            f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %), {r['pairs']} "
+            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] | {r['episodes']:,} | {sweep} "
+            f"| {r.get('sweep_episodes', 0):,} | {r['episodes_ratio']:.2f} | {r['agreement']} |"
+            if r.get("sweep_answer")
+            else f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
+            f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %), {r['pairs']} "
+            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] | {r['episodes']:,} | none | - | - "
+            f"| {r['agreement']} |"
+        )
+    lines.append("")
+    for r in result["rows"]:
+        path = "; ".join(
+            f"{name} {c['status'].split(':')[0]} at {c['pairs']} pairs ({100 * c['paired_difference']:+.1f} "
+            f"[{100 * c['lower_bound']:+.1f}], {c['mean_calls']:.1f} calls)"
+            for name, c in sorted(r["candidates"].items(), key=lambda nc: nc[1]["mean_calls"])
+            if c["pairs"]
+        )
+        check = "monotone" if r["monotone"] else "**not monotone**"
+        lines.append(
+            f"- **{_label(r)}, {r['sampler']}-{r['base_steps']}**, seeds {r['seeds'][0]}-{r['seeds'][1]}, "
+            f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of statics. "
+            f"`{r['command']}`"
+        )
+    ratio = result["mean_episodes_ratio"]
+    agreement = ", ".join(f"{n} {k}" for k, n in result["agreement"].items() if n)
+    lines += [
+        "",
+        f"{result['runs']} tuned policies: {agreement}. Mean episodes against the sweep's: "
+        + (f"{ratio:.2f} (target at most 0.33)." if ratio is not None else "-.")
+        + " Generated by `python -m fasa.tuning.measured` from `results/tune/*/schedule.json` and the sweeps' "
+        "folders ([measured.json](../results/tune/measured.json)).",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=TUNE_ROOT / "measured.json")
+    parser.add_argument("--doc", type=Path, default=None, help="a docs page with a 'fasa report tune' block to fill")
+    args = parser.parse_args(argv)
+    from fasa.io import write_json_atomic
+    from fasa.reporting.pages import check_block, write_block
+
+    if args.doc is not None:
+        check_block(args.doc, BLOCK)
+    result = measure()
+    write_json_atomic(args.out, result)
+    print(table(result))
+    if args.doc is not None:
+        write_block(args.doc, table(result), args.out.parent, block=BLOCK)
+    return result
+
+
+if __name__ == "__main__":
+    main()
