@@ -155,3 +155,52 @@ def test_a_chunk_whose_shape_changes_is_refused_naming_both_shapes():
         r"the policy's first chunk had \(9, 2\)",
     ):
         runtime.act(np.zeros(5))
+
+
+def test_a_result_names_its_request_and_every_denoiser_call_the_retry_included():
+    policy = FlakyPolicy(bad={8})
+    runtime = FASARuntime(policy)
+    first = runtime.act(np.zeros(5), generator=np.random.default_rng(7))
+    second = runtime.act(np.zeros(5), generator=np.random.default_rng(7))
+    assert (first.request, first.retried, first.steps, first.calls) == (0, True, 10, 8 + 10)
+    assert (second.request, second.retried, second.steps, second.calls) == (1, False, 6, 6)
+    assert second.timing_ms["retry"] == 0.0  # no second sampling
+    runtime.reset()
+    assert runtime.act(np.zeros(5)).request == 0
+
+
+def test_a_request_sampled_elsewhere_gets_the_runtimes_decision_retry_and_error_text():
+    """begin + offer (what fasa serve's batcher uses) against act, request for request: the same decisions,
+    step counts, retries and error text, whoever samples."""
+    acting, pending_side = FlakyPolicy(bad={8}), FlakyPolicy(bad={8})
+    runtime, elsewhere = FASARuntime(acting), FASARuntime(pending_side)
+    for _ in range(3):
+        want = runtime.act(np.zeros(5), generator=np.random.default_rng(7))
+        pending = elsewhere.begin(np.zeros(5))
+        assert pending.steps == want.decision.steps and pending.decision == want.decision
+        chunk = pending_side.generate(pending.encoding, pending.steps, np.random.default_rng(7))
+        result = pending.offer(chunk, 1.5)
+        if want.retried:
+            assert result is None and pending.steps == elsewhere.config.max_steps  # the retry is due at max_steps
+            chunk = pending_side.generate(pending.encoding, pending.steps, np.random.default_rng(7))
+            result = pending.offer(chunk, 2.5)
+            assert result.timing_ms["retry"] == 2.5
+        np.testing.assert_array_equal(result.actions, want.actions)
+        assert (result.request, result.steps, result.retried, result.calls) == (
+            want.request,
+            want.steps,
+            want.retried,
+            want.calls,
+        )
+        assert set(result.timing_ms) == set(want.timing_ms) and result.timing_ms["denoise"] == 1.5
+        assert result.timing_ms["total"] >= result.timing_ms["encode"] + result.timing_ms["controller"]
+        with pytest.raises(RuntimeError, match="already has its result"):
+            pending.offer(chunk, 0.0)
+    acting.bad = pending_side.bad = set(range(1, 11))
+    with pytest.raises(FloatingPointError) as acted:
+        runtime.act(np.zeros(5))
+    pending = elsewhere.begin(np.zeros(5))
+    assert pending.offer(np.full((4, 2), np.nan), 0.0) is None
+    with pytest.raises(FloatingPointError) as offered:
+        pending.offer(np.full((4, 2), np.inf), 0.0)
+    assert str(offered.value) == str(acted.value) and str(acted.value).startswith("request 3 since reset")

@@ -3,6 +3,7 @@ PickCube checkpoint, openpi's own client, bad input, batching across connections
 ManiSkill3 episode through the server against the same episode in-process."""
 
 import http.client
+import re
 import subprocess
 import sys
 import threading
@@ -15,7 +16,7 @@ import pytest
 pytest.importorskip("websockets")
 torch = pytest.importorskip("torch")
 
-from fasa.runtime import FASARuntime  # noqa: E402
+from fasa.runtime import Encoding, FASARuntime  # noqa: E402
 from fasa.serve.client import RemoteRuntime, ServerError, WebsocketClientPolicy  # noqa: E402
 from fasa.serve.loadtest import load_episodes  # noqa: E402
 from fasa.serve.protocol import packb, unpackb  # noqa: E402
@@ -306,10 +307,67 @@ def test_non_finite_actions_are_sampled_again_at_max_steps(episodes):
             want = service.policy.generate(encoding, 16, torch.Generator().manual_seed(request["seed"]))
             assert np.array_equal(reply["actions"], want)
             state["always"] = True
-            with pytest.raises(ServerError, match="non-finite actions"):
+            with pytest.raises(ServerError, match="non-finite actions") as failed:
                 client.infer(_request(episodes[0], 1))
+            assert re.fullmatch(
+                r"request failed: FloatingPointError: request 1 since reset sampled non-finite actions at \d+ steps "
+                r"and again at the retry with max_steps=16",
+                failed.value.message,
+            )
             state["always"] = False
             assert client.infer(_request(episodes[0], 0))["actions"].shape == (8, 4)
+    finally:
+        service.close()
+
+
+class FlakyNumpyPolicy:
+    """A policy without ``batching()``, sampling NaN at the step counts in ``bad``: fasa serve runs the whole of
+    FASARuntime.act for it, one request at a time."""
+
+    base_steps = 10
+
+    def __init__(self):
+        self.bad = set()
+
+    def encode(self, observation):
+        state = np.asarray(observation, dtype=np.float64).reshape(-1)
+        return Encoding(condition=state, qpos=state[:3], qvel=state[3:6], vision=np.ones(4))
+
+    def generate(self, encoding, num_steps, generator=None):
+        if num_steps in self.bad:
+            return np.full((4, 2), np.nan)
+        return torch.randn(4, 2, generator=generator, dtype=torch.float64).numpy() + num_steps
+
+
+def test_the_unbatched_path_retries_and_fails_as_the_runtime_does():
+    """The reply of a policy without batching() is FASARuntime.act's: its actions, its retry at max_steps, every
+    denoiser call counted, and its error text when the retry is bad too."""
+    from fasa.config import FASAConfig
+    from fasa.serve.service import PolicyService
+
+    policy = FlakyNumpyPolicy()
+    service = PolicyService(policy, FASAConfig(base_steps=10), name="flaky", mode="fasa", sampler="own")
+    assert service.batch is None
+    state = np.zeros((1, 6), np.float32)
+    try:
+        with ServerThread(PolicyServer(service)) as server:
+            client = _client(server)
+            policy.bad = {8}  # the first request decides 8 steps
+            reply = client.infer({"state": state, "reset": True, "seed": 3})
+            runtime = FASARuntime(policy, service.config)
+            want = runtime.act(state, generator=torch.Generator().manual_seed(3))
+            assert want.retried and np.array_equal(reply["actions"], want.actions.astype(np.float32))
+            f, timing = reply["fasa"], reply["server_timing"]
+            assert (f["decided_steps"], f["steps"], f["retried"], f["request"]) == (8, 10, True, 0)
+            assert (timing["denoiser_calls"], timing["batch_max"]) == (8 + 10, 1)
+            assert timing["denoise_ms"] >= 0 and timing["infer_ms"] >= timing["denoise_ms"]
+            policy.bad = set(range(1, 11))
+            with pytest.raises(ServerError) as failed:
+                client.infer({"state": state, "seed": 4})
+            with pytest.raises(FloatingPointError) as acted:
+                runtime.act(state, generator=torch.Generator().manual_seed(4))
+            assert failed.value.message == f"request failed: FloatingPointError: {acted.value}"
+            assert str(acted.value).startswith("request 1 since reset sampled non-finite actions")
     finally:
         service.close()
 

@@ -167,6 +167,11 @@ class ActionResult:
     ``max_steps`` after a retry (None: decision.steps)."""
     probe: ProbeOutcome | None = None
     """What the denoiser-consistency probe measured and chose (None: no probe ran)."""
+    request: int | None = None
+    """The request's 0-based index since the runtime's last reset (None: not known, e.g. rebuilt from a reply)."""
+    calls: int | None = None
+    """Denoiser calls the request took in all, a first sampling that the retry replaced included (None: not
+    known)."""
 
     def __post_init__(self) -> None:
         if self.steps is None:
@@ -215,6 +220,75 @@ def _checked_chunk(actions: Any, request: int, expected: tuple[int, ...] | None)
 
 def _finite(actions: Any) -> bool:
     return bool(np.isfinite(np.asarray(actions)).all())
+
+
+class PendingRequest:
+    """One request between its decision and its actions: the retry rule and the timing of
+    :meth:`FASARuntime.act`, for whichever sampler denoises it.
+
+    :meth:`FASARuntime.begin` makes one (the encoder once, the controller's decision). The caller samples
+    ``steps`` denoising steps and hands the chunk to :meth:`offer`. A finite chunk gives the
+    :class:`ActionResult`; a chunk holding NaN or inf gives None, and ``steps`` becomes ``max_steps``: the caller
+    samples once more from the noise the first sampling drew, and a second bad chunk raises FloatingPointError.
+    ``act`` samples with the policy's ``generate``, `fasa serve`'s continuous batcher with its batched denoiser;
+    both get their retry, their error text and their timing from here, so the two cannot drift apart.
+    """
+
+    def __init__(
+        self, request: int, encoding: Encoding, decision: Decision, max_steps: int, timing_ms: dict, started: float
+    ) -> None:
+        self.request = request
+        """The request's 0-based index since reset (what errors name)."""
+        self.encoding = encoding
+        self.decision = decision
+        self.max_steps = max_steps
+        self.steps = decision.steps
+        """The step count the next sampling runs at: the decision's, then ``max_steps`` for the retry."""
+        self.retried = False
+        self.timing_ms = dict(timing_ms)
+        self._started = started
+        self._first: tuple[int, int, ProbeOutcome | None] | None = None
+        """(steps, denoiser calls, probe) of the first sampling, once offered."""
+        self._done = False
+
+    def offer(self, actions: Any, denoise_ms: float, probe: ProbeOutcome | None = None) -> ActionResult | None:
+        """A sampled chunk and the milliseconds its sampling took (``probe``: the probe chose its step count).
+
+        Returns the request's result, or None when the chunk is not finite and the retry at ``max_steps`` is due;
+        a non-finite retry raises FloatingPointError naming the request and both step counts.
+        """
+        if self._done:
+            raise RuntimeError(f"request {self.request} since reset already has its result")
+        if self._first is None:
+            steps = probe.steps if probe is not None else self.decision.steps
+            calls = probe.calls if probe is not None else self.decision.steps
+            self._first = (steps, calls, probe)
+            self.timing_ms["denoise"] = float(denoise_ms)
+            self.timing_ms["retry"] = 0.0
+            if not _finite(actions):
+                self.retried, self.steps = True, self.max_steps
+                return None
+        else:
+            self.timing_ms["retry"] = float(denoise_ms)
+            if not _finite(actions):
+                self._done = True
+                raise FloatingPointError(
+                    f"request {self.request} since reset sampled non-finite actions at {self._first[0]} steps "
+                    f"and again at the retry with max_steps={self.max_steps}"
+                )
+        self._done = True
+        first_steps, first_calls, first_probe = self._first
+        self.timing_ms["total"] = (time.perf_counter() - self._started) * 1e3
+        return ActionResult(
+            actions=actions,
+            decision=self.decision,
+            timing_ms=self.timing_ms,
+            retried=self.retried,
+            steps=self.max_steps if self.retried else first_calls,
+            probe=first_probe,
+            request=self.request,
+            calls=first_calls + (self.max_steps if self.retried else 0),
+        )
 
 
 class FASARuntime:
@@ -286,7 +360,7 @@ class FASARuntime:
         """A request's first half: the policy's encoder once, then the controller's decision; counts the request.
 
         Returns the encoding, the decision and the milliseconds in ``encode`` and ``controller``.
-        :meth:`act` samples next; a server that batches requests samples elsewhere.
+        :meth:`begin` wraps it with the retry bookkeeping the request's sampling needs.
         """
         clock = time.perf_counter
         self.requests += 1
@@ -299,6 +373,17 @@ class FASARuntime:
         timing = {"encode": (encoded - start) * 1e3, "controller": (clock() - encoded) * 1e3}
         return encoding, decision, timing
 
+    def begin(self, observation: Any, force: np.ndarray | None = None) -> PendingRequest:
+        """A request up to its sampling (:meth:`decide`), as a :class:`PendingRequest` that takes the sampled chunks.
+
+        :meth:`act` samples with the policy's ``generate``; a server that batches requests samples elsewhere and
+        hands its chunks to the same PendingRequest, so both retry and time a request alike.
+        """
+        started = time.perf_counter()
+        request = self.requests
+        encoding, decision, timing = self.decide(observation, force)
+        return PendingRequest(request, encoding, decision, self.config.max_steps, timing, started)
+
     def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None) -> ActionResult:
         """One action request: encode, decide the step count, denoise.
 
@@ -310,40 +395,27 @@ class FASARuntime:
         the request (counted from 0 since reset) and the step counts.
         """
         clock = time.perf_counter
-        request = self.requests
-        start = clock()
-        encoding, decision, timing = self.decide(observation, force)
+        pending = self.begin(observation, force)
+        decision, encoding = pending.decision, pending.encoding
         decided = clock()
         rewind = _rewinder(generator)
         probe = None
         if self.config.probe_tau is not None and not decision.fallback:
             lo, hi = probe_range(self.config, decision)
             actions, probe = self.policy.generate_probed(encoding, self.config.probe_tau, lo, hi, generator)
-            steps = probe.calls
         else:
-            actions = self.policy.generate(encoding, decision.steps, generator)
-            steps = decision.steps
+            actions = self.policy.generate(encoding, pending.steps, generator)
+        actions = self._checked(actions, pending.request)
+        denoised = clock()
+        result = pending.offer(actions, (denoised - decided) * 1e3, probe)
+        if result is None:
+            rewind()
+            actions = self._checked(self.policy.generate(encoding, pending.steps, generator), pending.request)
+            result = pending.offer(actions, (clock() - denoised) * 1e3)
+        return result
+
+    def _checked(self, actions: Any, request: int) -> np.ndarray:
+        """``actions`` checked against generate's contract (:func:`_checked_chunk`); the first chunk sets the shape."""
         actions = _checked_chunk(actions, request, self.chunk_shape)
         self.chunk_shape = actions.shape
-        denoised = clock()
-        retried = not _finite(actions)
-        if retried:
-            rewind()
-            steps = self.config.max_steps
-            actions = _checked_chunk(self.policy.generate(encoding, steps, generator), request, self.chunk_shape)
-            if not _finite(actions):
-                first = probe.steps if probe is not None else decision.steps
-                raise FloatingPointError(
-                    f"request {request} since reset sampled non-finite actions at {first} steps "
-                    f"and again at the retry with max_steps={steps}"
-                )
-        done = clock()
-        timing = {
-            **timing,
-            "denoise": (denoised - decided) * 1e3,
-            "retry": (done - denoised) * 1e3,
-            "total": (done - start) * 1e3,
-        }
-        return ActionResult(
-            actions=actions, decision=decision, timing_ms=timing, retried=retried, steps=steps, probe=probe
-        )
+        return actions

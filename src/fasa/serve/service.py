@@ -1,0 +1,443 @@
+"""The policy side of `fasa serve`: sessions, request validation, the request pipeline, the batcher (no networking).
+
+Each connection is one robot: it gets its own :class:`~fasa.runtime.FASARuntime` (its
+controller and request count), made when it connects and dropped when it goes. A request runs
+through that runtime: for a policy without ``batching()`` the whole of ``FASARuntime.act`` on one
+worker thread; for one with it, :meth:`FASARuntime.begin <fasa.runtime.FASARuntime.begin>` (the
+policy's encoder once, the controller's decision) and then, instead of ``policy.generate``, the
+continuous batcher (:mod:`fasa.serve.batching`), where the sample is denoised together with the
+other connections' samples at their own step counts; the chunk goes back to the runtime's
+:class:`~fasa.runtime.PendingRequest`, which retries and times it as ``act`` does. All torch work
+(encoder, controller, denoiser) runs on the worker's thread, so the event loop keeps accepting,
+validating and answering while a batch denoises.
+
+A request with ``seed`` draws its noise from ``torch.Generator().manual_seed(seed)``: denoised
+alone it gives bit for bit the actions of ``FASARuntime.act(observation, force,
+generator=torch.Generator().manual_seed(seed))`` at the same controller state; batched with
+others, the same within the denoiser's floating-point reductions (1e-5). A request without
+``seed`` gets a random one, which the reply names. Non-finite actions are sampled once more at
+``max_steps`` from the same noise, as the runtime does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fasa.config import FASAConfig
+from fasa.runtime import ActionResult, FASARuntime, PendingRequest, policy_batching, policy_option
+from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
+from fasa.serve.protocol import FORCE_SHAPE, STATE_LIMIT_STD, ArraySpec, Request, RequestSpec
+
+
+def request_spec(policy: Any) -> RequestSpec:
+    """The observation keys of a policy's requests: ``state``, and ``rgb`` for a camera policy (FASAPolicy's optional
+    members: a policy without ``obs_dim`` takes a state of any length, which its encoder checks)."""
+    horizon, obs_dim = policy_option(policy, "obs_horizon"), policy_option(policy, "obs_dim")
+    observation = {"state": ArraySpec((horizon, obs_dim), "float32")}
+    if policy_option(policy, "uses_images"):
+        size = policy_option(policy, "image_size")
+        observation["rgb"] = ArraySpec((horizon, size, size, 3), "uint8")
+    bounds = {}
+    normalizer = getattr(policy, "normalizer", None)  # a DiffusionPolicy's: the states its statistics represent
+    shape = getattr(getattr(normalizer, "mean", None), "shape", None)
+    if hasattr(normalizer, "std") and obs_dim is not None and shape is not None and tuple(shape) == (obs_dim,):
+        mean, std = normalizer.mean.numpy().astype(np.float64), normalizer.std.numpy().astype(np.float64)
+        limit = np.finfo(np.float32).max
+        low = np.clip(mean - STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
+        high = np.clip(mean + STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
+        bounds["state"] = (low, high)
+    return RequestSpec(observation=observation, finite=("state",), bounds=bounds)
+
+
+def _number(value: float | None) -> float | None:
+    return None if value is None else float(value)
+
+
+@dataclass
+class Session:
+    """One connection's robot: its runtime (controller, request count since reset)."""
+
+    runtime: FASARuntime
+    number: int
+
+
+class PolicyService:
+    """The policy side of the server: sessions, request validation, the batcher (no networking).
+
+    ``use_force=False`` ignores a request's force, as ``fasa eval`` does for a force-free mode.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        config: FASAConfig,
+        *,
+        name: str,
+        mode: str,
+        sampler: str,
+        max_batch: int | None = None,
+        use_force: bool = True,
+    ) -> None:
+        self.policy = policy
+        self.config = config
+        self.name, self.mode, self.sampler_name = name, mode, sampler
+        self.max_batch = max_batch
+        self.use_force = use_force
+        self.spec = request_spec(policy)
+        FASARuntime(policy, config)  # refuses a config whose K is not the policy's, before anything starts
+        batching = policy_batching(policy)
+        self.batch: ContinuousBatch | None = None
+        """The continuous batcher of a policy with ``batching()``; None: one request at a time (SerialWorker)."""
+        self.finish = batching.finish if batching is not None else None
+        if batching is not None:
+            kernel, denoiser = batching_for(batching.sampler, batching.denoiser, batching.timestep_dtype)
+            self.batch = ContinuousBatch(denoiser, kernel, batching.sample_shape, max_batch)
+            self.worker: BatchWorker | SerialWorker = BatchWorker(self.batch)
+        else:
+            self.worker = SerialWorker()
+        self.action_shape = policy_option(policy, "action_shape")
+        self._sessions: dict[int, Session] = {}
+        self._lock = threading.Lock()
+        self._opened = 0
+        self.weights: str | None = None
+        """Which weights it serves (``fasa.io.weights_digest`` of the checkpoint folder; None: not from a folder)."""
+
+    # -- sessions -----------------------------------------------------------------------
+    def open_session(self) -> Session:
+        with self._lock:
+            self._opened += 1
+            session = Session(FASARuntime(self.policy, self.config), self._opened)
+            self._sessions[session.number] = session
+        return session
+
+    def close_session(self, session: Session) -> None:
+        with self._lock:
+            self._sessions.pop(session.number, None)
+
+    @property
+    def sessions(self) -> int:
+        """Connections open now (each holds one controller)."""
+        with self._lock:
+            return len(self._sessions)
+
+    def close(self) -> None:
+        self.worker.close()
+
+    def warm_up(self, batch_sizes: int = 32) -> None:
+        """Run the encoder and the denoiser at every batch size up to ``batch_sizes`` (or max_batch) twice.
+
+        The first denoiser call at a new batch size builds its kernels; without this, the first
+        requests that meet at each new batch size would carry that cost in their latency.
+        """
+        import torch
+
+        if any(None in spec.shape for spec in self.spec.observation.values()):
+            return  # a policy without obs_dim: no observation to warm up with (its first request pays)
+        observation = {key: np.zeros(spec.shape, spec.dtype) for key, spec in self.spec.observation.items()}
+        if self.batch is None:  # the unbatched path: two whole requests, and the chunk's shape for the metadata
+            for _ in range(2):
+                actions = FASARuntime(self.policy, self.config).act(self._observation_of(observation)).actions
+            self.action_shape = tuple(np.shape(actions))
+            return
+        encoding = self.policy.encode(self._observation_of(observation))
+        if self.action_shape is None:  # the chunk the batcher's finish cuts from one sample
+            self.action_shape = tuple(np.shape(self.finish(torch.zeros(1, *self.batch.sample_shape))))
+        largest = min(batch_sizes, self.max_batch or batch_sizes)
+        denoiser = self.batch.denoiser
+        with torch.inference_mode():
+            for size in range(1, largest + 1):
+                for _ in range(2):
+                    denoiser(
+                        torch.zeros(size, *self.batch.sample_shape),
+                        torch.zeros(size, dtype=self.batch.kernel.timestep_dtype),
+                        encoding.condition.repeat(size, 1),
+                    )
+
+    def metadata(self) -> dict:
+        """The map a connection gets first."""
+        from fasa import __version__
+
+        tasks = policy_option(self.policy, "onehot_tasks")
+        return {
+            "server": "fasa",
+            "fasa_version": __version__,
+            "policy": self.name,
+            "task": getattr(self.policy, "extra", {}).get("training", {}).get("task"),
+            "observation": {key: spec.to_dict() for key, spec in self.spec.observation.items()},
+            "optional": {
+                "force": {"shape": list(FORCE_SHAPE), "dtype": "float32 or float64", "unit": "newtons"},
+                "reset": "bool: true at an episode's first request (resets this connection's controller)",
+                "seed": "int in [0, 2**64): this request's sampler noise",
+            },
+            "action_shape": list(self.action_shape) if self.action_shape is not None else None,
+            "action_dtype": "float32",
+            "base_steps": self.config.base_steps,
+            "mode": self.mode,
+            "sampler": self.sampler_name,
+            "max_batch": self.max_batch,
+            "fasa_config": self.config.to_dict(),
+            # what `fasa eval --server` records of the run and needs to build the task's env
+            "engine": policy_option(self.policy, "engine"),
+            "weights": self.weights,
+            "tasks": list(tasks) if tasks else None,
+            "batching": self.batch is not None,
+        }
+
+    # -- one request --------------------------------------------------------------------
+    def _observation(self, request: Request) -> Any:
+        return self._observation_of(request.observation)
+
+    def _observation_of(self, arrays: dict) -> Any:
+        """What the policy's ``encode`` takes: the state stack, or for a camera policy the state and frames."""
+        if policy_option(self.policy, "uses_images"):
+            return {"state": arrays["state"], "rgb": arrays["rgb"]}
+        return arrays["state"]
+
+    def _begin(self, session: Session, request: Request) -> tuple[FASARuntime, Any, Any]:
+        """On the worker's thread: the connection's runtime, reset at an episode's first request, and what its
+        request passes to the runtime (the observation, and the force unless the mode ignores it)."""
+        runtime = session.runtime
+        if request.reset:
+            runtime.reset()
+        return runtime, self._observation(request), request.force if self.use_force else None
+
+    def _prepare(self, session: Session, request: Request, seed: int):
+        """The batched job's first half, on the batcher's thread: ``FASARuntime.begin`` (encode once, decide)."""
+        import torch
+
+        def prepare() -> tuple[SampleRequest, PendingRequest]:
+            runtime, observation, force = self._begin(session, request)
+            pending = runtime.begin(observation, force)
+            generator = torch.Generator().manual_seed(seed)
+            return SampleRequest(pending.encoding.condition, pending.steps, generator), pending
+
+        return prepare
+
+    def _retry(self, pending: PendingRequest, seed: int):
+        """The retry's job: the same condition at ``pending.steps`` (max_steps), the first sampling's noise again."""
+        import torch
+
+        def prepare() -> tuple[SampleRequest, dict]:
+            return SampleRequest(pending.encoding.condition, pending.steps, torch.Generator().manual_seed(seed)), {}
+
+        return prepare
+
+    async def _await(self, job, closed: asyncio.Future | None) -> SampleResult:
+        """The job's result; should the connection close first, the job leaves the batch and this raises."""
+        result = asyncio.wrap_future(job.future)
+        if closed is None:
+            return await result
+        done, _ = await asyncio.wait({result, closed}, return_when=asyncio.FIRST_COMPLETED)
+        if result not in done:
+            job.abandon()
+            result.cancel()
+            raise ConnectionAbortedError("the client went away mid-request")
+        return result.result()
+
+    async def infer(self, session: Session, request: Request, closed: asyncio.Future | None = None) -> dict:
+        """One validated request through the connection's runtime: the reply map."""
+        if not self.worker.alive:
+            raise RuntimeError("the batching worker has stopped; restart the server")
+        seed = request.seed if request.seed is not None else secrets.randbits(63)
+        if self.batch is None:
+            return await self._infer_alone(session, request, seed, closed)
+        received = time.perf_counter()
+        first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
+        pending: PendingRequest = first.context
+        results = [first]
+        result = pending.offer(self.finish(first.sample), first.denoise_ms)
+        if result is None:  # non-finite: the runtime's retry, once more at max_steps from the same noise
+            again = await self._await(self.worker.submit(self._retry(pending, seed)), closed)
+            results.append(again)
+            result = pending.offer(self.finish(again.sample), again.denoise_ms)
+        sizes = [size for sampled in results for size in sampled.batch_sizes]
+        queue_ms = sum(sampled.queue_ms for sampled in results)
+        infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
+        return _reply(result, seed, infer_ms, queue_ms, sizes)
+
+    async def _infer_alone(self, session: Session, request: Request, seed: int, closed: asyncio.Future | None) -> dict:
+        """One request of a policy without ``batching()``: the whole of ``FASARuntime.act`` on the worker's thread
+        (encode, decide, ``generate``, the retry at max_steps), one request at a time."""
+        import torch
+
+        received = time.perf_counter()
+
+        def act() -> tuple[float, ActionResult]:
+            started = time.perf_counter()
+            runtime, observation, force = self._begin(session, request)
+            return started, runtime.act(observation, force, generator=torch.Generator().manual_seed(seed))
+
+        started, result = await self._await(self.worker.submit(act), closed)
+        queue_ms = (started - received) * 1e3
+        infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
+        return _reply(result, seed, infer_ms, queue_ms, [1] * int(result.calls))
+
+
+class SerialWorker:
+    """The unbatched path: one thread runs each submitted function in arrival order (all of a policy's torch work on
+    one thread, as the batcher does), for a policy that offers no ``batching()``."""
+
+    def __init__(self, name: str = "fasa-serial") -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+        self._closed = False
+
+    def submit(self, work: Any) -> _SerialJob:
+        if self._closed:
+            raise RuntimeError("the serial worker is stopped")
+        return _SerialJob(self._pool.submit(work))
+
+    @property
+    def alive(self) -> bool:
+        return not self._closed
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop after the request in flight; requests still queued fail."""
+        self._closed = True
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class _SerialJob:
+    future: Any
+
+    def abandon(self) -> None:
+        """The client went away: a request still queued is dropped (one already running finishes unread)."""
+        self.future.cancel()
+
+
+def _reply(result: ActionResult, seed: int, infer_ms: float, queue_ms: float, sizes: list[int]) -> dict:
+    """The reply map of one request's :class:`~fasa.runtime.ActionResult` (the batched and the unbatched path
+    alike): ``sizes`` holds the batch size of each of its denoiser calls, the retry's included."""
+    decision, timing = result.decision, result.timing_ms
+    return {
+        "actions": np.ascontiguousarray(result.actions, dtype=np.float32),
+        "fasa": {
+            "steps": int(result.steps),
+            "fallback": bool(decision.fallback),
+            "s_min": float(decision.s_min),
+            "s_max": float(decision.s_max),
+            "alpha": float(decision.alpha),
+            "motion_index": float(decision.motion_index),
+            "delta_vision": _number(decision.delta_vision),
+            "delta_force": _number(decision.delta_force),
+            "s_opt": float(decision.s_opt),
+            "decided_steps": int(decision.steps),
+            "retried": result.retried,
+            "request": result.request,
+            "seed": seed,
+        },
+        "server_timing": {
+            "infer_ms": infer_ms,
+            "queue_ms": queue_ms,
+            "encode_ms": timing["encode"],
+            "controller_ms": timing["controller"],
+            "denoise_ms": timing["denoise"] + timing["retry"],
+            "batch_mean": float(np.mean(sizes)) if sizes else math.nan,
+            "batch_max": max(sizes, default=0),
+            "denoiser_calls": len(sizes),
+        },
+    }
+
+
+def load_service(
+    policy_dir: str,
+    *,
+    sampler: str = "ddim",
+    base_steps: int = 16,
+    mode: str = "fasa",
+    max_batch: int | None = 32,
+    trace: bool = True,
+    warm_up: bool = True,
+    policy_format: str = "fasa",
+) -> PolicyService:
+    """A service for a policy under an evaluation mode (``fasa eval``'s names; not static-match).
+
+    ``policy_format`` (:mod:`fasa.policies.formats`): ``fasa``, a checkpoint folder, loaded through the project's
+    safetensors + JSON loader only; ``python``, ``MODULE:FACTORY`` or ``path/to/file.py:FACTORY`` returning a
+    FASAPolicy. User mistakes are UsageErrors.
+    """
+    from fasa.errors import UsageError
+    from fasa.eval.modes import parse_mode
+
+    entry = _serve_format(policy_format)
+    if parse_mode(mode).kind == "static-match":
+        raise UsageError(f"{mode} needs a measured run; serve a fixed schedule with static-N instead")
+    if entry.name == "fasa":
+        policy, config, name, weights = _load_checkpoint(policy_dir, sampler, base_steps, mode, trace)
+    else:
+        policy, config, name, weights = _load_python(policy_dir, sampler, base_steps, mode, trace)
+    service = PolicyService(
+        policy,
+        config,
+        name=name,
+        mode=mode,
+        sampler=sampler,
+        max_batch=max_batch,
+        use_force=config.w_force > 0,
+    )
+    service.weights = weights
+    if warm_up:
+        service.warm_up()
+    return service
+
+
+def _serve_format(name: str) -> Any:
+    from fasa.policies.formats import policy_format
+
+    return policy_format(name, "fasa serve", ("fasa", "python"))
+
+
+def _refuse_probe(mode: str, config: FASAConfig) -> None:
+    from fasa.errors import UsageError
+
+    if config.probe_tau is not None:
+        # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
+        raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
+
+
+def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
+    """The project's checkpoint folder: (policy, config, name, weights)."""
+    from pathlib import Path
+
+    from fasa.eval.modes import runnable_configs
+    from fasa.io import read_json_object, weights_digest
+    from fasa.paths import require_policy
+    from fasa.policies.formats import check_sampler, policy_config
+
+    folder = require_policy(Path(policy_dir))
+    meta = read_json_object(folder / "config.json")
+    trained = policy_config(folder)
+    check_sampler(folder, trained, sampler)
+    config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), trained.max_steps)[mode]
+    _refuse_probe(mode, config)
+    policy = _serve_format("fasa").load(str(folder), sampler, base_steps)
+    if trace:
+        policy.trace_for_inference()
+    return policy, config, folder.name, weights_digest(folder)
+
+
+def _load_python(spec: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
+    """A user's FASAPolicy from its factory: (policy, config, name, weights). ``trace`` asks for its use_engine's
+    traced engine where it has one (a policy without runs as it is)."""
+    from fasa.eval.modes import runnable_configs
+    from fasa.runtime import policy_option
+
+    policy = _serve_format("python").load(spec, sampler, base_steps)
+    config = runnable_configs([mode], base_steps, policy_option(policy, "fasa_stats"), None)[mode]
+    _refuse_probe(mode, config)
+    if trace and callable(getattr(policy, "use_engine", None)):
+        policy.use_engine("traced", "cpu")
+    return policy, config, spec, None
+
+
+__all__ = ["PolicyService", "SerialWorker", "Session", "load_service", "request_spec"]
