@@ -125,6 +125,62 @@ def test_the_runtime_runs_a_schedule_and_refuses_one_for_other_weights(schedule)
         FASARuntime.from_schedule(other, schedule, weights=PUSH)
 
 
+class NumpyPolicy:
+    """A FASAPolicy that is no torch module, sampling with ``sampler_name`` at K=16 (None: it names no sampler)."""
+
+    base_steps = 16
+
+    def __init__(self, sampler_name=None, base_steps=16):
+        if sampler_name is not None:
+            self.sampler_name = sampler_name
+        self.base_steps = base_steps
+
+    def encode(self, observation):
+        from fasa import Encoding
+
+        return Encoding(condition=None, qpos=np.zeros(3), qvel=np.zeros(3), vision=np.ones(4))
+
+    def generate(self, encoding, num_steps, generator=None):
+        return np.full((8, 4), float(num_steps))
+
+
+def test_the_runtime_refuses_a_schedule_tuned_on_another_sampler_naming_both(schedule):
+    from fasa.runtime import FASARuntime
+
+    # the weights are PickCube's (the folder given), the sampler is not the schedule's ddim
+    for policy, named in ((NumpyPolicy("dpm"), "'dpm'"), (NumpyPolicy(), "'own'")):
+        with pytest.raises(UsageError, match="was tuned on sampler 'ddim'; NumpyPolicy samples with " + named) as error:
+            FASARuntime.from_schedule(policy, schedule, weights=PICK)
+        assert "has no use_sampler" in str(error.value) and "\n" not in str(error.value)
+        runtime = FASARuntime.from_schedule(policy, schedule, weights=PICK, force=True)
+        assert runtime.config == static_config(16, 8) and runtime.act(np.zeros(3)).steps == 8
+    assert FASARuntime.from_schedule(NumpyPolicy("ddim"), schedule, weights=PICK).config == static_config(16, 8)
+
+    class Stuck(NumpyPolicy):
+        def use_sampler(self, name, base_steps):  # switches K but keeps its sampler
+            self.base_steps = base_steps
+
+    stuck = Stuck("ddpm", base_steps=100)
+    with pytest.raises(UsageError, match="tuned on sampler 'ddim'; Stuck samples with 'ddpm' after use_sampler"):
+        FASARuntime.from_schedule(stuck, schedule, weights=PICK)
+    assert stuck.base_steps == 16
+
+
+def test_the_runtime_checks_the_weights_where_the_policy_can_give_them(schedule):
+    from fasa.runtime import FASARuntime
+
+    policy = NumpyPolicy("ddim")
+    with pytest.raises(UsageError, match="cannot identify the weights of NumpyPolicy .* weights=its checkpoint folder"):
+        FASARuntime.from_schedule(policy, schedule)
+    with pytest.raises(UsageError, match="tuned for the weights of") as error:
+        FASARuntime.from_schedule(policy, schedule, weights=PUSH)
+    assert folder_sha256(PUSH)[:12] in str(error.value) and str(PUSH) in str(error.value)
+    assert FASARuntime.from_schedule(policy, schedule, force=True).config == static_config(16, 8)
+    # K is the policy's own even when forced: the runtime scales FASA's range from it
+    with pytest.raises(UsageError, match="tuned at K=16; NumpyPolicy samples at K=10"):
+        FASARuntime.from_schedule(NumpyPolicy("ddim", base_steps=10), schedule, force=True)
+
+
 def test_eval_runs_a_schedule_as_a_mode_and_refuses_a_foreign_one_before_any_episode(schedule, tmp_path):
     from fasa.eval.evaluate import EvalArgs, evaluate
 

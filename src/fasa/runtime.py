@@ -291,6 +291,22 @@ class PendingRequest:
         )
 
 
+def _weights_identity(policy: Any, weights: Any, schedule: Any) -> tuple[str, str]:
+    """(sha256, label) of the weights a schedule is checked against: ``weights`` (a checkpoint folder) where given,
+    else the policy's ``state_dict`` (a torch module); a one-line UsageError for a policy that gives neither."""
+    from fasa.errors import UsageError
+    from fasa.tuning.schedule import folder_sha256, module_sha256
+
+    if weights is not None:
+        return folder_sha256(weights), str(weights)
+    if callable(getattr(policy, "state_dict", None)):
+        return module_sha256(policy), f"the {type(policy).__name__} given"
+    raise UsageError(
+        f"{schedule}: cannot identify the weights of {type(policy).__name__} (not a torch module); "
+        "pass weights=its checkpoint folder, or force=True"
+    )
+
+
 class FASARuntime:
     """Drives a :class:`FASAPolicy` with a FASA controller, one episode at a time."""
 
@@ -320,34 +336,41 @@ class FASARuntime:
     ) -> FASARuntime:
         """A runtime that runs the schedule `fasa tune` wrote to ``path`` (its schedule.json).
 
-        A schedule tuned for other weights than ``policy``'s is refused (a one-line
-        :class:`~fasa.errors.UsageError` naming both) unless ``force``: the weights are identified from
-        ``policy.state_dict()`` (a torch module), or from ``weights`` (the policy's checkpoint folder) for a
-        policy that is not one. A policy with ``use_sampler`` (fasa's DiffusionPolicy) is switched to the
-        schedule's sampler and K; any other must already sample at the schedule's K.
+        A schedule is tuned for one policy's weights on one sampler: its step counts mean nothing for other
+        weights, and another sampler's steps go another way. So, unless ``force``, each is refused with a one-line
+        :class:`~fasa.errors.UsageError` naming both values:
+
+        - other weights (:func:`~fasa.tuning.schedule.check_weights`): the policy's are identified from ``weights``
+          (its checkpoint folder) where given, else from ``policy.state_dict()`` (a torch module); a policy that is
+          neither cannot be checked and is refused too;
+        - another sampler: a policy with ``use_sampler`` (fasa's DiffusionPolicy) is switched to the schedule's
+          sampler and K first; one without must already sample with the schedule's (its ``sampler_name``,
+          :data:`POLICY_DEFAULTS`' "own" where it names none).
+
+        The schedule's K must be the policy's even with ``force``: the runtime scales FASA's range from it.
         """
         from fasa.errors import UsageError
-        from fasa.tuning.schedule import check_weights, folder_sha256, module_sha256, read_schedule
+        from fasa.tuning.schedule import check_weights, read_schedule
 
         schedule = read_schedule(path)
+        name = type(policy).__name__
         if not force:
-            if weights is not None:
-                digest, label = folder_sha256(weights), str(weights)
-            elif hasattr(policy, "state_dict"):
-                digest, label = module_sha256(policy), f"the {type(policy).__name__} given"
-            else:
-                raise UsageError(
-                    f"{schedule.path}: cannot identify the weights of {type(policy).__name__} (not a torch module); "
-                    "pass weights=its checkpoint folder, or force=True"
-                )
+            digest, label = _weights_identity(policy, weights, schedule.path)
             check_weights(schedule, digest, label)
-        own = (getattr(policy, "sampler_name", None), policy.base_steps)
-        if hasattr(policy, "use_sampler") and own != (schedule.sampler, schedule.base_steps):
-            policy.use_sampler(schedule.sampler, schedule.base_steps)
+        tuned = (schedule.sampler, schedule.base_steps)
+        switch = getattr(policy, "use_sampler", None)
+        if callable(switch) and (policy_option(policy, "sampler_name"), policy.base_steps) != tuned:
+            switch(*tuned)
+        sampler = policy_option(policy, "sampler_name")
+        if sampler != schedule.sampler and not force:
+            how = "after use_sampler" if callable(switch) else "and has no use_sampler to switch"
+            raise UsageError(
+                f"{schedule.path} was tuned on sampler {schedule.sampler!r}; {name} samples with {sampler!r} {how}; "
+                "tune it on this sampler, or pass force=True to run it anyway"
+            )
         if policy.base_steps != schedule.base_steps:
             raise UsageError(
-                f"{schedule.path} was tuned at K={schedule.base_steps}; {type(policy).__name__} samples at "
-                f"K={policy.base_steps}"
+                f"{schedule.path} was tuned at K={schedule.base_steps}; {name} samples at K={policy.base_steps}"
             )
         return cls(policy, schedule.config)
 
