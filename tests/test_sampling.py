@@ -218,3 +218,113 @@ def test_a_cpu_generator_gives_the_same_noise_on_any_device():
     assert noise.device.type == device and noise.shape == (2, 3)
     if device == "cuda":
         assert torch.equal(noise.cpu(), initial_noise((2, 3), torch.Generator().manual_seed(4)))
+
+
+# -- the per-lane steps of fasa.sampling.ddim and fasa.sampling.euler, against diffusers -------------------------
+
+DDIM_CONFIGS = [
+    dict(prediction_type="epsilon", clip_sample=True, beta_schedule="squaredcos_cap_v2"),
+    dict(prediction_type="epsilon", clip_sample=False, beta_schedule="linear"),
+    dict(prediction_type="sample", clip_sample=True, beta_schedule="squaredcos_cap_v2"),
+    dict(prediction_type="v_prediction", clip_sample=False, beta_schedule="scaled_linear"),
+    dict(prediction_type="epsilon", clip_sample=True, timestep_spacing="trailing", set_alpha_to_one=False),
+    dict(prediction_type="epsilon", clip_sample=True, timestep_spacing="linspace", steps_offset=1),
+]
+
+
+@pytest.mark.parametrize("config", DDIM_CONFIGS)
+def test_the_ddim_step_per_lane_is_diffusers_step_at_each_lanes_own_timestep_bit_for_bit(config):
+    """Lanes at different step counts and positions in one call: each row is DDIMScheduler.step alone on it."""
+    from diffusers import DDIMScheduler
+
+    from fasa.sampling.ddim import DDIM
+
+    config = dict(num_train_timesteps=100, **config)
+    ddim = DDIM(config)
+    gen = torch.Generator().manual_seed(0)
+    # (step count, position in its schedule): first, middle and last steps, where the next alpha is the final one
+    lanes = [(16, 0), (1, 0), (3, 2), (7, 4), (16, 15), (100, 37), (2, 1), (10, 9)]
+    timesteps = [ddim.timesteps(n)[i] for n, i in lanes]
+    sample = torch.randn(len(lanes), *SHAPE[1:], generator=gen)
+    output = torch.randn(len(lanes), *SHAPE[1:], generator=gen) * 1.7
+    got = ddim.step(output, timesteps, sample, [n for n, _ in lanes])
+    for row, ((n, _), t) in enumerate(zip(lanes, timesteps, strict=True)):
+        scheduler = DDIMScheduler(**config)
+        scheduler.set_timesteps(n)
+        assert t == scheduler.timesteps.tolist()[lanes[row][1]]
+        want = scheduler.step(output[row : row + 1], scheduler.timesteps[lanes[row][1]], sample[row : row + 1])
+        assert torch.equal(got.prev_sample[row : row + 1], want.prev_sample), (row, n)
+        assert torch.equal(got.pred_original_sample[row : row + 1], want.pred_original_sample), (row, n)
+    # one timestep for the whole batch (the per-request sampler's call) is the same step
+    shared = ddim.step(output, timesteps[3], sample, 7)
+    assert torch.equal(shared.prev_sample[3], got.prev_sample[3])
+
+
+@pytest.mark.parametrize("config", DDIM_CONFIGS)
+@pytest.mark.parametrize("num_steps", [1, 7, 100])
+def test_the_ddim_sampler_is_a_plain_diffusers_loop_bit_for_bit(config, num_steps):
+    """DiffusersSampler steps a plain DDIMScheduler with fasa.sampling.ddim: diffusers' numbers, not just close."""
+    from diffusers import DDIMScheduler
+
+    config = dict(num_train_timesteps=100, **config)
+    sampler = DiffusersSampler(DDIMScheduler(**config))
+    assert sampler.ddim is not None
+    model = TinyDenoiser()
+    scheduler = DDIMScheduler(**config)
+    scheduler.set_timesteps(num_steps)
+    x = torch.randn(SHAPE, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        for t in scheduler.timesteps:
+            x = scheduler.step(model(x, t), t, x).prev_sample
+    model.calls = 0
+    got = sampler.sample(model, SHAPE, num_steps, generator=torch.Generator().manual_seed(5))
+    assert model.calls == num_steps and torch.equal(got, x)
+    # the probe's two x0 are diffusers' too
+    scheduler.set_timesteps(num_steps)
+    if num_steps >= 2:
+        noise = torch.randn(SHAPE, generator=torch.Generator().manual_seed(6))
+        first, second = sampler.probe(model, noise, num_steps)
+        with torch.no_grad():
+            step = scheduler.step(model(noise, scheduler.timesteps[0]), scheduler.timesteps[0], noise)
+            again = scheduler.step(
+                model(step.prev_sample, scheduler.timesteps[1]), scheduler.timesteps[1], step.prev_sample
+            )
+        assert torch.equal(first, step.pred_original_sample) and torch.equal(second, again.pred_original_sample)
+
+
+def test_a_thresholded_ddim_keeps_diffusers_own_scheduler():
+    assert DiffusersSampler(make_scheduler("ddim", num_train_timesteps=100, thresholding=True)).ddim is None
+    assert DiffusersSampler(make_scheduler("dpm", num_train_timesteps=100)).ddim is None
+
+
+def test_the_euler_step_per_lane_is_the_lone_step_of_each_lane_bit_for_bit():
+    from fasa.sampling import euler
+
+    gen = torch.Generator().manual_seed(2)
+    steps = [1, 3, 7, 16, 100, 6]
+    sample = torch.randn(len(steps), *SHAPE[1:], generator=gen)
+    velocity = torch.randn(len(steps), *SHAPE[1:], generator=gen)
+    got = euler.step(sample, velocity, steps)
+    for row, n in enumerate(steps):
+        assert torch.equal(got[row : row + 1], euler.step(sample[row : row + 1], velocity[row : row + 1], n))
+    assert euler.timesteps(4) == [1.0, 0.75, 0.5, 0.25]
+
+
+@pytest.mark.parametrize("num_steps", [1, 4, 10, 32])
+def test_flow_matching_is_diffusers_flow_match_euler_on_the_same_times(num_steps):
+    """diffusers' FlowMatchEulerDiscreteScheduler given our times as its sigmas takes the same steps: equal up to
+    the rounding of its float32 sigma_next - sigma against our -1/N."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    from fasa.sampling import euler
+
+    model = TinyDenoiser()
+    got = FlowMatchingSampler().sample(model, SHAPE, num_steps, generator=torch.Generator().manual_seed(8))
+    scheduler = FlowMatchEulerDiscreteScheduler(num_train_timesteps=100)
+    scheduler.set_timesteps(sigmas=euler.timesteps(num_steps))
+    x = torch.randn(SHAPE, generator=torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        for t in scheduler.timesteps:
+            x = scheduler.step(model(x, torch.full((SHAPE[0],), float(t) / 100)), t, x).prev_sample
+    torch.testing.assert_close(got, x, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(got, torch.randn(SHAPE, generator=torch.Generator().manual_seed(8)))

@@ -410,3 +410,37 @@ def test_the_batcher_runs_the_engine_and_samples_what_generate_does(policy, engi
     with pytest.raises(RuntimeError, match="in flight"):
         batch.add(encodings[0].condition, 4)
         use_engine(batch, served, "traced")
+
+
+def _refusal(call) -> str:
+    with pytest.raises(ValueError) as error:
+        call()
+    return str(error.value)
+
+
+@pytest.mark.parametrize("name", ["ddim", "ddpm", "dpm", "flow"])
+def test_the_batcher_refuses_what_the_sampler_refuses_in_the_same_words(name):
+    """One check (fasa.sampling.schedule) for a request alone and for a lane: same counts, same messages."""
+    if name == "flow":
+        sampler, bad = FlowMatchingSampler(), (0, -2, 2.0, True, "3")
+    else:
+        sampler, bad = DiffusersSampler(make_scheduler(name, num_train_timesteps=10)), (0, -2, 2.0, True, "3", 11)
+    batch = ContinuousBatch(ToyDenoiser(), kernel_for(sampler), SHAPE)
+    condition = _conditions(1)[0]
+    for steps in bad:
+        alone = _refusal(lambda steps=steps: sampler.sample(ToyDenoiser(), (1, *SHAPE), steps, condition=condition))
+        assert _refusal(lambda steps=steps: batch.add(condition, steps)) == alone
+        assert "num_steps" in alone
+    assert not batch.lanes
+    batch.add(condition, 2)  # a good count joins, and a cached schedule lets no look-alike count through
+    for steps in (2.0, True):
+        with pytest.raises(ValueError, match="num_steps must be an int"):
+            batch.add(condition, steps)
+
+
+def test_a_schedule_that_repeats_timesteps_is_refused_alone_and_batched():
+    sampler = DiffusersSampler(make_scheduler("dpm", num_train_timesteps=100, timestep_spacing="linspace"))
+    batch = ContinuousBatch(ToyDenoiser(), kernel_for(sampler), SHAPE)
+    alone = _refusal(lambda: sampler.sample(ToyDenoiser(), (1, *SHAPE), 100, condition=_conditions(1)[0]))
+    assert "repeats timesteps" in alone
+    assert _refusal(lambda: batch.add(_conditions(1)[0], 100)) == alone

@@ -1,5 +1,10 @@
 """Sampling: the samplers whose step count is chosen per call, and the engines that run the denoiser.
 
+* :mod:`fasa.sampling.ddim` and :mod:`fasa.sampling.euler`: one file per sampler whose math is
+  fasa's, each with its timesteps for N steps and a step for samples at their own timesteps (a
+  request alone, or the lanes of `fasa serve`'s continuous batcher); DDPM and DPM-Solver++ step
+  with diffusers' own schedulers;
+* :mod:`fasa.sampling.schedule`: the checks of a step count and of a schedule, for every sampler;
 * :mod:`fasa.sampling.samplers`: :class:`DiffusersSampler` (DDPM, DDIM, DPM-Solver++) and
   :class:`FlowMatchingSampler` (Euler), each taking ``num_steps`` on every call;
 * :mod:`fasa.sampling.engines`: the denoiser call itself, in torch (eager or traced), ONNX

@@ -3,9 +3,15 @@
 A policy's denoising loop normally fixes K steps when the scheduler is built. FASA picks a
 new count for every action request, so a sampler here takes ``num_steps`` on each call:
 
-* :class:`DiffusersSampler` runs a real diffusers scheduler (DDPM, DDIM, DPM-Solver++)
-  for an epsilon- or sample-predicting denoiser;
-* :class:`FlowMatchingSampler` integrates a flow-matching velocity field with Euler steps.
+* :class:`DiffusersSampler` runs a diffusers scheduler's reverse process (DDPM, DDIM,
+  DPM-Solver++) for an epsilon- or sample-predicting denoiser; DDIM steps with
+  :mod:`fasa.sampling.ddim` (diffusers' arithmetic, bit for bit), the others with diffusers'
+  own scheduler;
+* :class:`FlowMatchingSampler` integrates a flow-matching velocity field with the Euler steps
+  of :mod:`fasa.sampling.euler`.
+
+The step math of DDIM and Euler lives in those modules, one file per sampler, written for
+samples at their own timesteps: the server's continuous batcher calls the same steps.
 
 Which runtime computes the denoiser call itself (torch, ONNX Runtime, OpenVINO) is
 :mod:`fasa.sampling.engines`' business; a sampler only calls it.
@@ -13,7 +19,8 @@ Which runtime computes the denoiser call itself (torch, ONNX Runtime, OpenVINO) 
 diffusers schedulers are stateful (``set_timesteps`` rewrites their timesteps, DPM-Solver
 keeps a history of model outputs), so a sampler never shares one scheduler between
 callers: each thread gets its own instance, rebuilt from the saved config, and every call
-starts with ``set_timesteps``. Calls on one thread are sequential, so that is enough.
+starts with ``set_timesteps``. Calls on one thread are sequential, so that is enough. The
+DDIM and Euler steps keep no state.
 """
 
 from __future__ import annotations
@@ -23,6 +30,9 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+
+from fasa.sampling import ddim, euler
+from fasa.sampling.schedule import check_steps, set_timesteps
 
 Denoiser = Callable[[torch.Tensor, torch.Tensor, Any], torch.Tensor]
 """``denoiser(noisy_sample, timestep, condition) -> model output`` (epsilon, sample or velocity)."""
@@ -115,9 +125,7 @@ def initial_noise(
     return torch.randn(shape, generator=generator, device=device, dtype=dtype)
 
 
-def _check_steps(num_steps: int) -> None:
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be an int >= 1, got {num_steps=!r}")
+PROBE_WHY = "the probe needs two evaluations, so "
 
 
 class DiffusersSampler:
@@ -125,6 +133,9 @@ class DiffusersSampler:
 
     ``scheduler`` is a built diffusers scheduler whose config (train timesteps, beta
     schedule, ``prediction_type``, clipping) is the policy's; it is used only as a template.
+    A plain DDIMScheduler's steps are :mod:`fasa.sampling.ddim`'s (``ddim``, the same numbers);
+    any other scheduler (DDPM's variance noise, DPM-Solver++'s history, a thresholded DDIM)
+    steps with a private instance of its own class.
     """
 
     def __init__(self, scheduler) -> None:
@@ -132,6 +143,10 @@ class DiffusersSampler:
             raise TypeError(f"DiffusersSampler needs a diffusers scheduler, got {type(scheduler).__name__}")
         self.scheduler_class = type(scheduler)
         self.scheduler_config = dict(scheduler.config)
+        self.ddim: ddim.DDIM | None = (
+            ddim.DDIM(self.scheduler_config) if ddim.handles(self.scheduler_class, self.scheduler_config) else None
+        )
+        """The stateless DDIM step of a plain DDIMScheduler (None: diffusers' scheduler steps)."""
         self._local = threading.local()
 
     @property
@@ -145,6 +160,17 @@ class DiffusersSampler:
             scheduler = self.scheduler_class.from_config(self.scheduler_config)
             self._local.scheduler = scheduler
         return scheduler
+
+    def _run(
+        self, num_steps: int, device: torch.device | str, minimum: int = 1, why: str = ""
+    ) -> _DDIMRun | _SchedulerRun:
+        """This call's schedule and step, checked: the DDIM step, or this thread's scheduler set to ``num_steps``."""
+        check_steps(num_steps, minimum=minimum, maximum=self.max_steps, why=why)
+        if self.ddim is not None:
+            return _DDIMRun(self.ddim, num_steps, device)
+        scheduler = self.scheduler()
+        set_timesteps(scheduler, num_steps, device)
+        return _SchedulerRun(scheduler)
 
     @torch.no_grad()
     def sample(
@@ -163,24 +189,13 @@ class DiffusersSampler:
 
         ``noise`` (of ``shape``) is the starting sample; None draws it from ``generator``.
         """
-        _check_steps(num_steps)
-        if num_steps > self.max_steps:
-            raise ValueError(f"num_steps={num_steps} exceeds the scheduler's {self.max_steps} train timesteps")
-        scheduler = self.scheduler()
-        scheduler.set_timesteps(num_steps, device=device)
-        timesteps = scheduler.timesteps.tolist()
-        if len(set(timesteps)) != len(timesteps):
-            raise ValueError(
-                f"{self.scheduler_class.__name__} repeats timesteps at num_steps={num_steps} "
-                f"(timestep_spacing={self.scheduler_config.get('timestep_spacing')!r}); use 'trailing'"
-            )
+        run = self._run(num_steps, device)
         if noise is None:
             noise = initial_noise(shape, generator, device, dtype)
-        sample = noise * scheduler.init_noise_sigma
-        for timestep in scheduler.timesteps:
-            model_input = scheduler.scale_model_input(sample, timestep)
-            model_output = denoiser(model_input, timestep, condition)
-            sample = scheduler.step(model_output, timestep, sample, generator=generator).prev_sample
+        sample = noise * run.init_noise_sigma
+        for i, timestep in enumerate(run.timesteps):
+            model_output = denoiser(run.scale_model_input(sample, timestep), timestep, condition)
+            sample, _ = run.step(model_output, i, sample, generator)
         return sample
 
     @torch.no_grad()
@@ -195,27 +210,62 @@ class DiffusersSampler:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The clean chunks (x0) the denoiser predicts at the first two evaluations of a ``num_steps``
         run from ``noise``: the same two calls, on the same inputs, as :meth:`sample` makes first."""
-        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 2:
-            raise ValueError(f"the probe needs two evaluations, so num_steps >= 2, got {num_steps=!r}")
-        scheduler = self.scheduler()
-        scheduler.set_timesteps(num_steps, device=noise.device)
-        sample = noise * scheduler.init_noise_sigma
+        run = self._run(num_steps, noise.device, minimum=2, why=PROBE_WHY)
+        sample = noise * run.init_noise_sigma
         predictions = []
-        for timestep in scheduler.timesteps[:2]:
-            model_output = denoiser(scheduler.scale_model_input(sample, timestep), timestep, condition)
-            step = scheduler.step(model_output, timestep, sample, generator=generator)
-            # DDPM and DDIM return their x0; DPM-Solver++ keeps it as the last converted model output
-            x0 = getattr(step, "pred_original_sample", None)
-            predictions.append(x0 if x0 is not None else scheduler.model_outputs[-1])
-            sample = step.prev_sample
+        for i, timestep in enumerate(run.timesteps[:2]):
+            model_output = denoiser(run.scale_model_input(sample, timestep), timestep, condition)
+            sample, x0 = run.step(model_output, i, sample, generator)
+            predictions.append(x0)
         return predictions[0], predictions[1]
+
+
+class _DDIMRun:
+    """A ``num_steps`` DDIM run: :mod:`fasa.sampling.ddim`'s schedule and step."""
+
+    def __init__(self, math: ddim.DDIM, num_steps: int, device: torch.device | str) -> None:
+        self.math, self.num_steps = math, num_steps
+        self.schedule = math.timesteps(num_steps)
+        self.timesteps = torch.tensor(self.schedule, device=device)
+        """The denoiser's timesteps: 0-d long tensors on ``device``, as diffusers' ``scheduler.timesteps`` hold."""
+        self.init_noise_sigma = math.init_noise_sigma
+
+    @staticmethod
+    def scale_model_input(sample: torch.Tensor, timestep: torch.Tensor) -> torch.Tensor:
+        return sample  # DDIMScheduler.scale_model_input is the identity
+
+    def step(
+        self, model_output: torch.Tensor, index: int, sample: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next sample, x0) after the step at ``index`` of the schedule (DDIM with eta = 0 draws no noise)."""
+        return self.math.step(model_output, self.schedule[index], sample, self.num_steps)
+
+
+class _SchedulerRun:
+    """A run of a diffusers scheduler already set to its step count."""
+
+    def __init__(self, scheduler) -> None:
+        self.scheduler = scheduler
+        self.timesteps = scheduler.timesteps
+        self.init_noise_sigma = scheduler.init_noise_sigma
+        self.scale_model_input = scheduler.scale_model_input
+
+    def step(
+        self, model_output: torch.Tensor, index: int, sample: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next sample, x0) after the step at ``index``; DDPM draws its variance noise from ``generator``."""
+        step = self.scheduler.step(model_output, self.timesteps[index], sample, generator=generator)
+        # DDPM and DDIM return their x0; DPM-Solver++ keeps it as the last converted model output
+        x0 = getattr(step, "pred_original_sample", None)
+        return step.prev_sample, x0 if x0 is not None else self.scheduler.model_outputs[-1]
 
 
 class FlowMatchingSampler:
     """Euler integration of a flow-matching velocity field with ``num_steps`` per call.
 
     Convention (as in pi0 / openpi): x_t = t * noise + (1 - t) * actions, the model predicts
-    v = noise - actions, and sampling integrates from t = 1 (noise) to t = 0 (actions).
+    v = noise - actions, and sampling integrates from t = 1 (noise) to t = 0 (actions); the
+    times and the step are :mod:`fasa.sampling.euler`'s.
     """
 
     @torch.no_grad()
@@ -232,12 +282,11 @@ class FlowMatchingSampler:
         noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Integrate from ``noise`` (None: drawn from ``generator``) with ``num_steps`` Euler steps."""
-        _check_steps(num_steps)
+        times = euler.timesteps(num_steps)
         sample = initial_noise(shape, generator, device, dtype) if noise is None else noise
-        dt = -1.0 / num_steps
-        for i in range(num_steps):
-            t = torch.full((shape[0],), 1.0 + i * dt, device=device, dtype=dtype)
-            sample = sample + dt * velocity(sample, t, condition)
+        for time in times:
+            t = torch.full((shape[0],), time, device=device, dtype=dtype)
+            sample = euler.step(sample, velocity(sample, t, condition), num_steps)
         return sample
 
     @torch.no_grad()
@@ -253,10 +302,9 @@ class FlowMatchingSampler:
         """The velocities at the first two evaluations of a ``num_steps`` Euler run from ``noise``; at
         two steps, ProbeFlow's probe (t = 1 on the noise, t = 0.5 on the Euler look-ahead). The same two
         calls, on the same inputs, as :meth:`sample` makes first."""
-        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 2:
-            raise ValueError(f"the probe needs two evaluations, so num_steps >= 2, got {num_steps=!r}")
-        batch, dt = noise.shape[0], -1.0 / num_steps
-        v_start = velocity(noise, torch.full((batch,), 1.0, device=noise.device, dtype=noise.dtype), condition)
-        ahead = noise + dt * v_start
-        t_ahead = torch.full((batch,), 1.0 + dt, device=noise.device, dtype=noise.dtype)
+        check_steps(num_steps, minimum=2, why=PROBE_WHY)
+        batch, times = noise.shape[0], euler.timesteps(num_steps)
+        v_start = velocity(noise, torch.full((batch,), times[0], device=noise.device, dtype=noise.dtype), condition)
+        ahead = euler.step(noise, v_start, num_steps)
+        t_ahead = torch.full((batch,), times[1], device=noise.device, dtype=noise.dtype)
         return v_start, velocity(ahead, t_ahead, condition)

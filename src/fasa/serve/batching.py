@@ -7,16 +7,19 @@ ends, and samples added meanwhile join at the next iteration. So a request at 3 
 one at 16 share the first 3 denoiser calls, and the 16-step one never waits for a batch to
 fill or drain.
 
-The per-sample arithmetic comes in three kernels:
+The batcher only schedules lanes; the arithmetic of a step is the sampler's own, in
+:mod:`fasa.sampling`, and a kernel hands it the lanes' timesteps and step counts:
 
-* :class:`DDIMKernel`: diffusers' ``DDIMScheduler.step`` (eta = 0) for a batch whose samples
-  sit at different timesteps and step counts, operation for operation as diffusers computes
-  it, so a sample alone gives bit for bit what ``DiffusersSampler`` gives;
-* :class:`FlowEulerKernel`: :class:`fasa.sampling.FlowMatchingSampler`'s Euler step, each
-  sample with its own ``dt`` and time;
+* :class:`DDIMKernel`: :mod:`fasa.sampling.ddim`'s step (diffusers' ``DDIMScheduler.step``,
+  eta = 0), vectorised over lanes at different timesteps and step counts, the step that
+  ``DiffusersSampler`` takes, so a sample alone gives bit for bit what it gives;
+* :class:`FlowEulerKernel`: :mod:`fasa.sampling.euler`'s step (``FlowMatchingSampler``'s),
+  each lane with its own ``dt`` and time;
 * :class:`SchedulerKernel`: any other diffusers scheduler (DPM-Solver++'s multistep history,
   DDPM's variance noise): each sample gets a private scheduler instance that steps its slice
   of the batched model output, so even these share the denoiser call.
+
+Step counts and schedules are checked by :mod:`fasa.sampling.schedule`, as the samplers check them.
 
 A sample batched with others differs from the same sample alone only by the denoiser's
 floating-point reductions over a larger batch (well within 1e-5 for the shipped U-Net).
@@ -37,12 +40,9 @@ from typing import Any, Protocol
 
 import torch
 
-from fasa.sampling import Denoiser
-
-
-def _check_steps(num_steps: int) -> None:
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be an int >= 1, got {num_steps=!r}")
+from fasa.sampling import Denoiser, euler, initial_noise
+from fasa.sampling.ddim import DDIM
+from fasa.sampling.schedule import set_timesteps
 
 
 @dataclass(eq=False)
@@ -96,116 +96,49 @@ class Kernel(Protocol):
 
 
 class DDIMKernel:
-    """diffusers' DDIMScheduler step (eta = 0) with one timestep and one step count per sample.
+    """DDIM's step (:mod:`fasa.sampling.ddim`, diffusers' arithmetic) for lanes at their own timesteps.
 
-    The schedule of a step count is the one ``DDIMScheduler.set_timesteps`` gives (any
-    ``timestep_spacing``), and the arithmetic follows ``DDIMScheduler.step`` line by line on
-    per-sample tensors of alphas: same operations in the same order, so a sample alone
-    reproduces ``DiffusersSampler`` exactly.
+    A lane's schedule is ``DDIM.timesteps`` of its step count; every iteration hands each lane's
+    timestep and step count to the one vectorised step, so a sample alone reproduces
+    ``DiffusersSampler`` exactly.
     """
 
     timestep_dtype = torch.long
 
-    def __init__(self, scheduler_config: dict) -> None:
-        from diffusers import DDIMScheduler
-
-        config = dict(scheduler_config)
-        if config.get("thresholding"):
-            raise ValueError("DDIMKernel does not implement dynamic thresholding; use SchedulerKernel")
-        self.template = DDIMScheduler.from_config(config)
-        self.config = self.template.config
-        if self.config.prediction_type not in ("epsilon", "sample", "v_prediction"):
-            raise ValueError(f"unknown prediction_type {self.config.prediction_type!r}")
-        self.alphas_cumprod = self.template.alphas_cumprod
-        self.final_alpha_cumprod = self.template.final_alpha_cumprod
-        self.init_noise_sigma = self.template.init_noise_sigma
-        self._schedules: dict[int, list[int]] = {}
-        self._lock = threading.Lock()
+    def __init__(self, scheduler_config: dict | DDIM) -> None:
+        self.ddim = scheduler_config if isinstance(scheduler_config, DDIM) else DDIM(scheduler_config)
 
     def schedule(self, num_steps: int) -> list[int]:
-        _check_steps(num_steps)
-        with self._lock:
-            if num_steps not in self._schedules:
-                train = self.config.num_train_timesteps
-                if num_steps > train:
-                    raise ValueError(f"num_steps={num_steps} exceeds the scheduler's {train} train timesteps")
-                scheduler = type(self.template).from_config(self.config)
-                scheduler.set_timesteps(num_steps)
-                timesteps = scheduler.timesteps.tolist()
-                if len(set(timesteps)) != len(timesteps):
-                    raise ValueError(
-                        f"DDIMScheduler repeats timesteps at num_steps={num_steps} "
-                        f"(timestep_spacing={self.config.timestep_spacing!r}); use 'trailing'"
-                    )
-                self._schedules[num_steps] = timesteps
-            return self._schedules[num_steps]
+        """The timesteps of a ``num_steps`` lane (checked)."""
+        return self.ddim.timesteps(num_steps)
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
         timesteps = self.schedule(num_steps)
-        noise = torch.randn(shape, generator=generator, dtype=torch.float32) * self.init_noise_sigma
-        return noise, timesteps, None
+        return initial_noise(shape, generator) * self.ddim.init_noise_sigma, timesteps, None
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return samples  # DDIMScheduler.scale_model_input is the identity
 
     def step(self, lanes: list[Lane], samples: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
-        cfg = self.config
-        timestep = torch.tensor([lane.timestep for lane in lanes], dtype=torch.long)
-        prev_timestep = timestep - torch.tensor(
-            [cfg.num_train_timesteps // lane.num_steps for lane in lanes], dtype=torch.long
-        )
-        shape = (len(lanes),) + (1,) * (samples.ndim - 1)
-        alpha_prod_t = self.alphas_cumprod[timestep].reshape(shape)
-        alpha_prod_t_prev = torch.where(
-            prev_timestep >= 0,
-            self.alphas_cumprod[prev_timestep.clamp(min=0)],
-            self.final_alpha_cumprod.to(self.alphas_cumprod.dtype),
-        ).reshape(shape)
-        beta_prod_t = 1 - alpha_prod_t
-        if cfg.prediction_type == "epsilon":
-            pred_original_sample = (samples - beta_prod_t ** (0.5) * output) / alpha_prod_t ** (0.5)
-            pred_epsilon = output
-        elif cfg.prediction_type == "sample":
-            pred_original_sample = output
-            pred_epsilon = (samples - alpha_prod_t ** (0.5) * pred_original_sample) / beta_prod_t ** (0.5)
-        else:  # v_prediction
-            pred_original_sample = (alpha_prod_t**0.5) * samples - (beta_prod_t**0.5) * output
-            pred_epsilon = (alpha_prod_t**0.5) * output + (beta_prod_t**0.5) * samples
-        if cfg.clip_sample:
-            pred_original_sample = pred_original_sample.clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
-        # eta = 0: diffusers still computes sigma_t = 0 * sqrt(variance) and subtracts its square;
-        # kept so that the arithmetic is the same operation for operation
-        beta_prod_t_prev = 1 - alpha_prod_t_prev
-        variance = (beta_prod_t_prev / beta_prod_t) * (1 - alpha_prod_t / alpha_prod_t_prev)
-        std_dev_t = 0.0 * variance ** (0.5)
-        pred_sample_direction = (1 - alpha_prod_t_prev - std_dev_t**2) ** (0.5) * pred_epsilon
-        return alpha_prod_t_prev ** (0.5) * pred_original_sample + pred_sample_direction
+        timesteps, steps = [lane.timestep for lane in lanes], [lane.num_steps for lane in lanes]
+        return self.ddim.step(output, timesteps, samples, steps).prev_sample
 
 
 class FlowEulerKernel:
-    """FlowMatchingSampler's Euler step, x <- x + dt * v(x, t), with dt = -1/num_steps per sample.
-
-    The time of step i is 1 + i * dt, computed in double precision and then cast, as the sampler
-    does, so a sample alone reproduces it exactly.
-    """
+    """The Euler step of :mod:`fasa.sampling.euler` (FlowMatchingSampler's), each lane with its own ``dt``."""
 
     def __init__(self, timestep_dtype: torch.dtype = torch.float32) -> None:
         self.timestep_dtype = timestep_dtype
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
-        _check_steps(num_steps)
-        noise = torch.randn(shape, generator=generator, dtype=torch.float32)
-        dt = -1.0 / num_steps
-        return noise, [1.0 + i * dt for i in range(num_steps)], None
+        timesteps = euler.timesteps(num_steps)
+        return initial_noise(shape, generator), timesteps, None
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return samples
 
     def step(self, lanes: list[Lane], samples: torch.Tensor, output: torch.Tensor) -> torch.Tensor:
-        shape = (len(lanes),) + (1,) * (samples.ndim - 1)
-        # the sampler multiplies by a Python float, which torch rounds to the tensor's float32
-        dt = torch.tensor([-1.0 / lane.num_steps for lane in lanes], dtype=samples.dtype).reshape(shape)
-        return samples + dt * output
+        return euler.step(samples, output, [lane.num_steps for lane in lanes])
 
 
 class SchedulerKernel:
@@ -223,20 +156,9 @@ class SchedulerKernel:
         self.scheduler_config = dict(scheduler_config)
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
-        _check_steps(num_steps)
-        train = int(self.scheduler_config["num_train_timesteps"])
-        if num_steps > train:
-            raise ValueError(f"num_steps={num_steps} exceeds the scheduler's {train} train timesteps")
         scheduler = self.scheduler_class.from_config(self.scheduler_config)
-        scheduler.set_timesteps(num_steps)
-        timesteps = list(scheduler.timesteps)
-        if len({int(t) for t in timesteps}) != len(timesteps):
-            raise ValueError(
-                f"{self.scheduler_class.__name__} repeats timesteps at num_steps={num_steps} "
-                f"(timestep_spacing={self.scheduler_config.get('timestep_spacing')!r}); use 'trailing'"
-            )
-        noise = torch.randn(shape, generator=generator, dtype=torch.float32) * scheduler.init_noise_sigma
-        return noise, timesteps, scheduler
+        set_timesteps(scheduler, num_steps)
+        return initial_noise(shape, generator) * scheduler.init_noise_sigma, list(scheduler.timesteps), scheduler
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return torch.cat(
@@ -260,15 +182,13 @@ def kernel_for(sampler: Any, timestep_dtype: torch.dtype | None = None) -> Kerne
     ``timestep_dtype``: what the denoiser takes its timesteps as (a policy objective's
     ``timestep_dtype``); default the kernel's own (long for diffusers, float32 for flow).
     """
-    from diffusers import DDIMScheduler
-
     from fasa.sampling import DiffusersSampler, FlowMatchingSampler
 
     if isinstance(sampler, FlowMatchingSampler):
         return FlowEulerKernel(timestep_dtype or torch.float32)
     if isinstance(sampler, DiffusersSampler):
-        if sampler.scheduler_class is DDIMScheduler and not sampler.scheduler_config.get("thresholding"):
-            kernel = DDIMKernel(sampler.scheduler_config)
+        if sampler.ddim is not None:
+            kernel = DDIMKernel(sampler.ddim)
         else:
             kernel = SchedulerKernel(sampler.scheduler_class, sampler.scheduler_config)
         if timestep_dtype is not None:
