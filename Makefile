@@ -64,7 +64,7 @@ $(LEROBOT_STAMP): pyproject.toml
 
 # ManiSkill3 beside LeRobot, for `fasa export-lerobot` and `fasa eval --policy-format lerobot` in .venv-lerobot:
 # mani-skill 3.0.1 and the sim extra's opencv and h5py, plus fasa's CLI deps (tyro, tqdm; websockets and msgpack,
-# which the serve modules the CLI imports need), with LeRobot's torch, numpy (2.2) and the rest it pins held by a
+# which the serve modules the CLI imports need) and the engines extra (FASALeRobotPolicy(engine=...)), with LeRobot's torch, numpy (2.2) and the rest it pins held by a
 # constraints file, so pip replaces none of them. ManiSkill3's envs run on numpy 2 (sapien 3.0.3); only its motion
 # planner (mplib, used by `fasa data`) needs numpy < 2, so the demonstrations are made in .venv. The stamp checks again that LeRobot's torch stayed.
 LEROBOT_SIM_STAMP := $(LEROBOT_VENV)/.installed-sim
@@ -75,7 +75,8 @@ $(LEROBOT_SIM_STAMP): $(LEROBOT_STAMP)
 	$(LEROBOT_BIN)/pip freeze | grep -E '^(torch|torchvision|torchcodec|numpy|lerobot|gymnasium|diffusers)==' \
 		> $(LEROBOT_VENV)/.constraints
 	$(LEROBOT_BIN)/pip install -q -c $(LEROBOT_VENV)/.constraints \
-		"mani-skill==3.0.1" "opencv-python<4.12" "h5py>=3.8" "tyro>=0.8" "tqdm>=4.60" "websockets>=13" "msgpack>=1.0"
+		"mani-skill==3.0.1" "opencv-python<4.12" "h5py>=3.8" "tyro>=0.8" "tqdm>=4.60" "websockets>=13" "msgpack>=1.0" \
+		"onnxruntime>=1.20" "onnx>=1.17" "onnxscript>=0.3" "ml_dtypes>=0.5,<0.6" "openvino>=2025.0"
 	@$(LEROBOT_BIN)/python -c "import torch, lerobot, mani_skill, h5py, fasa.cli, sys; \
 		v = open('$(LEROBOT_VENV)/.torch-version').read().strip(); \
 		sys.exit(0 if torch.__version__ == v else 'installing ManiSkill3 replaced torch ' + v)"

@@ -218,6 +218,45 @@ def test_diffusion_action_queue_is_lerobots():
     assert len(wrapped_policy._queues["action"]) == before and len(fasa.records) == 2
 
 
+ENGINE_TOLERANCE = 1e-5
+"""#25's contract: an engine's actions within 1e-5 of LeRobot's own."""
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("scheduler", SCHEDULERS)
+def test_diffusion_unet_through_an_engine_gives_lerobots_actions(engine, scheduler, tmp_path, monkeypatch, capsys):
+    pytest.importorskip(engine)
+    pytest.importorskip("onnxscript")
+    monkeypatch.setenv("FASA_CACHE_DIR", str(tmp_path / "cache"))  # the export goes to this test's own cache
+    source = diffusion_policy(scheduler, steps=10)
+    reference = same_weights(diffusion_policy(scheduler, steps=10, seed=1), source)
+    fasa = FASALeRobotPolicy(source, fixed(10, 10), engine=engine, threads=1)
+    assert fasa.engine == engine  # asked for; built at the first chunk
+    batches = list(observations(3 * N_ACTION_STEPS, seed=4))
+    unet = source.diffusion.unet
+    module = Counter(unet)
+
+    torch.manual_seed(7)
+    ours = [fasa.select_action(dict(batches[0]))]
+    module.take()  # building the engine checks the graph against the module once
+    ours += [fasa.select_action(dict(batch)) for batch in batches[1:]]
+    torch.manual_seed(7)
+    theirs = [reference.select_action(dict(batch)) for batch in batches]
+
+    assert fasa.engine == engine and capsys.readouterr().err == ""  # no fallback
+    assert module.take() == 0  # after that, LeRobot's own U-Net module never ran: the engine computed every call
+    assert [record.denoiser_calls for record in fasa.records] == [10, 10, 10]
+    difference = max(float((a - b).abs().max()) for a, b in zip(ours, theirs, strict=True))
+    assert difference <= ENGINE_TOLERANCE
+    assert source.diffusion.unet is unet  # outside the calls the policy holds its own U-Net again
+    assert no_hooks_left(source.diffusion, "_prepare_global_conditioning", "conditional_sample")
+
+
+def test_engine_mistakes_are_one_line_errors():
+    with pytest.raises(Exception, match="--engine must be one of"):
+        FASALeRobotPolicy(diffusion_policy(), engine="tensorrt")
+
+
 def test_diffusion_nan_feedback_falls_back_to_max_steps():
     policy = diffusion_policy("DDIM", steps=10)
     fasa = FASALeRobotPolicy(policy, FASAConfig(base_steps=10, min_steps=2))

@@ -165,6 +165,32 @@ class _DeferredSteps:
         return other / self.__index__()
 
 
+def _condition_module(unet: Any) -> Any:
+    """LeRobot's U-Net as FASA's engines call a denoiser: ``(sample, timestep, condition)``, all positional."""
+    from torch import nn
+
+    class GlobalConditionUnet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.unet = unet
+
+        def forward(self, sample: Any, timestep: Any, condition: Any) -> Any:
+            return self.unet(sample, timestep, global_cond=condition)
+
+    return GlobalConditionUnet().eval()
+
+
+def _engine_unet(call: Callable[[Any, Any, Any], Any]) -> Any:
+    """A stand-in for ``DiffusionModel.unet`` during a wrapper call: LeRobot's loop calls it, ``call`` computes."""
+    from torch import nn
+
+    class EngineUnet(nn.Module):
+        def forward(self, sample: Any, timestep: Any, global_cond: Any = None) -> Any:
+            return call(sample, timestep, global_cond)
+
+    return EngineUnet()
+
+
 class _DiffusionDriver:
     """LeRobot's DiffusionPolicy: ``policy.diffusion`` (a DiffusionModel)."""
 
@@ -177,7 +203,30 @@ class _DiffusionDriver:
         self.max_supported = int(self.model.noise_scheduler.config.num_train_timesteps)
         self.state_dim = int(policy.config.robot_state_feature.shape[0])
         self.n_obs_steps = int(policy.config.n_obs_steps)
+        self.sample_shape = (int(policy.config.horizon), int(policy.config.action_feature.shape[0]))
         self.device_module = self.model
+        self.engine_name: str | None = None
+        self.threads: int | None = None
+        self.engine: Any = None
+        """The fasa engine computing the U-Net's calls, built at the first chunk (the condition's width known then)."""
+
+    def use_engine(self, name: str, threads: int | None) -> None:
+        self.engine_name, self.threads, self.engine = name, threads, None
+
+    def _engine(self, unet: Any, condition: Any) -> Any:
+        """The engine over LeRobot's own ``unet`` (passed in: during a call ``model.unet`` is the stand-in)."""
+        if self.engine is None:
+            import torch
+
+            from fasa.sampling.engines import DenoiserSignature, build_engine
+
+            # LeRobot passes the timestep as a (B,) int64 tensor (torch.full(..., dtype=torch.long))
+            signature = DenoiserSignature(self.sample_shape, int(condition.shape[-1]), torch.long)
+            device = _device(self.model)
+            self.engine = build_engine(
+                self.engine_name, _condition_module(unet), signature, device=device.type, threads=self.threads
+            )
+        return self.engine
 
     def set_steps(self, steps: int) -> None:
         self.model.num_inference_steps = int(steps)
@@ -204,8 +253,18 @@ class _DiffusionDriver:
         stack.callback(self.set_steps, steps)
         stack.enter_context(_patched(model, "_prepare_global_conditioning", prepare_hook))
         stack.enter_context(_patched(model, "conditional_sample", sample_hook))
-        handle = model.unet.register_forward_hook(lambda module, inputs, output: adapter._count())
-        stack.callback(handle.remove)
+        if self.engine_name is None:
+            handle = model.unet.register_forward_hook(lambda module, inputs, output: adapter._count())
+            stack.callback(handle.remove)
+            return
+        unet = model.unet
+
+        def engine_call(sample: Any, timestep: Any, condition: Any) -> Any:
+            adapter._count()
+            return self._engine(unet, condition)(sample, timestep, condition)
+
+        model.unet = _engine_unet(engine_call)  # a submodule: nn.Module takes it into _modules, and gives it back
+        stack.callback(setattr, model, "unet", unet)
 
 
 class _FlowDriver:
@@ -294,7 +353,10 @@ class FASALeRobotPolicy:
     config given, ``mode`` replaces the config's). ``joint_slice`` picks FASA's joint positions out of
     ``observation.state`` (default: all of it) and ``velocity_slice`` its joint velocities; without a
     velocity slice qvel is zero, so the MotionIndex is the state's displacement since the previous chunk,
-    ||q_t - q_t-1||. Other attributes (``config``, ``eval``, ``to``, ...) are the policy's.
+    ||q_t - q_t-1||. ``engine`` (DiffusionPolicy only): what computes the U-Net's calls, a name of
+    :mod:`fasa.sampling.engines` (onnxruntime, openvino, traced, auto; default LeRobot's own module, eager),
+    built at the first chunk and falling back to torch with one line where it cannot be had; ``threads`` its
+    intra-op threads. Other attributes (``config``, ``eval``, ``to``, ...) are the policy's.
     """
 
     def __init__(
@@ -306,9 +368,18 @@ class FASALeRobotPolicy:
         joint_slice: Index | None = None,
         velocity_slice: Index | None = None,
         state_key: str = STATE_KEY,
+        engine: str | None = None,
+        threads: int | None = None,
     ) -> None:
         _require_lerobot()
         driver = _driver_for(policy)
+        if engine not in (None, "eager"):
+            from fasa.sampling.options import check_engine
+
+            check_engine(engine)
+            if not isinstance(driver, _DiffusionDriver):
+                raise ValueError(f"engine={engine!r}: only a DiffusionPolicy's U-Net runs through fasa's engines")
+            driver.use_engine(engine, threads)
         base = driver.base_steps
         if config is None:
             config = FASAConfig(base_steps=base, mode=mode or "full")
@@ -348,6 +419,14 @@ class FASALeRobotPolicy:
     def base_steps(self) -> int:
         """K, the policy's own step count."""
         return self._driver.base_steps
+
+    @property
+    def engine(self) -> str:
+        """What computes the denoiser calls: ``eager`` (LeRobot's module), or the fasa engine running (once built)."""
+        built = getattr(self._driver, "engine", None)
+        if built is not None:
+            return built.name
+        return getattr(self._driver, "engine_name", None) or "eager"
 
     @property
     def last(self) -> ChunkRecord | None:
