@@ -2,7 +2,8 @@
 
 * :mod:`fasa.serve.protocol`: the msgpack + numpy wire format and request validation;
 * :mod:`fasa.serve.batching`: denoising samples at different step counts in one batch;
-* :mod:`fasa.serve.server`: the websocket server, one FASA controller per connection;
+* :mod:`fasa.serve.server`: the websocket server (connections, limits, health, shutdown);
+* :mod:`fasa.serve.service`: the policy side: one :class:`~fasa.runtime.FASARuntime` per connection, the reply;
 * :mod:`fasa.serve.client`: a light client shaped like openpi's ``WebsocketClientPolicy``;
 * :mod:`fasa.serve.loadtest`: simulated robots replaying recorded episodes against a server.
 
