@@ -252,6 +252,45 @@ def test_diffusion_unet_through_an_engine_gives_lerobots_actions(engine, schedul
     assert no_hooks_left(source.diffusion, "_prepare_global_conditioning", "conditional_sample")
 
 
+def state_only_policy(seed=0):
+    torch.manual_seed(seed)
+    config = DiffusionConfig(
+        input_features={
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(6,)),
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+        horizon=8,
+        n_obs_steps=2,
+        n_action_steps=N_ACTION_STEPS,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=10,
+    )
+    return DiffusionPolicy(config).eval()
+
+
+def test_a_state_only_diffusion_policy_runs_through_an_engine(tmp_path, monkeypatch, capsys):
+    """Without a camera the U-Net holds every parameter LeRobot reads the device from: still found during a call."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    monkeypatch.setenv("FASA_CACHE_DIR", str(tmp_path / "cache"))
+    source = state_only_policy()
+    reference = same_weights(state_only_policy(seed=1), source)
+    fasa = FASALeRobotPolicy(source, fixed(10, 10), engine="onnxruntime", threads=1)
+    batches = [
+        dict(b, **{"observation.environment_state": torch.randn(1, 6, generator=torch.Generator().manual_seed(i))})
+        for i, b in enumerate(observations(2 * N_ACTION_STEPS, images=()))
+    ]
+    torch.manual_seed(3)
+    ours = [fasa.select_action(dict(b)) for b in batches]
+    torch.manual_seed(3)
+    theirs = [reference.select_action(dict(b)) for b in batches]
+    assert fasa.engine == "onnxruntime" and capsys.readouterr().err == ""
+    assert max(float((a - b).abs().max()) for a, b in zip(ours, theirs, strict=True)) <= ENGINE_TOLERANCE
+
+
 def test_engine_mistakes_are_one_line_errors():
     with pytest.raises(Exception, match="--engine must be one of"):
         FASALeRobotPolicy(diffusion_policy(), engine="tensorrt")

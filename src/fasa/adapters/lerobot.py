@@ -180,11 +180,19 @@ def _condition_module(unet: Any) -> Any:
     return GlobalConditionUnet().eval()
 
 
-def _engine_unet(call: Callable[[Any, Any, Any], Any]) -> Any:
-    """A stand-in for ``DiffusionModel.unet`` during a wrapper call: LeRobot's loop calls it, ``call`` computes."""
+def _engine_unet(unet: Any, call: Callable[[Any, Any, Any], Any]) -> Any:
+    """A stand-in for ``DiffusionModel.unet`` during a wrapper call: LeRobot's loop calls it, ``call`` computes.
+
+    It holds LeRobot's ``unet`` as its child without calling it: LeRobot reads the model's device and dtype from
+    its first parameter, which a state-only policy has nowhere else.
+    """
     from torch import nn
 
     class EngineUnet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.unet = unet
+
         def forward(self, sample: Any, timestep: Any, global_cond: Any = None) -> Any:
             return call(sample, timestep, global_cond)
 
@@ -263,7 +271,7 @@ class _DiffusionDriver:
             adapter._count()
             return self._engine(unet, condition)(sample, timestep, condition)
 
-        model.unet = _engine_unet(engine_call)  # a submodule: nn.Module takes it into _modules, and gives it back
+        model.unet = _engine_unet(unet, engine_call)  # a submodule: nn.Module takes it into _modules, and gives it back
         stack.callback(setattr, model, "unet", unet)
 
 
