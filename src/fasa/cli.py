@@ -253,7 +253,11 @@ def bench(args: BenchArgs) -> None:
             f"no shipped policy for {args.task} (looked in {where_looked(args.task)}); "
             "`fasa bench --synthetic` shows the controller without one"
         )
-    modes, sweep = (args.modes, None) if args.modes else bench_modes(args.task, args.sampler, args.base_steps)
+    from fasa.policies.loading import resolve
+
+    resolved = resolve(policy, "fasa", args.sampler, args.base_steps, command="fasa bench")
+    sampler, base_steps = resolved.sampler, resolved.base_steps
+    modes, sweep = (args.modes, None) if args.modes else bench_modes(args.task, sampler, base_steps)
     if sweep:
         print(f"the fastest schedules that kept the baseline's success in {sweep}: {', '.join(modes[2:]) or 'none'}")
     out = args.out or Path("runs/bench") / f"{args.task}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -265,8 +269,8 @@ def bench(args: BenchArgs) -> None:
             out=out,
             workers=args.workers,
             policy=policy,
-            sampler=args.sampler,
-            base_steps=args.base_steps,
+            sampler=sampler,
+            base_steps=base_steps,
             engine=args.engine,
             device=args.device,
         )

@@ -3,8 +3,9 @@
 The manifest records how the policy was made (the data and training commands, the
 demonstrations, iterations and wall time on the training machine) and its baseline success
 rate: success_once over EPISODES episodes with the policy's own sampler and K (the U-Net's 100
-DDPM steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps), on env seeds from 1000 on,
-which training never used (demonstrations are planned from seed 0 upward).
+DDPM steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps: what every command runs it at by
+default, fasa.policies.loading's rule), on env seeds from 1000 on, which training never used
+(demonstrations are planned from seed 0 upward).
 """
 
 from __future__ import annotations
@@ -166,7 +167,10 @@ def ship(args: ShipArgs) -> Path:
             f"{exported} is a {training.get('policy_class', 'unet')} policy, not {args.policy_class} "
             "(pass its own --policy-class)"
         )
-    sampler, steps = meta["config"].get("sampler", "ddpm"), meta["config"].get("num_inference_steps", 100)
+    from fasa.policies.loading import resolve
+
+    own = resolve(exported, "fasa", command="fasa ship")  # the rule every command defaults to: its own
+    sampler, steps = own.sampler, own.base_steps
     size = (exported / WEIGHTS_FILE).stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
         raise UsageError(f"{exported / WEIGHTS_FILE} is {size / 2**20:.1f} MiB; shipped checkpoints stay under 10 MiB")

@@ -39,9 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.evaluate import SAMPLERS, check_sampler, default_base_steps, own_sampling, policy_config
 from fasa.eval.modes import is_adaptive, parse_mode
 from fasa.policies.formats import policy_format
+from fasa.policies.loading import resolve
 from fasa.runtime import policy_option
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
@@ -96,10 +96,12 @@ class CalibrateArgs:
     """Recorded episodes: a folder made by `fasa data` (meta.json and the converted .h5/.json), or
     episodes recorded in the same format; default data/demos/TASK."""
     sampler: str = "ddim"
-    """ddpm, ddim or dpm (DPM-Solver++); euler for a flow policy."""
+    """ddpm, ddim or dpm (DPM-Solver++); euler for a flow policy. Default ddim, this command's own (`fasa eval` and
+    `fasa serve` take the policy's own sampler where none is given: pass --sampler euler for a flow policy, dpm for
+    the DiT); a --policy-format python policy without use_sampler: its own."""
     base_steps: int | None = None
-    """K, the reference's steps; default as `fasa eval`: the policy's own K with its own sampler, else 100
-    for ddpm and 16 for the others."""
+    """K, the reference's steps; default as `fasa eval` (fasa.policies.loading's one rule): the policy's own K
+    with its own sampler, else 100 for ddpm and 16 for the others."""
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     """Schedules to measure, named as `fasa eval --modes`: static-N, or an adaptive mode (fasa,
     fasa-plus, fasa-plus[min=3], ...)."""
@@ -124,14 +126,23 @@ class CalibrateArgs:
             object.__setattr__(self, "task", self._recorded_task() or "PickCube-v1")
         task_spec(self.task)
         python = policy_format(self.policy_format, "fasa calibrate", ("fasa", "python")).fixed_sampling
+        if python and self.policy is None:
+            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
+        resolved = resolve(
+            self.policy_dir,
+            self.policy_format,
+            self._asked_sampler(python),
+            self.base_steps,
+            command="fasa calibrate",
+            allowed=("fasa", "python"),
+        )
+        object.__setattr__(self, "sampler", resolved.sampler)
+        object.__setattr__(self, "base_steps", resolved.base_steps)
         if python:
-            self._own_sampling()
-        if self.sampler not in SAMPLERS and not python:
-            raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler=}")
-        if self.base_steps is None:
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own_sampling(self.policy_dir)))
-        if self.base_steps < 1:
-            raise UsageError(f"--base-steps must be >= 1, got {self.base_steps=}")
+            from fasa.policies.formats import runs_as_is
+
+            if runs_as_is(str(self.policy)):
+                object.__setattr__(self, "engine", "eager")  # it runs as it is
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes=}")
         if not (math.isfinite(self.tolerance) and self.tolerance > 0):
@@ -151,23 +162,15 @@ class CalibrateArgs:
             )
         if not python:
             require_policy(self.policy_dir)
-            check_sampler(self.policy_dir, policy_config(self.policy_dir), self.sampler)
 
-    def _own_sampling(self) -> None:
-        """--policy-format python: --sampler (default: its own, where it has no use_sampler) and --base-steps (default
-        its own K) must name the policy's own unless it has use_sampler."""
-        from fasa.policies.formats import load_python_policy, resolve_sampling, runs_as_is
+    def _asked_sampler(self, python: bool) -> str | None:
+        """The --sampler the rule is given: ddim, this command's default, stands for "its own" for a python policy
+        without use_sampler (a name that policy may not have)."""
+        from fasa.policies.formats import load_python_policy
 
-        if self.policy is None:
-            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
-        fixed = not callable(getattr(load_python_policy(str(self.policy)), "use_sampler", None))
-        default = CalibrateArgs.__dataclass_fields__["sampler"].default  # ddim: a name this policy may not have
-        asked = None if fixed and self.sampler == default else self.sampler
-        sampler, base_steps = resolve_sampling(str(self.policy), asked, self.base_steps)
-        object.__setattr__(self, "sampler", sampler)
-        object.__setattr__(self, "base_steps", base_steps)
-        if runs_as_is(str(self.policy)):
-            object.__setattr__(self, "engine", "eager")  # it runs as it is
+        default = CalibrateArgs.__dataclass_fields__["sampler"].default
+        own_only = python and not callable(getattr(load_python_policy(str(self.policy)), "use_sampler", None))
+        return None if own_only and self.sampler == default else self.sampler
 
     def _recorded_task(self) -> str | None:
         """The task of the --demos folder: its meta.json's, else its name (`fasa data` writes ROOT/TASK)."""

@@ -23,7 +23,8 @@ from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, run
 from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
 from fasa.policies.diffusion_policy.configuration import SAMPLERS
-from fasa.policies.formats import FORMATS, check_sampler, own_sampling, policy_config, policy_format
+from fasa.policies.formats import FORMATS, policy_format
+from fasa.policies.loading import resolve
 
 POLICY_FORMATS = tuple(FORMATS)
 
@@ -40,12 +41,21 @@ SERVER_REPLY_TIMEOUT_S = 60.0
 queues it for a few batches at most)."""
 
 
-def default_base_steps(sampler: str, own: tuple[str, int] | None = None) -> int:
-    """K when none is given: the policy's own K with its own sampler (``own``: its sampler and
-    K); otherwise 100 for DDPM (the U-Net's trained steps) and 16 for the fast samplers."""
-    if own is not None and own[0] == sampler:
-        return own[1]
-    return 100 if sampler == "ddpm" else 16
+def schedule_digests(modes: tuple[str, ...] | list[str]) -> dict[str, str]:
+    """The sha256 of the bytes of each ``schedule:PATH`` mode's file, by mode name: a path names a file that may
+    change, the digest what ran. A file that cannot be read is a one-line UsageError."""
+    import hashlib
+
+    digests = {}
+    for mode in modes:
+        path = parse_mode(mode).schedule
+        if path is None:
+            continue
+        try:
+            digests[mode] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        except OSError as error:
+            raise UsageError(f"{path}: cannot read the schedule file ({error.strerror or error})") from None
+    return digests
 
 
 @dataclass(frozen=True)
@@ -63,12 +73,13 @@ class EvalArgs:
     out: Path | None = None
     """Result folder; default runs/eval/TASK-SAMPLER-K."""
     sampler: str | None = None
-    """ddpm, ddim or dpm (DPM-Solver++) for a diffusion policy, euler for a flow policy; default
-    the policy's own (the U-Net's: ddpm)."""
+    """ddpm, ddim or dpm (DPM-Solver++) for a diffusion policy, euler for a flow policy; default the one rule of
+    every command (fasa.policies.loading): the schedule's (--schedule, or a schedule:PATH among --modes), else the
+    policy's own (the U-Net's: ddpm)."""
     base_steps: int | None = None
-    """K of the baseline; default the policy's own K with its own sampler (the U-Net's 100 DDPM
-    steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps), else 100 for ddpm and 16 for
-    the others."""
+    """K of the baseline; default --schedule's K with its sampler, else the policy's own K with its own sampler
+    (the U-Net's 100 DDPM steps, the DiT's 5 DPM-Solver++ steps, flow's 10 Euler steps), else 100 for ddpm and
+    16 for the others (a LeRobot policy on another sampler than its own: once 10, now these)."""
     policy: Path | None = None
     """Policy checkpoint folder; default the shipped checkpoints/TASK."""
     policy_format: str = "fasa"
@@ -105,7 +116,8 @@ class EvalArgs:
     """torch threads per worker."""
     schedule: Path | None = None
     """A schedule.json of `fasa tune`: runs it as one more mode (schedule:PATH) beside --modes, on its own sampler
-    and K unless --sampler/--base-steps say otherwise (a schedule tuned on another sampler or K is refused)."""
+    and K unless --sampler/--base-steps say otherwise (a schedule tuned on another sampler or K is refused).
+    run.json and the summary record the sha256 of every schedule file a run's modes name (schedule_sha256)."""
     force: bool = False
     """Run a --schedule tuned for other weights than --policy's (refused otherwise)."""
     trace: bool | None = None
@@ -125,36 +137,48 @@ class EvalArgs:
         object.__setattr__(self, "_modes_given", not isinstance(self.modes, _DefaultModes))
 
         object.__setattr__(self, "task", check_task(self.task))
+        from fasa.tuning.schedule import read_schedule
+
         if self.schedule is not None:  # the tuned schedule is one more mode, on its own sampler and K by default
             from fasa.eval.modes import SCHEDULE_PREFIX
-            from fasa.tuning.schedule import read_schedule
 
-            tuned = read_schedule(self.schedule)
-            if self.sampler is None:
-                object.__setattr__(self, "sampler", tuned.sampler)
-            if self.base_steps is None:
-                object.__setattr__(self, "base_steps", tuned.base_steps)
+            read_schedule(self.schedule)
             if f"{SCHEDULE_PREFIX}{self.schedule}" not in self.modes:
                 object.__setattr__(self, "modes", (*self.modes, f"{SCHEDULE_PREFIX}{self.schedule}"))
+        # --schedule, or a schedule:PATH among --modes: the sampler and K it was tuned on are the defaults
+        named = [parse_mode(m).schedule for m in self.modes if parse_mode(m).kind == "schedule"]
+        tuned = read_schedule(named[0]) if named else None
         if self.episodes < 1:
             raise UsageError(f"--episodes must be >= 1, got {self.episodes}")
-        policy_format(self.policy_format, "fasa eval")
-        if self.policy_format == "lerobot":
-            self._check_lerobot()
-        if policy_format(self.policy_format).fixed_sampling:
-            self._check_fixed_sampling()
+        entry = policy_format(self.policy_format, "fasa eval")
+        if entry.name == "lerobot" and self.policy is None:
+            raise UsageError("--policy-format lerobot needs --policy (LeRobot's pretrained_model folder)")
+        if entry.name == "python" and self.policy is None:
+            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
         if self.server is not None:  # the server's sampler, K and mode are the run's: read in resolve_server
+            if tuned is not None:
+                object.__setattr__(self, "sampler", self.sampler or tuned.sampler)
+                object.__setattr__(self, "base_steps", self.base_steps or tuned.base_steps)
             self._check_server_options()
-        if self.server is None:
-            own = own_sampling(self.policy_dir) if self.sampler is None or self.base_steps is None else None
-            if self.sampler is None:
-                object.__setattr__(self, "sampler", own[0] if own is not None else "ddpm")
-            if self.sampler not in SAMPLERS and not policy_format(self.policy_format).fixed_sampling:
-                raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
-            if self.base_steps is None:
-                object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
-        if self.base_steps is not None and self.base_steps < 1:
-            raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
+            if self.base_steps is not None and self.base_steps < 1:
+                raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
+        else:
+            resolved = resolve(
+                self.policy_dir,
+                self.policy_format,
+                self.sampler,
+                self.base_steps,
+                tuned=None if tuned is None else (tuned.sampler, tuned.base_steps),
+                command="fasa eval",
+            )
+            object.__setattr__(self, "sampler", resolved.sampler)
+            object.__setattr__(self, "base_steps", resolved.base_steps)
+        if entry.name == "lerobot":
+            if self.trace:
+                raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
+            object.__setattr__(self, "trace", False)
+        if entry.name == "python" and self.server is None:
+            self._check_runs_as_is()
         if self.workers < 1 or self.threads < 1:
             raise UsageError(f"--workers and --threads must be >= 1, got {self.workers}, {self.threads}")
         from fasa.eval.backends import BACKENDS
@@ -188,34 +212,10 @@ class EvalArgs:
             return self.engine
         return None if self.trace is None else ("traced" if self.trace else "eager")
 
-    def _check_lerobot(self) -> None:
-        from fasa.adapters.lerobot_eval import SCHEDULERS, own_sampling, read_config
+    def _check_runs_as_is(self) -> None:
+        """--policy-format python: another engine only through the policy's use_engine."""
+        from fasa.policies.formats import runs_as_is
 
-        if self.policy is None:
-            raise UsageError("--policy-format lerobot needs --policy (LeRobot's pretrained_model folder)")
-        own = own_sampling(read_config(self.policy))
-        if self.sampler is None:
-            object.__setattr__(self, "sampler", own[0])
-        if self.sampler not in SCHEDULERS:
-            raise UsageError(
-                f"--sampler {self.sampler}: a LeRobot DiffusionPolicy samples with {', '.join(SCHEDULERS)}"
-            )
-        if self.base_steps is None:
-            object.__setattr__(self, "base_steps", own[1] if own[0] == self.sampler else 10)
-        if self.trace:
-            raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
-        object.__setattr__(self, "trace", False)
-
-    def _check_fixed_sampling(self) -> None:
-        """--policy-format python: the policy's own sampler and K by default; others only through its use_sampler,
-        another engine only through its use_engine."""
-        from fasa.policies.formats import resolve_sampling, runs_as_is
-
-        if self.policy is None:
-            raise UsageError("--policy-format python needs --policy MODULE:FACTORY (or path/to/file.py:FACTORY)")
-        sampler, base_steps = resolve_sampling(str(self.policy), self.sampler, self.base_steps)
-        object.__setattr__(self, "sampler", sampler)
-        object.__setattr__(self, "base_steps", base_steps)
         if runs_as_is(str(self.policy)):
             if self.engine not in (None, "eager") or self.trace or self.device != "cpu":
                 raise UsageError(
@@ -315,6 +315,10 @@ class EvalArgs:
         if self.server is not None:  # the server's policy (by name), not a folder here; its URL may change
             request["policy"] = self.served["policy"]
             request["through_server"] = True
+        else:
+            digests = schedule_digests(self.modes)
+            if digests:  # a schedule's path names a file that may change; its digest names what ran
+                request["schedule_sha256"] = digests
         return request
 
 
@@ -336,8 +340,6 @@ def _load_policy_meta(args: EvalArgs) -> tuple[dict, int | None]:
     trained_on = meta.get("training", {}).get("task")
     if trained_on is not None and trained_on not in (args.task, suite_of(args.task)):
         raise UsageError(f"{source} is a policy for {trained_on}, not {args.task} (pass its own --task)")
-    if entry.name == "fasa":
-        check_sampler(Path(source), policy_config(Path(source)), args.sampler)
     return meta, max_steps
 
 
@@ -380,12 +382,35 @@ def evaluate(args: EvalArgs) -> dict:
     runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists
     from fasa.io import weights_digest
 
+    request = args.request()
+    _check_same_schedules(args.out_dir, request)
     # this process is its one writer
-    folder: RunFolder = open_run(args.out_dir, args.request(), args.engine_choice, weights_digest(args.policy_dir))
+    folder: RunFolder = open_run(args.out_dir, request, args.engine_choice, weights_digest(args.policy_dir))
     try:
         return _evaluate_in(folder, args, meta)
     finally:
         folder.release()
+
+
+def _check_same_schedules(out: Path, request: dict) -> None:
+    """A run folder not finished whose run.json records other schedule files' digests than the files hold now
+    is refused before anything is written: resuming it would mix episodes of two schedules."""
+    from fasa.eval.results import RUN_FILE
+
+    run_path = Path(out) / RUN_FILE
+    if not run_path.is_file() or (Path(out) / SUMMARY_FILE).exists():
+        return
+    try:
+        recorded = json.loads(run_path.read_text()).get("schedule_sha256")
+    except (OSError, ValueError, AttributeError):
+        return  # open_run names what is wrong with the folder
+    now = request.get("schedule_sha256", {})
+    for mode, digest in (recorded or {}).items():  # runs from before the field record none
+        if mode in now and now[mode] != digest:
+            raise UsageError(
+                f"{out} ran {mode} from a file with sha256 {digest[:12]}; it holds {now[mode][:12]} now "
+                "(resuming would mix two schedules: choose another --out)"
+            )
 
 
 def _evaluate_through_server(args: EvalArgs) -> dict:
@@ -487,6 +512,8 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     summary["rollout"] = folder.run.get("rollout", 1)
     if folder.run.get("weights") is not None:  # exactly which weights the summary measured
         summary["weights"] = folder.run["weights"]
+    if folder.run.get("schedule_sha256"):  # exactly which schedule files its schedule:PATH modes ran
+        summary["schedule_sha256"] = folder.run["schedule_sha256"]
     if args.policy_format != "fasa":
         summary["policy_format"] = args.policy_format
     from fasa.envs.registry import horizon
@@ -513,10 +540,7 @@ __all__ = [
     "DEFAULT_MODES",
     "SAMPLERS",
     "EvalArgs",
-    "check_sampler",
-    "default_base_steps",
     "evaluate",
     "matched_steps",
-    "own_sampling",
-    "policy_config",
+    "schedule_digests",
 ]

@@ -10,6 +10,8 @@ policy, one registry for every command.
   members of :data:`fasa.runtime.POLICY_DEFAULTS` where it has them). The code is imported and run, nothing is
   unpickled: a factory is code you trust, as any import is.
 
+The sampler and K a command runs a policy at follow one rule, :func:`fasa.policies.loading.resolve`: each format
+here says what the policy's own are (``own_sampling``) and which others it can take (``check_sampling``).
 Nothing here imports torch or the simulator until a format loads a policy.
 """
 
@@ -40,6 +42,9 @@ class PolicyFormat:
     describe: Callable[[str], tuple[dict, int | None]]
     """What a run records of the policy at ``source`` (``fasa_stats``; ``config.image_size`` of a camera policy;
     ``training.task`` where known) and the most steps its sampler may take (None: any)."""
+    check_sampling: Callable[[str, str, int, tuple[str, int] | None], None]
+    """(source, sampler, K, own) -> None, or a one-line UsageError where the policy at ``source`` cannot sample
+    that way (``own``: what ``own_sampling`` gave); :func:`fasa.policies.loading.resolve` calls it."""
     run_episode: Callable[..., Any] | None = None
     """A format whose policy is no FASAPolicy runs episodes in its own loop:
     ``run_episode(loaded, config, env, seed, use_force=...)`` -> an EpisodeRecord. None: FASARuntime's rollout."""
@@ -88,6 +93,16 @@ def check_sampler(folder: Path, config: Any, sampler: str) -> None:
         )
 
 
+def _fasa_check(source: str, sampler: str, base_steps: int, own: tuple[str, int] | None) -> None:
+    # a folder whose config cannot be read is named by the command when it loads it, not here
+    from fasa.policies.diffusion_policy.configuration import SAMPLERS
+
+    if sampler not in SAMPLERS:
+        raise UsageError(f"--sampler must be one of {SAMPLERS}, got {sampler!r}")
+    if own is not None:
+        check_sampler(Path(source), policy_config(Path(source)), sampler)
+
+
 def _fasa_load(source: str, sampler: str, base_steps: int) -> Any:
     from fasa.policies.diffusion_policy import DiffusionPolicy
 
@@ -120,6 +135,13 @@ def _lerobot_own(source: str) -> tuple[str, int] | None:
     from fasa.adapters.lerobot_eval import own_sampling, read_config
 
     return own_sampling(read_config(Path(source)))
+
+
+def _lerobot_check(source: str, sampler: str, base_steps: int, own: tuple[str, int] | None) -> None:
+    from fasa.adapters.lerobot_eval import SCHEDULERS
+
+    if sampler not in SCHEDULERS:
+        raise UsageError(f"--sampler {sampler}: a LeRobot DiffusionPolicy samples with {', '.join(SCHEDULERS)}")
 
 
 def _lerobot_describe(source: str) -> tuple[dict, int | None]:
@@ -214,22 +236,13 @@ def load_python_policy(spec: str) -> Any:
     return policy
 
 
-def resolve_sampling(spec: str, sampler: str | None, base_steps: int | None) -> tuple[str, int | None]:
-    """--policy-format python: the sampler and K a command runs the policy at: its own where not given (K: where the
-    sampler is its own); others only through its ``use_sampler`` (a one-line UsageError otherwise)."""
-    from fasa.runtime import policy_option
-
-    policy = load_python_policy(spec)
-    own = (policy_option(policy, "sampler_name"), policy.base_steps)
-    sampler = own[0] if sampler is None else sampler
-    if base_steps is None and sampler == own[0]:
-        base_steps = own[1]
-    if (sampler, base_steps) != own and not callable(getattr(policy, "use_sampler", None)):
+def _python_check(source: str, sampler: str, base_steps: int, own: tuple[str, int] | None) -> None:
+    """Another sampler or K than its own only through its ``use_sampler``."""
+    if (sampler, base_steps) != own and not callable(getattr(load_python_policy(source), "use_sampler", None)):
         raise UsageError(
-            f"--sampler {sampler} --base-steps {base_steps}: {spec} samples with {own[0]} K={own[1]} and has no "
+            f"--sampler {sampler} --base-steps {base_steps}: {source} samples with {own[0]} K={own[1]} and has no "
             "use_sampler to change that"
         )
-    return sampler, base_steps
 
 
 def runs_as_is(spec: str) -> bool:
@@ -271,13 +284,14 @@ def _python_describe(source: str) -> tuple[dict, int | None]:
 FORMATS: dict[str, PolicyFormat] = {
     entry.name: entry
     for entry in (
-        PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own, _fasa_describe),
+        PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own, _fasa_describe, _fasa_check),
         PolicyFormat(
             "lerobot",
             "LeRobot's saved DiffusionPolicy folder (fasa eval, in LeRobot's venv)",
             _lerobot_load,
             _lerobot_own,
             _lerobot_describe,
+            _lerobot_check,
             run_episode=_lerobot_episode,
         ),
         PolicyFormat(
@@ -286,6 +300,7 @@ FORMATS: dict[str, PolicyFormat] = {
             _python_load,
             _python_own,
             _python_describe,
+            _python_check,
             fixed_sampling=True,
         ),
     )
@@ -323,6 +338,5 @@ __all__ = [
     "policy_config",
     "policy_format",
     "prepare_engine",
-    "resolve_sampling",
     "runs_as_is",
 ]

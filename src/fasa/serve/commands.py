@@ -51,17 +51,18 @@ class ServeArgs:
     """fasa: a checkpoint of this project. python: your own FASAPolicy, made by FACTORY() (no arguments); served on its
     own sampler and K unless it has use_sampler, batched where it has batching(), else one request at a time."""
     sampler: str | None = None
-    """ddim, ddpm, dpm (DPM-Solver++) or euler (a flow policy's); default ddim, or the policy's own where
-    its objective has no ddim (a flow policy: euler)."""
+    """ddim, ddpm, dpm (DPM-Solver++) or euler (a flow policy's); default as `fasa eval` (fasa.policies.loading's
+    one rule): --schedule's, else the policy's own (the shipped U-Net's: ddpm, the DiT's: dpm). Once ddim for
+    every policy whose objective takes it: pass --sampler ddim for that."""
     base_steps: int | None = None
-    """K of the baseline; default the policy's own K with its own sampler, else 16 for ddim and dpm, 100 for
-    ddpm (as `fasa eval`)."""
+    """K of the baseline; default as `fasa eval`: --schedule's K with its sampler, else the policy's own K with its
+    own sampler (the U-Net's 100 DDPM steps), else 100 for ddpm and 16 for the others (--sampler ddim: 16)."""
     mode: str = "fasa"
     """An evaluation mode, as `fasa eval --modes` names them: baseline, fasa, fasa-plus,
     fasa-force-free, range-only, step-only, static-N, or an adaptive one with options in brackets."""
     schedule: Path | None = None
-    """A schedule.json of `fasa tune`: serve it (mode schedule:PATH) on its own sampler and K by default; one
-    tuned for other weights than --policy's is refused unless --force."""
+    """A schedule.json of `fasa tune`: serve it (mode schedule:PATH) on its own sampler and K by default (as --mode
+    schedule:PATH); one tuned for other weights than --policy's is refused unless --force."""
     force: bool = False
     """Serve a --schedule tuned for other weights."""
     host: str = "127.0.0.1"
@@ -106,39 +107,29 @@ class ServeArgs:
         check_options(self.engine)
         if self.engine not in (None, "eager") and not self.trace:
             raise UsageError(f"--no-trace and --engine {self.engine} disagree: give one of them")
-        from fasa.eval.evaluate import SAMPLERS, default_base_steps, policy_config
-        from fasa.eval.modes import parse_mode
-        from fasa.policies.diffusion_policy.configuration import OBJECTIVE_KINDS
-        from fasa.policies.formats import policy_format
+        from fasa.eval.modes import check_schedule_modes, parse_mode
+        from fasa.policies.loading import resolve
+        from fasa.tuning.schedule import read_schedule
 
-        fixed = policy_format(self.policy_format, "fasa serve", ("fasa", "python")).fixed_sampling
         if self.schedule is not None:  # the tuned schedule's mode, sampler and K (checked below)
-            from fasa.tuning.schedule import read_schedule
-
-            tuned = read_schedule(self.schedule)
+            read_schedule(self.schedule)
             object.__setattr__(self, "mode", f"schedule:{self.schedule}")
-            object.__setattr__(self, "sampler", self.sampler or tuned.sampler)
-            object.__setattr__(self, "base_steps", self.base_steps or tuned.base_steps)
-        if fixed:
-            self._own_sampling()
-        try:
-            config = policy_config(self.policy) if not fixed else None
-        except Exception:
-            config = None  # load_service names what is wrong with the folder
-        if self.sampler is None:
-            # the protocol's default is ddim; a policy whose objective has none (flow) samples with its own
-            takes_ddim = config is None or "ddim" in OBJECTIVE_KINDS[config.objective].samplers
-            object.__setattr__(self, "sampler", "ddim" if takes_ddim else config.sampler)
-        if self.sampler not in SAMPLERS and not fixed:
-            raise UsageError(f"--sampler must be one of {SAMPLERS}, got {self.sampler!r}")
-        if self.base_steps is None:
-            own = None if config is None else (config.sampler, config.num_inference_steps)
-            object.__setattr__(self, "base_steps", default_base_steps(self.sampler, own))
-        if self.base_steps < 1:
-            raise UsageError(f"--base-steps must be >= 1, got {self.base_steps}")
+        named = parse_mode(self.mode).schedule  # --schedule, or a schedule:PATH mode named directly
+        tuned = None if named is None else read_schedule(named)
+        resolved = resolve(
+            self.policy,
+            self.policy_format,
+            self.sampler,
+            self.base_steps,
+            tuned=None if tuned is None else (tuned.sampler, tuned.base_steps),
+            command="fasa serve",
+            allowed=("fasa", "python"),
+        )
+        object.__setattr__(self, "sampler", resolved.sampler)
+        object.__setattr__(self, "base_steps", resolved.base_steps)
+        if resolved.format == "python":
+            self._check_runs_as_is()
         parse_mode(self.mode)
-        from fasa.eval.modes import check_schedule_modes
-
         check_schedule_modes([self.mode], self.sampler, self.base_steps, self.policy, self.force)
         if not 0 <= self.port <= 65535:
             raise UsageError(f"--port must be in [0, 65535], got {self.port}")
@@ -174,14 +165,10 @@ class ServeArgs:
             # the server strips what a client sends: an empty key would admit `Api-Key` alone, a padded one nobody
             raise UsageError("--api-key (or $FASA_API_KEY) must be a non-empty key without surrounding whitespace")
 
-    def _own_sampling(self) -> None:
-        """--policy-format python: the policy's own sampler and K unless given (others need its use_sampler), and
-        an engine other than eager only through its use_engine."""
-        from fasa.policies.formats import resolve_sampling, runs_as_is
+    def _check_runs_as_is(self) -> None:
+        """--policy-format python: an engine other than eager only through the policy's use_engine."""
+        from fasa.policies.formats import runs_as_is
 
-        sampler, base_steps = resolve_sampling(str(self.policy), self.sampler, self.base_steps)
-        object.__setattr__(self, "sampler", sampler)
-        object.__setattr__(self, "base_steps", base_steps)
         if self.engine not in (None, "eager", "traced") and runs_as_is(str(self.policy)):
             raise UsageError(f"--engine {self.engine}: {self.policy} has no use_engine; it runs as it is")
 
