@@ -888,3 +888,20 @@ def test_eval_policy_format_lerobot_runs_the_harness(saved_lerobot_policy, tmp_p
     assert run["policy_format"] == "lerobot"
     lines = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(lines) == 6 and {line["seed"] for line in lines} == {1000, 1001}
+
+
+def test_the_lerobot_engine_timing_runs_and_records_equal_chunks(tmp_path, monkeypatch):
+    """`python -m fasa.bench.lerobot_engine` at a tiny budget: the committed PickCube config, two DDIM steps."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from fasa.bench.lerobot_engine import main as timing
+
+    monkeypatch.setenv("FASA_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "lerobot.json"
+    report = timing(["--schedules", "DDIM:2", "--engines", "onnxruntime", "--rounds", "3", "--out", str(out)])
+    assert json.loads(out.read_text()) == report
+    (row,) = report["results"]
+    assert set(row["median_ms"]) == {"lerobot", "fasa-eager", "fasa-onnxruntime"}
+    assert row["engine_running"]["fasa-onnxruntime"] == "onnxruntime"
+    assert row["max_abs_difference"]["fasa-eager"] == 0.0 and row["max_abs_difference"]["fasa-onnxruntime"] <= 1e-5
+    assert all(len(times) == 3 for times in row["all_ms"].values())
