@@ -57,3 +57,12 @@ def test_the_manifest_names_a_new_class_by_its_network_and_objective():
     assert "ConditionalUnet1D, flow matching (velocity noise - actions, t uniform)" in describe_policy(uniform, {})
     # the class is stated in the train command once, not repeated among the changed flags
     assert train_flags(as_json(TrainArgs(policy_class="flow", base_steps=32)), rgb=False) == " --base-steps 32"
+
+
+def test_a_first_recipe_run_ships_a_command_that_says_so():
+    assert train_flags(as_json(TrainArgs(recipe="first")), rgb=False) == " --recipe first"
+    switches = ("recipe", "action_norm", "obs_norm", "grad_clip", "adam_betas", "ema", "step_embed_dim")
+    before = {k: v for k, v in as_json(TrainArgs(recipe="first")).items() if k not in switches}
+    assert train_flags(before, rgb=False) == " --recipe first"  # a run from before --recipe was the first recipe
+    mixed = TrainArgs(recipe="first", action_norm="minmax")
+    assert train_flags(as_json(mixed), rgb=False) == " --recipe first --action-norm minmax"

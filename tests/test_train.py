@@ -40,6 +40,23 @@ def test_settings_older_runs_lacked_count_as_their_defaults(tmp_path):
         _check_resumable(tmp_path, TrainArgs(obs_mode="rgb", encoder_keypoints=8))
 
 
+def test_a_run_from_before_the_recipe_option_resumes_as_the_first_recipe_it_was(tmp_path):
+    switches = ("recipe", "action_norm", "obs_norm", "grad_clip", "adam_betas", "ema", "step_embed_dim")
+    write_args(tmp_path, TrainArgs(recipe="first", iterations=100), drop=switches)  # as last month's args.json
+    _check_resumable(tmp_path, TrainArgs(recipe="first", iterations=500))
+    with pytest.raises(UsageError, match=r"action_norm 'none' -> 'minmax'.*resume it with --recipe first"):
+        _check_resumable(tmp_path, TrainArgs(iterations=500))  # today's default recipe would mix two recipes
+
+
+def test_the_default_recipe_is_lerobots_and_a_switch_given_overrides_it():
+    assert TrainArgs().recipe == "lerobot" and TrainArgs().batch_size == 64 and TrainArgs().ema is False
+    mixed = TrainArgs(recipe="first", action_norm="minmax", batch_size=32)
+    assert (mixed.action_norm, mixed.obs_norm, mixed.batch_size, mixed.ema) == ("minmax", "zscore", 32, True)
+    assert mixed.recipe_record()["recipe"] == "first" and mixed.adam_betas == (0.9, 0.999)
+    with pytest.raises(UsageError, match=r"recipe must be one of \('first', 'lerobot'\), got self.recipe='chi'"):
+        TrainArgs(recipe="chi")
+
+
 # -- training on synthetic demonstrations (no simulator) ----------------------------------------
 TASK, SIDE = "Fake-v1", 16
 
@@ -154,8 +171,13 @@ def test_train_args_name_the_bad_value():
 
 # -- the policy classes ---------------------------------------------------------------------------
 def test_a_policy_class_is_a_preset_of_config_fields_each_overridable():
-    assert TrainArgs().policy_fields() == {}  # a U-Net's config is the one it has always been
-    dit = TrainArgs(policy_class="dit").policy_fields()
+    assert TrainArgs(recipe="first").policy_fields() == {}  # a first-recipe U-Net's config is as it has always been
+    assert TrainArgs().policy_fields() == {  # the default recipe, LeRobot's, records its three config fields
+        "action_normalization": "minmax",
+        "observation_normalization": "minmax",
+        "diffusion_step_embed_dim": 128,
+    }
+    dit = TrainArgs(policy_class="dit", recipe="first").policy_fields()
     assert dit == {
         "denoiser": "dit",
         "objective": "ddpm",
@@ -267,7 +289,7 @@ def test_without_ema_the_export_is_the_last_steps_weights(demos, tmp_path):
 
 
 def test_gradient_clipping_changes_the_weights_and_a_default_run_is_unchanged_by_the_new_switches(demos, tmp_path):
-    plain = saved_tensors(train(tiny(demos, tmp_path / "plain", iterations=3)).parent)
+    plain = saved_tensors(train(tiny(demos, tmp_path / "plain", iterations=3, recipe="first")).parent)
     explicit = saved_tensors(
         train(
             tiny(
@@ -276,8 +298,10 @@ def test_gradient_clipping_changes_the_weights_and_a_default_run_is_unchanged_by
             )
         ).parent
     )
-    assert all(torch.equal(plain[k], explicit[k]) for k in plain)  # the defaults are the first recipe, bit for bit
-    clipped = saved_tensors(train(tiny(demos, tmp_path / "clipped", iterations=3, grad_clip=1e-3)).parent)
+    assert all(torch.equal(plain[k], explicit[k]) for k in plain)  # --recipe first is the first recipe, bit for bit
+    clipped = saved_tensors(
+        train(tiny(demos, tmp_path / "clipped", iterations=3, recipe="first", grad_clip=1e-3)).parent
+    )
     assert not torch.equal(plain["model.unet.final.1.weight"], clipped["model.unet.final.1.weight"])
 
 

@@ -83,14 +83,17 @@ def train_flags(train_args: dict, rgb: bool) -> str:
     """The flags that repeat a run's TrainArgs: the rgb ones, and any other that left its default."""
     from dataclasses import fields
 
+    from fasa.policies.diffusion_policy.training_args import DEFAULT_RECIPE, LEGACY_RECIPE, RECIPES
     from fasa.train import TrainArgs
 
-    flags = []
+    # a run's recipe sets the switches' defaults; a run from before the option was the first recipe
+    recipe = train_args.get("recipe", LEGACY_RECIPE)
+    flags = [f" --recipe {recipe}"] if recipe != DEFAULT_RECIPE else []
     for field in fields(TrainArgs):
         key = field.name
-        if key not in train_args or key in STATED_TRAIN_FLAGS:
+        if key == "recipe" or key not in train_args or key in STATED_TRAIN_FLAGS:
             continue
-        value, default = train_args[key], field.default
+        value, default = train_args[key], RECIPES[recipe].get(key, field.default)
         as_default = list(default) if isinstance(default, tuple) else default
         if (rgb and key in RGB_TRAIN_FLAGS) or value != as_default:
             text = " ".join(str(v) for v in value) if isinstance(value, list) else str(value)

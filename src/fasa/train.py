@@ -25,6 +25,7 @@ from pathlib import Path
 
 from fasa.errors import UsageError
 from fasa.policies.diffusion_policy.training_args import (
+    LEGACY_RECIPE,
     POLICY_CLASSES,
     RESUME_MAY_CHANGE,
     STATE_FILE,
@@ -65,16 +66,18 @@ def _check_resumable(run: Path, args: TrainArgs) -> None:
     if not stored_path.exists():
         return
     stored = json.loads(stored_path.read_text())
-    current, defaults = args.to_json(), TrainArgs().to_json()
+    # a key the folder's args.json lacks predates it: read it as that run had it, the first recipe's
+    current, defaults = args.to_json(), TrainArgs(recipe=stored.get("recipe", LEGACY_RECIPE)).to_json()
     changed = [
         f"{key} {stored.get(key, defaults[key])!r} -> {value!r}"
         for key, value in current.items()
         if key not in RESUME_MAY_CHANGE and stored.get(key, defaults[key]) != value
     ]
     if changed:
+        own = stored.get("recipe", LEGACY_RECIPE)
+        hint = f"resume it with --recipe {own}" if own != args.recipe else "resume it with its own settings"
         raise UsageError(
-            f"{run} holds a run started with other settings ({'; '.join(changed)}); "
-            "resume it with its own settings or train into a new --out"
+            f"{run} holds a run started with other settings ({'; '.join(changed)}); {hint} or train into a new --out"
         )
 
 

@@ -356,7 +356,7 @@ def export_policy(
             "windows": windows,
             "iterations": args.iterations,
             "batch_size": args.batch_size,
-            "recipe": args.recipe(),
+            "recipe": args.recipe_record(),
             "random_shift": args.random_shift,
             "privileged_weight": args.privileged_weight if config.privileged_dim else 0.0,
             "state_policy": str(args.from_state_policy) if config.state_completion is not None else None,

@@ -36,6 +36,39 @@ actions' [-1, 1], as for the U-Net).
 steps (K = 10)."""
 
 
+RECIPES: dict[str, dict] = {
+    "first": {
+        "action_norm": "none",
+        "obs_norm": "zscore",
+        "batch_size": 128,
+        "grad_clip": 0.0,
+        "adam_betas": (0.9, 0.999),
+        "ema": True,
+        "step_embed_dim": 64,
+    },
+    "lerobot": {
+        "action_norm": "minmax",
+        "obs_norm": "minmax",
+        "batch_size": 64,
+        "grad_clip": 10.0,
+        "adam_betas": (0.95, 0.999),
+        "ema": False,
+        "step_embed_dim": 128,
+    },
+}
+"""The training choices each ``--recipe`` sets (any switch given on its own overrides its recipe's).
+``first``: the project's first recipe, which trained the shipped checkpoints (raw actions, z-scored state,
+batch 128, no clipping, torch's AdamW betas, an EMA export, a 64-wide step embedding). ``lerobot``: LeRobot
+0.4.4's Diffusion Policy choices that differ from it (read from its DiffusionConfig and its own training run
+on the same demonstrations); in this project's trainer they raised PickCube's success at DDIM K = 16 from the
+first recipe's, measured in docs/recipe.md. The rest (U-Net widths, kernel, groups, horizons, DDPM with
+clipping, lr 1e-4, cosine with 500 warm-up steps, weight decay 1e-6) is the same in both."""
+RECIPE_KEYS = tuple(RECIPES["first"])
+DEFAULT_RECIPE = "lerobot"
+LEGACY_RECIPE = "first"
+"""What a run folder written before ``--recipe`` existed was trained with: it resumes with it."""
+
+
 @dataclass(frozen=True)
 class TrainArgs:
     """Train a Diffusion Policy (state-based, or visuomotor with --obs-mode rgb) for one task, or one
@@ -51,8 +84,8 @@ class TrainArgs:
     """Train on the first N demonstrations only (of each task for a suite; default: all)."""
     iterations: int = 8000
     """Optimizer steps."""
-    batch_size: int = 128
-    """Windows per step."""
+    batch_size: int | None = None
+    """Windows per step; default the recipe's (first: 128, lerobot: 64)."""
     lr: float = 1e-4
     weight_decay: float = 1e-6
     warmup: int = 500
@@ -109,25 +142,36 @@ class TrainArgs:
     was trained on, whose camera-only dims (the object's pose) a linear head estimates from the
     encoder's feature and the rgb state. Only the encoder and head train, on the simulator's
     state as the target (the denoiser is not in the step)."""
-    action_norm: str = "none"
-    """none: the denoiser samples the raw actions (the first recipe); minmax: each action dim's
-    demonstration range is scaled onto the sampler's [-1, 1] (LeRobot's MIN_MAX), and back after sampling."""
-    obs_norm: str = "zscore"
-    """zscore: the state standardized by its mean and std; minmax: scaled onto [-1, 1] by its range (LeRobot's)."""
-    grad_clip: float = 0.0
-    """Clip the gradient's global norm to this before each step (LeRobot: 10); 0 = no clipping."""
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    """AdamW's betas (torch's default; LeRobot's Diffusion Policy preset: 0.95, 0.999)."""
-    ema: bool = True
-    """Export an EMA of the weights (Chi et al.); False exports the last step's weights (LeRobot 0.4.4 keeps no EMA)."""
-    step_embed_dim: int = 64
-    """Width of the denoiser's sinusoidal step embedding (LeRobot's Diffusion Policy: 128)."""
+    recipe: str = DEFAULT_RECIPE
+    """lerobot (LeRobot's Diffusion Policy choices) or first (the project's first recipe, which trained the
+    shipped checkpoints): sets the six switches below and --batch-size, each of which overrides it when given."""
+    action_norm: str | None = None
+    """none: the denoiser samples the raw actions (first); minmax: each action dim's demonstration range is
+    scaled onto the sampler's [-1, 1] (LeRobot's MIN_MAX), and back after sampling. Default the recipe's."""
+    obs_norm: str | None = None
+    """zscore: the state standardized by its mean and std (first); minmax: scaled onto [-1, 1] by its range
+    (LeRobot's). Default the recipe's."""
+    grad_clip: float | None = None
+    """Clip the gradient's global norm to this before each step (lerobot: 10); 0 = no clipping (first)."""
+    adam_betas: tuple[float, float] | None = None
+    """AdamW's betas (first: torch's 0.9, 0.999; lerobot: 0.95, 0.999)."""
+    ema: bool | None = None
+    """Export an EMA of the weights (first, after Chi et al.); False exports the last step's weights (lerobot:
+    LeRobot 0.4.4 keeps no EMA)."""
+    step_embed_dim: int | None = None
+    """Width of the denoiser's sinusoidal step embedding (first: 64, lerobot: 128)."""
     checkpoint_every: int = 250
     seed: int = 0
     threads: int | None = None
     """torch CPU threads (default: torch's choice)."""
 
     def __post_init__(self) -> None:
+        if self.recipe not in RECIPES:
+            raise UsageError(f"TrainArgs.recipe must be one of {tuple(RECIPES)}, got {self.recipe=}")
+        for key, value in RECIPES[self.recipe].items():
+            if getattr(self, key) is None:
+                object.__setattr__(self, key, value)
+        object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
         if self.iterations < 1:
             raise UsageError(f"TrainArgs.iterations must be >= 1, got {self.iterations=}")
         if self.batch_size < 1:
@@ -209,9 +253,10 @@ class TrainArgs:
             fields["flow_time_alpha"] = self.flow_time_alpha
         return fields
 
-    def recipe(self) -> dict:
+    def recipe_record(self) -> dict:
         """The training choices that the recipe experiments vary (saved in the policy's training record)."""
         return {
+            "recipe": self.recipe,
             "action_norm": self.action_norm,
             "obs_norm": self.obs_norm,
             "batch_size": self.batch_size,
@@ -247,5 +292,6 @@ class TrainArgs:
         return demo_dir(self.demos, self.task)
 
 
-RESUME_MAY_CHANGE = ("iterations", "threads", "checkpoint_every", "out", "demos")
-"""TrainArgs a resumed run may change: a longer run continues its cosine; the rest is bookkeeping."""
+RESUME_MAY_CHANGE = ("iterations", "threads", "checkpoint_every", "out", "demos", "recipe")
+"""TrainArgs a resumed run may change: a longer run continues its cosine; the rest is bookkeeping (``recipe``
+is a name: the choices it resolves to are compared one by one)."""
