@@ -283,6 +283,7 @@ def start_serve(*options: str) -> tuple[subprocess.Popen, str, Path]:
     log = Path(tempfile.mkdtemp(prefix="fasa-serve-")) / "stderr.log"
     port = _free_port()
     command = [sys.executable, "-m", "fasa.cli", "serve", "--policy", str(POLICY), "--port", str(port)]
+    command += ["--sampler", "ddim", "--base-steps", "16"]  # as these tests were written: DDIM 16, not the own DDPM 100
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     process = subprocess.Popen(
         [*command, "--threads", "1", *options], stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=env
