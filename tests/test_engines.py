@@ -292,10 +292,11 @@ def test_engine_option_mistakes_are_one_line(argv, message, capsys):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU: --device cuda is valid here")
-@pytest.mark.parametrize("command", ["eval", "bench", "calibrate"])
+@pytest.mark.parametrize("command", ["eval", "bench", "calibrate", "tune", "serve", "timing"])
 def test_device_cuda_without_a_gpu_is_a_one_line_error(command, capsys):
+    required = ["--policy", str(CHECKPOINTS / "PickCube-v1")] if command == "serve" else []
     with pytest.raises(SystemExit) as exit_info:
-        main([command, "--device", "cuda"])
+        main([command, *required, "--device", "cuda"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err == (
@@ -354,3 +355,18 @@ def test_an_auto_run_records_which_engine_each_batch_size_ran_on(maniskill, tmp_
     assert line["engine"] == "auto"
     assert list(line["engine_choices"]) == ["1"]  # one robot: batch 1 only
     assert line["engine_choices"]["1"] in ("traced", "onnxruntime", "openvino")
+
+
+def test_fasa_timing_measures_each_engine_against_traced_at_a_tiny_budget():
+    from fasa.bench.timing import engine_timing, format_engines
+
+    result = engine_timing(("onnxruntime",), thread_counts=(1,), batches=(1,), rounds=1)
+    assert result["device"] == "cpu" and result["skipped"] == {}
+    assert {(row["network"], row["batch"], row["threads"]) for row in result["per_call"]} == {
+        ("unet", 1, 1), ("dit", 1, 1), ("flow", 1, 1)
+    }  # fmt: skip
+    for row in result["per_call"] + result["per_request"]:
+        assert set(row["engines"]) == {"traced", "onnxruntime"} and row["engines"]["traced"]["ratio"] == 1.0
+    for row in result["per_request"]:
+        assert row["engines"]["onnxruntime"]["max_abs_action_difference"] <= ACTION_TOLERANCE
+    assert "| unet ddim 16 |" in format_engines(result)

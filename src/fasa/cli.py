@@ -150,8 +150,14 @@ class TimingArgs:
     """Rewrite the speed section between the engine-timing markers of this README from the result."""
     skip_engines: bool = False
     """Only the controller and sampler figures (the file's former content)."""
+    device: str = "cpu"
+    """Where the engine figures run: cpu, or cuda (torch on the GPU, and ONNX Runtime's CUDA provider where
+    onnxruntime-gpu is installed; OpenVINO is left out there)."""
 
     def __post_init__(self) -> None:
+        from fasa.sampling.options import check_options
+
+        check_options(None, self.device)
         if self.num_steps < 1 or self.repeats < 1:
             raise UsageError(f"--num-steps and --repeats must be >= 1, got {self.num_steps}, {self.repeats}")
         if self.rounds < 1:
@@ -408,7 +414,8 @@ def timing(args: TimingArgs) -> None:
     if not args.skip_engines:
         from fasa.bench.timing import engine_timing, format_engines, write_readme_block
 
-        result["engines"] = engine_timing(args.engines, args.engine_threads, args.batches, args.rounds)
+        engines = tuple(e for e in args.engines if args.device == "cpu" or e != "openvino")
+        result["engines"] = engine_timing(engines, args.engine_threads, args.batches, args.rounds, args.device)
         print(format_engines(result["engines"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out, result)

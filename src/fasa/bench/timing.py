@@ -124,15 +124,21 @@ README_END = "<!-- engine-timing:end -->"
 def _interleaved(functions: dict[str, object], rounds: int, calls: int) -> dict[str, float]:
     """Median milliseconds per call of each function over ``rounds`` rounds, the order rotating each round
     (so no function always runs right after another's warm caches or a neighbour's burst)."""
+    import torch
+
+    # on a GPU a call returns before it has computed: wait for it, or the clock reads the launch only
+    synchronize = torch.cuda.synchronize if torch.cuda.is_initialized() else (lambda: None)
     names = list(functions)
     times: dict[str, list[float]] = {name: [] for name in names}
     for round_index in range(rounds):
         order = names[round_index % len(names) :] + names[: round_index % len(names)]
         for name in order:
             function = functions[name]
+            synchronize()
             start = time.perf_counter()
             for _ in range(calls):
                 function()
+            synchronize()
             times[name].append((time.perf_counter() - start) / calls * 1e3)
     return {name: statistics.median(values) for name, values in times.items()}
 
@@ -142,7 +148,7 @@ def _ratios(medians: dict[str, float]) -> dict[str, dict]:
     return {name: {"ms": round(ms, 4), "ratio": round(ms / reference, 3)} for name, ms in medians.items()}
 
 
-def _engines_for(policy, engines: tuple[str, ...], threads: int) -> dict:
+def _engines_for(policy, engines: tuple[str, ...], threads: int, device: str = "cpu") -> dict:
     """``policy``'s denoiser under each engine at ``threads`` threads; an engine that falls back is left out."""
     from fasa.sampling.engines import DenoiserSignature, build_engine
 
@@ -150,7 +156,7 @@ def _engines_for(policy, engines: tuple[str, ...], threads: int) -> dict:
     signature = DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, policy.objective.timestep_dtype)
     built, skipped = {}, {}
     for name in dict.fromkeys((REFERENCE_ENGINE, *engines)):
-        engine = build_engine(name, policy.denoiser, signature, threads=threads)
+        engine = build_engine(name, policy.denoiser, signature, device=device, threads=threads)
         if engine.fallback:
             skipped[name] = engine.fallback
         else:
@@ -163,8 +169,9 @@ def engine_timing(
     thread_counts: tuple[int, ...] = (1, 2),
     batches: tuple[int, ...] = (1, 8),
     rounds: int = 15,
+    device: str = "cpu",
 ) -> dict:
-    """Every engine's denoiser call and whole request on the shipped PickCube policies, interleaved.
+    """Every engine's denoiser call and whole request on the shipped PickCube policies, interleaved, on ``device``.
 
     Per call: each network at each batch size and thread count, the engines' calls on the same
     inputs interleaved round by round. Per request: :class:`fasa.runtime.FASARuntime.act` at a fixed
@@ -185,8 +192,9 @@ def engine_timing(
         folder = find_policy(task)
         if folder is None:
             raise FileNotFoundError(f"the shipped checkpoint {task} is missing (fasa timing times it)")
-        policies[net] = DiffusionPolicy.load(folder)
+        policies[net] = DiffusionPolicy.load(folder).to(device)
     result: dict = {
+        "device": device,
         "networks": ENGINE_NETWORKS,
         "reference": REFERENCE_ENGINE,
         "rounds": rounds,
@@ -199,15 +207,18 @@ def engine_timing(
         for threads in thread_counts:
             torch.set_num_threads(threads)
             for net, policy in policies.items():
-                built, skipped = _engines_for(policy, engines, threads)
+                built, skipped = _engines_for(policy, engines, threads, device)
                 result["skipped"] |= {f"{net}/{name}": why for name, why in skipped.items()}
                 c = policy.config
                 for batch in batches:
                     generator = torch.Generator().manual_seed(batch)
-                    inputs = (
-                        torch.randn(batch, c.pred_horizon, c.act_dim, generator=generator),
-                        torch.full((batch,), 50, dtype=policy.objective.timestep_dtype),
-                        torch.randn(batch, c.global_cond_dim, generator=generator),
+                    inputs = tuple(
+                        tensor.to(device)
+                        for tensor in (
+                            torch.randn(batch, c.pred_horizon, c.act_dim, generator=generator),
+                            torch.full((batch,), 50, dtype=policy.objective.timestep_dtype),
+                            torch.randn(batch, c.global_cond_dim, generator=generator),
+                        )
                     )
                     with torch.inference_mode():
                         calls = {name: functools.partial(engine, *inputs) for name, engine in built.items()}
@@ -222,7 +233,7 @@ def engine_timing(
         for net, sampler, steps in ENGINE_REQUESTS:
             policy = policies[net]
             policy.use_sampler(sampler, steps)
-            built, _ = _engines_for(policy, engines, thread_counts[0])
+            built, _ = _engines_for(policy, engines, thread_counts[0], device)
             observation = _request_observation(policy)
             config = FASAConfig(base_steps=steps, mode="baseline", min_steps=1, max_steps=steps)
             runtime = FASARuntime(policy, config)

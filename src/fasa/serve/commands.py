@@ -100,11 +100,14 @@ class ServeArgs:
     engine: str | None = None
     """What computes the batched denoiser calls (fasa.sampling.engines): eager, traced, onnxruntime, openvino, or
     auto (per batch size the fastest, measured during the warm-up). Default: traced, or eager with --no-trace."""
+    device: str = "cpu"
+    """Where torch samples: cpu, or cuda (the policy on the GPU; ONNX Runtime's CUDA provider with --engine
+    onnxruntime where onnxruntime-gpu is installed). Without a GPU, cuda is a one-line error."""
 
     def __post_init__(self) -> None:
         from fasa.sampling.options import check_options
 
-        check_options(self.engine)
+        check_options(self.engine, self.device)
         if self.engine not in (None, "eager") and not self.trace:
             raise UsageError(f"--no-trace and --engine {self.engine} disagree: give one of them")
         from fasa.eval.modes import check_schedule_modes, parse_mode
@@ -169,8 +172,8 @@ class ServeArgs:
         """--policy-format python: an engine other than eager only through the policy's use_engine."""
         from fasa.policies.formats import runs_as_is
 
-        if self.engine not in (None, "eager", "traced") and runs_as_is(str(self.policy)):
-            raise UsageError(f"--engine {self.engine}: {self.policy} has no use_engine; it runs as it is")
+        if (self.engine not in (None, "eager", "traced") or self.device != "cpu") and runs_as_is(str(self.policy)):
+            raise UsageError(f"--engine/--device: {self.policy} has no use_engine; it runs as it is")
 
 
 def _batching_text(service, max_batch: int) -> str:
@@ -278,17 +281,18 @@ def serve(args: ServeArgs) -> None:
             base_steps=args.base_steps,
             mode=args.mode,
             max_batch=args.max_batch,
-            trace=args.trace and args.engine in (None, "traced"),
-            warm_up=args.engine in (None, "traced", "eager"),
+            trace=args.trace and args.engine in (None, "traced") and args.device == "cpu",
+            warm_up=args.engine in (None, "traced", "eager") and args.device == "cpu",
             policy_format=args.policy_format,
         )
-        if args.engine not in (None, "traced", "eager"):
+        if args.engine not in (None, "traced", "eager") or args.device != "cpu":
             from fasa.serve.batching import use_engine
 
+            engine = args.engine or ("traced" if args.trace else "eager")
             if service.batch is not None:
-                use_engine(service.batch, service.policy, args.engine)
+                use_engine(service.batch, service.policy, engine, args.device)
             else:  # the unbatched path samples through the policy's own generate
-                service.policy.use_engine(args.engine, "cpu")
+                service.policy.use_engine(engine, args.device)
             service.warm_up()  # also where auto measures its batch sizes
             print(f"fasa serve: denoiser engine {policy_option(service.policy, 'engine')}", flush=True)
         print(
