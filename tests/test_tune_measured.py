@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from fasa.tuning.measured import measure, table
+from fasa.tuning.measured import BLOCK, brief, measure, table
 from fasa.tuning.replay import sweep_answer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,3 +52,12 @@ def test_the_table_has_a_line_per_run_and_states_the_target(result):
     text = table(result)
     assert sum(line.startswith("| ") for line in text.splitlines()) == 1 + len(result["rows"])
     assert "target at most 0.33" in text
+
+
+def test_the_readme_block_is_the_brief_table_of_the_committed_runs(result):
+    """The README quotes exactly what the committed schedules say (regenerated, not hand-copied)."""
+    from fasa.reporting.pages import markers
+
+    begin, end = markers(BLOCK)
+    readme = (ROOT / "README.md").read_text()
+    assert readme.split(begin)[1].split(end)[0].strip() == brief(result).strip()

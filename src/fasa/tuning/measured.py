@@ -9,7 +9,7 @@ sweep say, are listed but not counted). Agreement: "same", "slower (safer)" when
 tune's schedule takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran
 (tune tests every N in 1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
 
-    python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md
+    python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md --readme README.md
 """
 
 from __future__ import annotations
@@ -112,7 +112,8 @@ def measure(root: Path = TUNE_ROOT, roots: tuple[str, ...] = DEFAULT_ROOTS) -> d
     rows = [row(path, sweeps) for path in sorted(root.glob("*/schedule.json"))]
     compared = [r for r in rows if r.get("episodes_ratio") is not None]
     return {
-        "command": "python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md",
+        "command": "python -m fasa.tuning.measured --out results/tune/measured.json --doc docs/tuning.md "
+        "--readme README.md",
         "note": "each committed fasa tune run beside the committed sweep(s) of the same task, policy, sampler and K; "
         "the sweep's answer is its fastest static N whose fixed-n paired 95 % interval clears -5 points",
         "runs": len(rows),
@@ -181,21 +182,47 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def brief(result: dict) -> str:
+    """The README's table: per tuned policy, the schedule to deploy and what it was measured to keep."""
+    lines = [
+        "| policy | fixed K | tuned schedule | step ratio | success, tuned (fixed K) | paired difference "
+        "[always-valid lower bound] | pairs | episodes spent |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
+            f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %) "
+            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] points | {r['pairs']} "
+            f"| {r['episodes']:,} |"
+        )
+    lines += [
+        "",
+        "From `results/tune/*/schedule.json` (`python -m fasa.tuning.measured --readme README.md`); each beside the "
+        "committed sweep of the same policy in [tune and calibrate](docs/tuning.md).",
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=TUNE_ROOT / "measured.json")
     parser.add_argument("--doc", type=Path, default=None, help="a docs page with a 'fasa report tune' block to fill")
+    parser.add_argument("--readme", type=Path, default=None, help="a README with a 'fasa report tune' block (brief)")
     args = parser.parse_args(argv)
     from fasa.io import write_json_atomic
     from fasa.reporting.pages import check_block, write_block
 
-    if args.doc is not None:
-        check_block(args.doc, BLOCK)
+    for page in (args.doc, args.readme):
+        if page is not None:
+            check_block(page, BLOCK)
     result = measure()
     write_json_atomic(args.out, result)
     print(table(result))
     if args.doc is not None:
         write_block(args.doc, table(result), args.out.parent, block=BLOCK)
+    if args.readme is not None:
+        write_block(args.readme, brief(result), args.out.parent, block=BLOCK)
     return result
 
 
