@@ -370,3 +370,19 @@ def test_fasa_timing_measures_each_engine_against_traced_at_a_tiny_budget():
     for row in result["per_request"]:
         assert row["engines"]["onnxruntime"]["max_abs_action_difference"] <= ACTION_TOLERANCE
     assert "| unet ddim 16 |" in format_engines(result)
+
+
+def test_a_gpu_run_records_its_device_and_a_cpu_run_cannot_resume_it(tmp_path, monkeypatch):
+    from fasa.errors import UsageError
+    from fasa.eval.evaluate import EvalArgs
+    from fasa.eval.results import open_run
+
+    cpu = EvalArgs(task="PickCube-v1", modes=("baseline",), episodes=1, out=tmp_path / "run")
+    assert "device" not in cpu.request()  # a CPU run's run.json is as it always was
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # only to build the arguments: nothing runs
+    gpu = EvalArgs(task="PickCube-v1", modes=("baseline",), episodes=1, out=tmp_path / "run", device="cuda")
+    assert gpu.request()["device"] == "cuda"
+    open_run(tmp_path / "run", gpu.request(), None).release()
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["device"] == "cuda"
+    with pytest.raises(UsageError, match="device 'cuda' there, None now"):
+        open_run(tmp_path / "run", cpu.request(), None)

@@ -312,6 +312,8 @@ class EvalArgs:
         }
         if self.policy_format != "fasa":  # runs of the project's own checkpoints keep their run.json as it was
             request["policy_format"] = self.policy_format
+        if self.device != "cpu":  # a CPU run's run.json stays as it was; a GPU's episodes are not a CPU's
+            request["device"] = self.device
         if self.server is not None:  # the server's policy (by name), not a folder here; its URL may change
             request["policy"] = self.served["policy"]
             request["through_server"] = True

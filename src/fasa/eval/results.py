@@ -32,8 +32,9 @@ REQUEST_KEYS = (
     "modes",
     "max_episode_steps",
     "policy_format",
+    "device",
 )
-"""The run.json fields a resumed run must repeat exactly."""
+"""The run.json fields a resumed run must repeat exactly (``device`` is absent for a CPU run)."""
 
 
 @dataclass
