@@ -7,6 +7,7 @@ the sampler overhead is measured as a difference of interleaved runs in one proc
 from __future__ import annotations
 
 import functools
+import os
 import statistics
 import time
 from pathlib import Path
@@ -329,9 +330,10 @@ def write_readme_block(readme: Path, result: dict, source: Path) -> None:
         raise ValueError(f"{readme} has no engine-timing markers ({README_BEGIN} ... {README_END})")
     head, rest = text.split(README_BEGIN, 1)
     _, tail = rest.split(README_END, 1)
+    link = Path(os.path.relpath(Path(source).resolve(), Path(readme).resolve().parent)).as_posix()  # from the page
     block = (
         f"{README_BEGIN}\n"
-        f"Measured by `{result['command']}` on {result['machine']} ([{source}]({source})), medians of "
+        f"Measured by `{result['command']}` on {result['machine']} ([{source}]({link})), medians of "
         f"{result['engines']['rounds']} interleaved rounds.\n\n{format_engines(result['engines'])}\n{README_END}"
     )
     Path(readme).write_text(head + block + tail)
