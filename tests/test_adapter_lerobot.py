@@ -905,3 +905,28 @@ def test_the_lerobot_engine_timing_runs_and_records_equal_chunks(tmp_path, monke
     assert row["engine_running"]["fasa-onnxruntime"] == "onnxruntime"
     assert row["max_abs_difference"]["fasa-eager"] == 0.0 and row["max_abs_difference"]["fasa-onnxruntime"] <= 1e-5
     assert all(len(times) == 3 for times in row["all_ms"].values())
+
+
+def test_eval_policy_format_lerobot_runs_its_unet_through_an_engine(saved_lerobot_policy, tmp_path, monkeypatch):
+    """`fasa eval --policy-format lerobot --engine onnxruntime`: the same episodes as LeRobot's own module."""
+    pytest.importorskip("tyro", reason="fasa's CLI: `make lerobot-sim` installs it in .venv-lerobot")
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    import fasa.envs.registry as registry
+    from fasa.cli import main
+
+    monkeypatch.setenv("FASA_CACHE_DIR", str(tmp_path / "cache"))
+    (saved_lerobot_policy / "fasa_stats.json").write_text(json.dumps({"motion_median": 1.0, "motion_std": 0.5}))
+    monkeypatch.setattr(registry, "make_adapter", lambda task, **options: ToyEnv(horizon=12))
+    argv = ["eval", "--policy", str(saved_lerobot_policy), "--policy-format", "lerobot", "--sampler", "ddim"]
+    argv += ["--base-steps", "6", "--episodes", "2", "--modes", "baseline", "static-3"]
+    runs = {}
+    for engine in ("eager", "onnxruntime"):
+        main([*argv, "--engine", engine, "--out", str(tmp_path / engine)])
+        runs[engine] = [json.loads(x) for x in (tmp_path / engine / "episodes.jsonl").read_text().splitlines()]
+        summary = json.loads((tmp_path / engine / "summary.json").read_text())
+        assert summary["unet"] == engine and {line["engine"] for line in runs[engine]} == {engine}
+    keys = ("mode", "episode", "seed", "success", "env_steps", "steps")
+    assert [{k: x[k] for k in keys} for x in runs["eager"]] == [{k: x[k] for k in keys} for x in runs["onnxruntime"]]
+    with pytest.raises(SystemExit):
+        main([*argv, "--trace", "True", "--out", str(tmp_path / "traced")])

@@ -363,8 +363,9 @@ class FASALeRobotPolicy:
     velocity slice qvel is zero, so the MotionIndex is the state's displacement since the previous chunk,
     ||q_t - q_t-1||. ``engine`` (DiffusionPolicy only): what computes the U-Net's calls, a name of
     :mod:`fasa.sampling.engines` (onnxruntime, openvino, traced, auto; default LeRobot's own module, eager),
-    built at the first chunk and falling back to torch with one line where it cannot be had; ``threads`` its
-    intra-op threads. Other attributes (``config``, ``eval``, ``to``, ...) are the policy's.
+    built at the first chunk and falling back to torch with one line where it cannot be had, or an engine another
+    wrapper of the same policy built (``wrapper.built_engine``); ``threads`` its intra-op threads. Other
+    attributes (``config``, ``eval``, ``to``, ...) are the policy's.
     """
 
     def __init__(
@@ -376,18 +377,22 @@ class FASALeRobotPolicy:
         joint_slice: Index | None = None,
         velocity_slice: Index | None = None,
         state_key: str = STATE_KEY,
-        engine: str | None = None,
+        engine: Any = None,
         threads: int | None = None,
     ) -> None:
         _require_lerobot()
         driver = _driver_for(policy)
         if engine not in (None, "eager"):
-            from fasa.sampling.options import check_engine
+            name = engine if isinstance(engine, str) else getattr(engine, "name", None)
+            if isinstance(engine, str):
+                from fasa.sampling.options import check_engine
 
-            check_engine(engine)
+                check_engine(engine)
             if not isinstance(driver, _DiffusionDriver):
-                raise ValueError(f"engine={engine!r}: only a DiffusionPolicy's U-Net runs through fasa's engines")
-            driver.use_engine(engine, threads)
+                raise ValueError(f"engine={name!r}: only a DiffusionPolicy's U-Net runs through fasa's engines")
+            driver.use_engine(name, threads)
+            if not isinstance(engine, str):  # one another wrapper of the same policy built: reused, not rebuilt
+                driver.engine = engine
         base = driver.base_steps
         if config is None:
             config = FASAConfig(base_steps=base, mode=mode or "full")
@@ -435,6 +440,11 @@ class FASALeRobotPolicy:
         if built is not None:
             return built.name
         return getattr(self._driver, "engine_name", None) or "eager"
+
+    @property
+    def built_engine(self) -> Any:
+        """The fasa engine computing the U-Net's calls once the first chunk built it (None before, or eager)."""
+        return getattr(self._driver, "engine", None)
 
     @property
     def last(self) -> ChunkRecord | None:

@@ -72,6 +72,23 @@ class LeRobotSetup:
     preprocessor: Any
     postprocessor: Any
     config: Any
+    engine_name: str | None = None
+    """What computes the U-Net's calls (fasa.sampling.engines); None: LeRobot's own module."""
+    built: Any = None
+    """The engine the first episode's wrapper built, which every later one reuses."""
+
+    def use_engine(self, name: str | None, device: str = "cpu") -> None:
+        """Run the U-Net's calls through fasa engine ``name`` (`fasa eval --policy-format lerobot --engine`)."""
+        if device != "cpu":
+            raise UsageError(f"--device {device}: a LeRobot policy is evaluated on the CPU here")
+        self.engine_name, self.built = (None if name == "eager" else name), None
+
+    @property
+    def engine(self) -> str:
+        """The engine that samples (what the episode lines record)."""
+        if self.built is not None:
+            return self.built.name
+        return self.engine_name or "eager"
 
 
 def load_policy(folder: Path, sampler: str, base_steps: int) -> LeRobotSetup:
@@ -106,7 +123,10 @@ def observation(state: np.ndarray) -> dict:
 def wrap(setup: LeRobotSetup, config) -> Any:
     from fasa.adapters.lerobot import FASALeRobotPolicy
 
-    return FASALeRobotPolicy(setup.policy, config, joint_slice=JOINT_SLICE, velocity_slice=VELOCITY_SLICE)
+    engine = setup.built if setup.built is not None else setup.engine_name
+    return FASALeRobotPolicy(
+        setup.policy, config, joint_slice=JOINT_SLICE, velocity_slice=VELOCITY_SLICE, engine=engine
+    )
 
 
 def run_episode(setup: LeRobotSetup, config, env, seed: int, use_force: bool = True, stop_on_success: bool = True):
@@ -139,6 +159,8 @@ def run_episode(setup: LeRobotSetup, config, env, seed: int, use_force: bool = T
         record.env_steps += 1
         record.success = record.success or step.success
         done = step.done or (stop_on_success and record.success)
+    if setup.engine_name is not None and setup.built is None:
+        setup.built = policy.built_engine  # exported and checked once per worker, not once per episode
     return record
 
 

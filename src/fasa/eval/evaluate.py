@@ -175,8 +175,9 @@ class EvalArgs:
             object.__setattr__(self, "base_steps", resolved.base_steps)
         if entry.name == "lerobot":
             if self.trace:
-                raise UsageError("--trace: a LeRobot policy runs eagerly (LeRobot's own modules)")
-            object.__setattr__(self, "trace", False)
+                raise UsageError("--trace: a LeRobot policy runs LeRobot's own modules, or --engine's")
+            # LeRobot's eager module, unless --engine puts the U-Net's calls on one of fasa's engines
+            object.__setattr__(self, "trace", False if self.engine in (None, "eager") else None)
         if entry.name == "python" and self.server is None:
             self._check_runs_as_is()
         if self.workers < 1 or self.threads < 1:
@@ -202,8 +203,8 @@ class EvalArgs:
         # --trace True is a compiled engine, --trace False the eager module: either may contradict --engine
         if self.engine is not None and self.trace is not None and self.trace == (self.engine == "eager"):
             raise UsageError(f"--trace {self.trace} and --engine {self.engine} disagree: give one of them")
-        if self.engine is not None and self.policy_format == "lerobot" and self.engine != "eager":
-            raise UsageError("--engine: a LeRobot policy runs eagerly (LeRobot's own modules)")
+        if self.policy_format == "lerobot" and self.device != "cpu":
+            raise UsageError(f"--device {self.device}: a LeRobot policy is evaluated on the CPU here")
 
     @property
     def engine_choice(self) -> str | None:

@@ -92,6 +92,8 @@ def init_worker(setup: WorkerSetup) -> None:
     entry = policy_format(setup.policy_format)
     loaded = entry.load(setup.policy, setup.sampler, setup.base_steps)
     if entry.run_episode is not None:  # a policy in its own episode loop (LeRobot's, with its processors)
+        if setup.engine not in (None, "eager"):
+            prepare_engine(loaded, setup.engine, setup.device, setup.policy)
         env = make_adapter(setup.task, obs_mode="state", max_episode_steps=setup.max_episode_steps)
         _WORKER.update(policy=None, foreign=(entry.run_episode, loaded), env=env)
         return
@@ -164,7 +166,10 @@ def run_job(job: dict) -> dict:
         record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
-    line["engine"] = policy_option(policy, "engine") if policy is not None else "eager"
+    if policy is not None:
+        line["engine"] = policy_option(policy, "engine")
+    else:  # a foreign loop's setup may say what computes its calls (LeRobot's: its use_engine)
+        line["engine"] = getattr((_WORKER.get("foreign") or (None, None))[1], "engine", None) or "eager"
     line["traced"] = line["engine"] == "traced"
     choices = getattr(policy, "engine_choices", None) if policy is not None else None
     if choices:  # auto: which engine each batch size ran on, as measured in this worker
