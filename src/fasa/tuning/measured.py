@@ -21,6 +21,10 @@ from pathlib import Path
 from fasa.tuning.replay import DEFAULT_ROOTS, sweep_answer, sweep_folders
 
 TUNE_ROOT = Path("results/tune")
+VALIDATION_ROOT = TUNE_ROOT / "validation"
+"""``fasa eval --schedule`` runs of a tuned schedule on seeds the search never saw (eval's, from 1000, for a search
+on tune's own seeds from 5000; from 5000 for the searches that ran from 1000): VALIDATION_ROOT/NAME for the tune
+folder results/tune/NAME."""
 BLOCK = "tune"
 """The docs page's generated block: ``<!-- fasa report tune: begin -->`` ... ``end -->``."""
 
@@ -38,6 +42,28 @@ def _statics(summary: dict) -> list[int]:
     return sorted(
         int(m[7:]) for m in summary["modes"] if m.startswith("static-") and m[7:].isdigit() and int(m[7:]) < k
     )
+
+
+def validation(name: str, root: Path = VALIDATION_ROOT) -> dict | None:
+    """The tuned schedule's paired difference to the baseline on unseen seeds, where such a run is committed."""
+    path = root / name / "summary.json"
+    if not path.is_file():
+        return None
+    summary = json.loads(path.read_text())
+    mode = next((m for m in summary["modes"] if m.startswith("schedule:")), None)
+    if mode is None:
+        return None
+    diff = summary["modes"][mode]["success_diff_vs_baseline"]
+    return {
+        "folder": str(path.parent),
+        "seeds": [summary["seed"], summary["seed"] + summary["episodes"] - 1],
+        "pairs": diff["pairs"],
+        "success_rate": summary["modes"][mode]["success_rate"],
+        "baseline_success_rate": summary["modes"]["baseline"]["success_rate"],
+        "paired_difference": diff["mean"],
+        "ci95": diff["ci95"],
+        "kept": diff["ci95"][0] >= -0.05,
+    }
 
 
 def row(schedule_path: Path, sweeps: list[Path]) -> dict:
@@ -84,6 +110,7 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
         "monotone": schedule.get("monotonicity", {}).get("monotone"),
         "monotonicity_pairs": schedule.get("monotonicity", {}).get("pairs_checked"),
         "sweeps": [str(folder) for folder, _ in matching],
+        "validation": validation(schedule_path.parent.name),
     }
     if not matching:
         return {**entry, "sweep_answer": None, "agreement": "no sweep"}
@@ -165,6 +192,8 @@ def table(result: dict) -> str:
             if c["pairs"]
         )
         check = "monotone" if r["monotone"] else "**not monotone**"
+        if r.get("validation"):
+            check += f". On unseen seeds {r['validation']['seeds'][0]}-{r['validation']['seeds'][1]}: {_checked(r)}"
         lines.append(
             f"- **{_label(r)}, {r['sampler']}-{r['base_steps']}**, seeds {r['seeds'][0]}-{r['seeds'][1]}, "
             f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of statics. "
@@ -182,19 +211,28 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _checked(r: dict) -> str:
+    v = r.get("validation")
+    if v is None:
+        return "not yet"
+    low, high = (100 * x for x in v["ci95"])
+    verdict = "kept" if v["kept"] else "**not kept**"
+    return f"{100 * v['paired_difference']:+.1f} [{low:+.1f}, {high:+.1f}] on {v['pairs']} pairs: {verdict}"
+
+
 def brief(result: dict) -> str:
     """The README's table: per tuned policy, the schedule to deploy and what it was measured to keep."""
     lines = [
         "| policy | fixed K | tuned schedule | step ratio | success, tuned (fixed K) | paired difference "
-        "[always-valid lower bound] | pairs | episodes spent |",
-        "|---|---|---|---|---|---|---|---|",
+        "[always-valid lower bound] | pairs | episodes spent | checked on unseen seeds: difference [95 % CI] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
             f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %) "
             f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] points | {r['pairs']} "
-            f"| {r['episodes']:,} |"
+            f"| {r['episodes']:,} | {_checked(r)} |"
         )
     lines += [
         "",
