@@ -95,7 +95,7 @@ def test_the_export_is_cached_by_weights_and_exporter(engine_cache, monkeypatch)
     assert changed != path and changed_fresh
     # another exporter (or this module's export changing): another key too
     key = weights_key(policy.denoiser, signature)
-    monkeypatch.setattr(engines, "EXPORT_VERSION", engines.EXPORT_VERSION + 1)
+    monkeypatch.setattr(engines.onnx, "EXPORT_VERSION", engines.EXPORT_VERSION + 1)  # where the key reads it
     assert weights_key(policy.denoiser, signature) != key
 
 
