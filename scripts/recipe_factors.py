@@ -46,28 +46,15 @@ RESULTS = Path("results/recipe")
 PAGE = Path("docs/recipe.md")
 WINDOWS = 60
 
-LEROBOT = {
-    "action_norm": "minmax",
-    "obs_norm": "minmax",
-    "batch_size": 64,
-    "grad_clip": 10.0,
-    "adam_betas": (0.95, 0.999),
-    "ema": False,
-    "step_embed_dim": 128,
-}
-"""LeRobot 0.4.4's Diffusion Policy choices that differ from the project's first recipe (read from
-results/lerobot/train/train_config.json and LeRobot's DiffusionConfig): the rest (U-Net widths,
-kernel, groups, horizons, DDPM 100 squaredcos epsilon with clipping, lr 1e-4, cosine with 500
-warm-up steps, weight decay 1e-6) is the same in both."""
-PROJECT = {
-    "action_norm": "none",
-    "obs_norm": "zscore",
-    "batch_size": 128,
-    "grad_clip": 0.0,
-    "adam_betas": (0.9, 0.999),
-    "ema": True,
-    "step_embed_dim": 64,
-}
+from fasa.policies.diffusion_policy.training_args import RECIPES  # noqa: E402  (torch-free)
+
+LEROBOT = RECIPES["lerobot"]
+"""LeRobot 0.4.4's Diffusion Policy choices that differ from the project's first recipe (`fasa train --recipe
+lerobot`, read from results/lerobot/train/train_config.json and LeRobot's DiffusionConfig): the rest (U-Net
+widths, kernel, groups, horizons, DDPM 100 squaredcos epsilon with clipping, lr 1e-4, cosine with 500 warm-up
+steps, weight decay 1e-6) is the same in both."""
+PROJECT = RECIPES["first"]
+"""The project's first recipe (`fasa train --recipe first`), which trained the shipped checkpoints."""
 FACTOR_GROUPS = {
     "act": ("action_norm",),
     "obs": ("obs_norm",),

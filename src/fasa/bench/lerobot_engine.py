@@ -23,6 +23,7 @@ from pathlib import Path
 import tyro
 
 from fasa.io import write_json_atomic
+from fasa.provenance import cpu_model
 
 DEFAULT_CONFIG = Path("results/lerobot/train/policy_files")
 
@@ -132,7 +133,7 @@ def measure(args: LeRobotEngineArgs) -> dict:
         "config": str(args.config),
         "rounds": args.rounds,
         "threads": args.threads,
-        "machine": {"cpu": _cpu(), "cores": os.cpu_count(), "python": platform.python_version()},
+        "machine": {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version()},
         "versions": {"torch": torch.__version__, "lerobot": lerobot.__version__, **_versions(args.engines)},
         "results": results,
     }
@@ -146,16 +147,6 @@ def _versions(engines: tuple[str, ...]) -> dict[str, str]:
         except ImportError:
             versions[name] = "missing"
     return versions
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main(argv: list[str] | None = None) -> dict:
