@@ -833,7 +833,7 @@ def saved_lerobot_policy(tmp_path_factory):
 
 def test_lerobot_eval_episode_runs_fasas_steps_with_paired_noise(saved_lerobot_policy):
     from fasa.adapters.lerobot_eval import load_policy, run_episode
-    from fasa.eval.modes import mode_config
+    from fasa.modes import mode_config
 
     setup = load_policy(saved_lerobot_policy, "ddim", 8)
     assert setup.policy.config.noise_scheduler_type == "DDIM" and setup.policy.diffusion.num_inference_steps == 8

@@ -11,7 +11,7 @@ import torch
 
 from fasa.config import FASAConfig
 from fasa.controller import Decision
-from fasa.eval.modes import mode_config
+from fasa.modes import mode_config
 from fasa.probe import probe_range, probe_steps, sample_probed
 from fasa.runtime import FASARuntime
 from fasa.sampling import FlowMatchingSampler, initial_noise

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fasa.errors import UsageError
-from fasa.eval.modes import mode_config, parse_mode, static_config
+from fasa.modes import mode_config, parse_mode, static_config
 from fasa.paths import find_policy
 from fasa.tuning.schedule import folder_sha256, module_sha256, read_schedule, tensors_sha256
 

@@ -10,8 +10,8 @@ import pytest
 import tyro
 
 from fasa.errors import UsageError
-from fasa.eval.modes import parse_mode
 from fasa.eval.sweep import SweepArgs, load_experiment, parse_overrides, plan, sweep
+from fasa.modes import parse_mode
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = sorted((ROOT / "experiments").glob("*.toml"))

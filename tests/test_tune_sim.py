@@ -10,7 +10,7 @@ import json
 import pytest
 
 from fasa.cli import main
-from fasa.eval.modes import static_config
+from fasa.modes import static_config
 from fasa.paths import find_policy
 from fasa.tuning.schedule import folder_sha256, read_schedule
 

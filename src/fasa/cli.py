@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import tyro
 
 from fasa.errors import UsageError
-from fasa.eval.modes import check_modes, mode_config, parse_mode
+from fasa.modes import check_modes, mode_config, parse_mode
 
 if TYPE_CHECKING:
     from fasa.tuning.schedule import Schedule
@@ -292,7 +292,7 @@ def bench_plan(args: BenchArgs, policy: Path, committed: Path | None = None) -> 
     and K it was tuned on; where the committed one is missing, or tuned on another sampler, K or weights than the
     run's, the knee sweeps' modes (:func:`bench_modes`) with one line saying why. A --schedule given is checked
     by `fasa eval` (a one-line refusal), never replaced."""
-    from fasa.eval.modes import SCHEDULE_PREFIX
+    from fasa.modes import SCHEDULE_PREFIX
     from fasa.policies.loading import resolve
     from fasa.tuning.schedule import folder_sha256, read_schedule
 

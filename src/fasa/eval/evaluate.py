@@ -19,9 +19,9 @@ import numpy as np
 
 from fasa.config import FASAConfig
 from fasa.errors import UsageError
-from fasa.eval.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
 from fasa.eval.results import SUMMARY_FILE, RunFolder, open_run
 from fasa.eval.summary import format_summary, summarize
+from fasa.modes import check_modes, help_text, mode_config, parse_mode, runnable_configs
 from fasa.policies.diffusion_policy.configuration import SAMPLERS
 from fasa.policies.formats import FORMATS, policy_format
 from fasa.policies.loading import resolve
@@ -140,7 +140,7 @@ class EvalArgs:
         from fasa.tuning.schedule import read_schedule
 
         if self.schedule is not None:  # the tuned schedule is one more mode, on its own sampler and K by default
-            from fasa.eval.modes import SCHEDULE_PREFIX
+            from fasa.modes import SCHEDULE_PREFIX
 
             read_schedule(self.schedule)
             if f"{SCHEDULE_PREFIX}{self.schedule}" not in self.modes:
@@ -379,7 +379,7 @@ def evaluate(args: EvalArgs) -> dict:
     if args.server is not None:
         return _evaluate_through_server(args)
     meta, timesteps = _load_policy_meta(args)
-    from fasa.eval.modes import check_schedule_modes
+    from fasa.modes import check_schedule_modes
 
     check_schedule_modes(args.modes, args.sampler, args.base_steps, args.policy_dir, args.force)
     runnable_configs(args.modes, args.base_steps, meta.get("fasa_stats"), timesteps)  # before a run folder exists

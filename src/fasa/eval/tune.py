@@ -144,7 +144,7 @@ class TuneArgs:
         )
 
     def _resolve_candidates(self, probe) -> tuple[str, ...]:
-        from fasa.eval.modes import is_adaptive, parse_mode
+        from fasa.modes import is_adaptive, parse_mode
 
         k = probe.base_steps
         names = self.candidates
@@ -211,7 +211,7 @@ def _stats(folder: Path) -> dict | None:
 
 
 def _plan(args: TuneArgs):
-    from fasa.eval.modes import parse_mode
+    from fasa.modes import parse_mode
     from fasa.tuning.sequential import Plan
 
     statics = tuple(sorted(parse_mode(c).steps for c in args.candidates if parse_mode(c).kind == "static"))
@@ -231,9 +231,9 @@ def _plan(args: TuneArgs):
 def tune(args: TuneArgs) -> dict:
     """Run (or resume) the search; writes schedule.json, summary.json and tune.png, returns the schedule."""
     from fasa.eval.evaluate import _load_policy_meta
-    from fasa.eval.modes import runnable_configs
     from fasa.eval.results import open_run
     from fasa.io import weights_digest
+    from fasa.modes import runnable_configs
 
     ev = args.eval_args()
     meta, timesteps = _load_policy_meta(ev)
@@ -272,9 +272,9 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     from tqdm import tqdm
 
     from fasa.eval.backends import make_backend
-    from fasa.eval.modes import mode_config, parse_mode
     from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
+    from fasa.modes import mode_config, parse_mode
     from fasa.tuning.schedule import SCHEDULE_FILE
     from fasa.tuning.sequential import Search, resume
 
@@ -444,7 +444,7 @@ def latency(lines: list[dict], answer: str, overall: float) -> tuple[float, int,
 
 
 def _baseline_config(base_steps: int) -> dict:
-    from fasa.eval.modes import mode_config
+    from fasa.modes import mode_config
 
     return mode_config("baseline", base_steps, None).to_dict()
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import tyro
 
 from fasa.errors import UsageError
-from fasa.eval.modes import parse_mode
+from fasa.modes import parse_mode
 from fasa.reporting.pages import check_block
 
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from fasa.errors import UsageError
-from fasa.eval.modes import is_adaptive
 from fasa.eval.results import SUMMARY_FILE, count_lines, load_run
+from fasa.modes import is_adaptive
 from fasa.reporting.args import ReportArgs
 from fasa.reporting.knee import KEPT_SUCCESS_FLOOR
 from fasa.reporting.labels import run_label, run_names

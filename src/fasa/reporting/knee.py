@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fasa.eval.modes import is_adaptive, parse_mode
+from fasa.modes import is_adaptive, parse_mode
 
 KEPT_SUCCESS_FLOOR = -0.05
 """A schedule keeps the baseline's success when the lower 95 % bound of its paired difference

@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 from fasa.errors import UsageError
-from fasa.eval.modes import parse_mode
+from fasa.modes import parse_mode
 
 PAPER_ROWS_FILE = "paper_rows.json"
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fasa.eval.modes import is_adaptive, parse_mode
+from fasa.modes import is_adaptive, parse_mode
 from fasa.reporting.labels import run_label
 
 

@@ -7,8 +7,8 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from fasa.eval.modes import is_adaptive, parse_mode
 from fasa.eval.summary import outcome, paired_between
+from fasa.modes import is_adaptive, parse_mode
 from fasa.reporting.knee import KEPT_SUCCESS_FLOOR, fastest_kept, schedule_steps, static_curve_at
 from fasa.reporting.labels import pct, run_label, times
 from fasa.reporting.paper import PaperRow, paper_rows

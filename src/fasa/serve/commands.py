@@ -110,7 +110,7 @@ class ServeArgs:
         check_options(self.engine, self.device)
         if self.engine not in (None, "eager") and not self.trace:
             raise UsageError(f"--no-trace and --engine {self.engine} disagree: give one of them")
-        from fasa.eval.modes import check_schedule_modes, parse_mode
+        from fasa.modes import check_schedule_modes, parse_mode
         from fasa.policies.loading import resolve
         from fasa.tuning.schedule import read_schedule
 
@@ -410,7 +410,7 @@ class LoadtestArgs:
                 raise UsageError("--serve needs --policy (the checkpoint to serve)")
             if not self.serve_timeout > 0:
                 raise UsageError(f"--serve-timeout must be > 0 seconds, got {self.serve_timeout}")
-            from fasa.eval.modes import parse_mode
+            from fasa.modes import parse_mode
             from fasa.sampling.options import check_options
 
             if self.mode is not None:

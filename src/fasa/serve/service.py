@@ -367,7 +367,7 @@ def load_service(
     FASAPolicy. User mistakes are UsageErrors.
     """
     from fasa.errors import UsageError
-    from fasa.eval.modes import parse_mode
+    from fasa.modes import parse_mode
 
     entry = _serve_format(policy_format)
     if parse_mode(mode).kind == "static-match":
@@ -409,8 +409,8 @@ def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, 
     """The project's checkpoint folder: (policy, config, name, weights)."""
     from pathlib import Path
 
-    from fasa.eval.modes import runnable_configs
     from fasa.io import read_json_object, weights_digest
+    from fasa.modes import runnable_configs
     from fasa.paths import require_policy
     from fasa.policies.formats import check_sampler, policy_config
 
@@ -429,7 +429,7 @@ def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, 
 def _load_python(spec: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
     """A user's FASAPolicy from its factory: (policy, config, name, weights). ``trace`` asks for its use_engine's
     traced engine where it has one (a policy without runs as it is)."""
-    from fasa.eval.modes import runnable_configs
+    from fasa.modes import runnable_configs
     from fasa.runtime import policy_option
 
     policy = _serve_format("python").load(spec, sampler, base_steps)

@@ -15,7 +15,7 @@ from fasa.errors import UsageError
 from fasa.eval.calibrate.measure import RecordedEpisode, executed_actions, load_recorded, measure
 from fasa.eval.calibrate.recommend import SAFE_TOLERANCE, _keep_k, _quantiles, candidate_table, recommend, safe_end
 from fasa.eval.calibrate.report import format_table, plot_calibration
-from fasa.eval.modes import parse_mode
+from fasa.modes import parse_mode
 from fasa.policies.formats import policy_format
 from fasa.policies.loading import resolve
 from fasa.runtime import policy_option
@@ -244,7 +244,7 @@ def _check_episodes(args: CalibrateArgs, policy, episodes: list[RecordedEpisode]
 
 
 def _configs(args: CalibrateArgs, policy) -> dict:
-    from fasa.eval.modes import runnable_configs
+    from fasa.modes import runnable_configs
 
     stats = policy_option(policy, "fasa_stats")
     timesteps = getattr(getattr(policy, "config", None), "num_train_timesteps", None)  # a fasa checkpoint's bound

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from fasa.errors import UsageError
-from fasa.eval.modes import is_adaptive
+from fasa.modes import is_adaptive
 from fasa.runtime import policy_option
 
 # -- recorded episodes --------------------------------------------------------------------

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from fasa.eval.calibrate.measure import Measurement
-from fasa.eval.modes import is_adaptive
+from fasa.modes import is_adaptive
 
 BOOTSTRAP_RESAMPLES = 2000
 SAFE_TOLERANCE = 0.2

@@ -3,7 +3,7 @@
 import pytest
 
 from fasa.errors import UsageError
-from fasa.eval.modes import REGISTRY, check_modes, help_text, is_adaptive, mode_config, parse_mode
+from fasa.modes import REGISTRY, check_modes, help_text, is_adaptive, mode_config, parse_mode
 
 STATS = {"motion_median": 2.0, "motion_std": 0.5}
 

@@ -1,7 +1,8 @@
 """The one registry of evaluation modes: a mode's name, what it means and how its config is built.
 
-`fasa eval --modes`, `fasa bench`, `fasa report` and `--help` all read this table; a new
-mode is one new entry. Three kinds of names:
+`fasa eval --modes`, `fasa serve --mode`, `fasa bench`, `fasa report` and `--help` all read this
+table, so it lives below all of them rather than in the evaluation harness; a new mode is one new entry.
+Three kinds of names:
 
 - a fixed name (``baseline``, ``fasa``, ...): a controller configuration built from the
   policy's K and, for some, the MotionIndex statistics of its demonstrations;
