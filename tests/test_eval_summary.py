@@ -1,4 +1,4 @@
-"""`summarize()` against numbers computed by hand, and the edge cases of `fasa.eval.stats`.
+"""`summarize()` against numbers computed by hand, and the edge cases of `fasa.stats`.
 
 The hand-made run has 3 modes x 4 episodes whose episodes make different numbers of requests, so
 that pooling the requests (what a summary does) and averaging per-episode means give different
@@ -9,8 +9,8 @@ import math
 
 import pytest
 
-from fasa.eval.stats import paired_difference, wilson_interval
 from fasa.eval.summary import summarize
+from fasa.stats import paired_difference, wilson_interval
 
 Z = 1.959963984540054
 
@@ -210,7 +210,7 @@ def test_summary_does_not_depend_on_the_order_of_the_lines():
     assert summarize(shuffled(BASELINE + FASA + STATIC), RUN) == summarize(BASELINE + FASA + STATIC, RUN)
 
 
-# fasa.eval.stats edge cases that tests/test_eval_stats.py does not cover
+# fasa.stats edge cases that tests/test_stats.py does not cover
 
 
 def test_wilson_interval_of_no_trials_is_everything():

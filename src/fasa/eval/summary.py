@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fasa.eval.stats import paired_difference, wilson_interval
+from fasa.stats import paired_difference, wilson_interval
 
 
 def _median_or_none(values: list[float]) -> float | None:

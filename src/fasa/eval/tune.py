@@ -466,7 +466,7 @@ def plot(schedule: dict, summary: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fasa.eval.stats import wilson_interval
+    from fasa.stats import wilson_interval
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10.5, 4.2))
     margin = schedule["evidence"]["margin_points"]

@@ -19,7 +19,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from fasa.eval.stats import wilson_interval
+from fasa.stats import wilson_interval
 from fasa.tuning.sequential import Plan, run_search
 
 K = 16

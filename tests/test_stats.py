@@ -1,6 +1,6 @@
 import pytest
 
-from fasa.eval.stats import paired_difference, wilson_interval
+from fasa.stats import paired_difference, wilson_interval
 
 
 def test_wilson_interval_known_values():

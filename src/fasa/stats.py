@@ -1,4 +1,5 @@
-"""Small statistics for evaluation summaries (pure numpy)."""
+"""Small statistics (pure numpy): the evaluation summaries and the tuner's simulation both read them, so they
+live below both rather than in the evaluation harness."""
 
 from __future__ import annotations
 
