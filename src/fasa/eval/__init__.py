@@ -1,7 +1,7 @@
-"""Evaluation in the simulator: named modes, paired episodes, summaries and reports.
+"""Evaluation in the simulator: paired episodes, summaries and reports.
 
-``modes`` is the one registry of evaluation modes; ``rollout`` runs one episode; ``runner``
-spreads episodes over worker processes; ``results`` owns a run folder's files; ``summary``
-and ``stats`` turn episodes into numbers; ``report`` into tables and plots; ``evaluate``
-is `fasa eval`.
+``rollout`` runs one episode; ``runner`` spreads episodes over worker processes; ``results`` owns a run folder's
+files; ``summary`` turns episodes into numbers (with :mod:`fasa.stats`); ``report`` into tables and plots;
+``evaluate`` is `fasa eval`, ``tune`` `fasa tune`, ``calibrate`` `fasa calibrate`. The modes it runs are
+:mod:`fasa.modes`, which the server shares.
 """

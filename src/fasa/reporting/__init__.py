@@ -8,5 +8,6 @@ generated documentation blocks.
 - ``plots``: the PNG figures;
 - ``paper``: the paper's printed rows, read from ``paper_rows.json``;
 - ``pages``: the marker blocks of the README and the docs pages that the report fills;
-- ``labels``: the names and number formats the others share.
+- ``labels``: the names and number formats the others share;
+- ``tuned``: every committed `fasa tune` run beside the committed sweep of the same policy (the tune tables).
 """

@@ -1,4 +1,4 @@
-"""The table of committed tune runs against their sweeps (fasa.tuning.measured), on the committed files."""
+"""The table of committed tune runs against their sweeps (fasa.reporting.tuned), on the committed files."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from fasa.tuning.measured import BLOCK, brief, measure, table
+from fasa.reporting.tuned import BLOCK, brief, measure, table
 from fasa.tuning.replay import sweep_answer
 
 ROOT = Path(__file__).resolve().parents[1]
