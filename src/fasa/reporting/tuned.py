@@ -216,7 +216,8 @@ def _checked(r: dict) -> str:
     if v is None:
         return "not yet"
     low, high = (100 * x for x in v["ci95"])
-    verdict = "kept" if v["kept"] else "**not kept**"
+    # kept as fasa eval means it; below the margin with the whole interval; else these pairs cannot tell
+    verdict = "kept" if v["kept"] else "**loses more than 5 points**" if high < -5 else "**not confirmed**"
     return f"{100 * v['paired_difference']:+.1f} [{low:+.1f}, {high:+.1f}] on {v['pairs']} pairs: {verdict}"
 
 
