@@ -252,7 +252,8 @@ def test_diffusion_unet_through_an_engine_gives_lerobots_actions(engine, schedul
     assert no_hooks_left(source.diffusion, "_prepare_global_conditioning", "conditional_sample")
 
 
-def state_only_policy(seed=0):
+def state_only_policy(seed=0, scheduler="DDIM", steps=10):
+    """A DiffusionPolicy without a camera: the environment state beside the robot state."""
     torch.manual_seed(seed)
     config = DiffusionConfig(
         input_features={
@@ -265,8 +266,8 @@ def state_only_policy(seed=0):
         n_action_steps=N_ACTION_STEPS,
         down_dims=(16, 32),
         diffusion_step_embed_dim=16,
-        noise_scheduler_type="DDIM",
-        num_inference_steps=10,
+        noise_scheduler_type=scheduler,
+        num_inference_steps=steps,
     )
     return DiffusionPolicy(config).eval()
 
@@ -352,22 +353,7 @@ def test_diffusion_nan_chunk_is_resampled_at_max_steps_from_the_same_noise():
 
 
 def test_diffusion_without_images_uses_the_environment_state():
-    torch.manual_seed(0)
-    config = DiffusionConfig(
-        input_features={
-            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(6,)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
-        horizon=8,
-        n_obs_steps=2,
-        n_action_steps=N_ACTION_STEPS,
-        down_dims=(16, 32),
-        diffusion_step_embed_dim=16,
-        noise_scheduler_type="DDPM",
-        num_inference_steps=20,
-    )
-    policy = DiffusionPolicy(config).eval()
+    policy = state_only_policy(scheduler="DDPM", steps=20)
     fasa = FASALeRobotPolicy(policy, velocity_slice=slice(2, 4), joint_slice=[0, 1])
     unet = Counter(policy.diffusion.unet)
     env = [torch.randn(1, 6) for _ in range(2)]
