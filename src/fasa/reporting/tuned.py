@@ -167,20 +167,16 @@ def table(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
-        sweep = (
-            f"{r['sweep_answer']} (N {', '.join(map(str, r['sweep_statics']))}; {r['sweep_pairs']} pairs)"
-            if r.get("sweep_answer")
-            else "none"
-        )
+        if r.get("sweep_answer"):  # the sweep's answer, the N it tested, its cost and tune's share of it
+            statics = ", ".join(map(str, r["sweep_statics"]))
+            sweep = f"{r['sweep_answer']} (N {statics}; {r['sweep_pairs']} pairs) | {r['sweep_episodes']:,} "
+            sweep += f"| {r['episodes_ratio']:.2f}"
+        else:
+            sweep = "none | - | -"
         lines.append(
             f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
             f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %), {r['pairs']} "
             f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] | {r['episodes']:,} | {sweep} "
-            f"| {r.get('sweep_episodes', 0):,} | {r['episodes_ratio']:.2f} | {r['agreement']} |"
-            if r.get("sweep_answer")
-            else f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
-            f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %), {r['pairs']} "
-            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] | {r['episodes']:,} | none | - | - "
             f"| {r['agreement']} |"
         )
     lines.append("")
