@@ -388,8 +388,9 @@ def test_a_handshake_flood_holds_a_bounded_number_of_sockets_and_a_robot_gets_in
     with ServerThread(PolicyServer(service, max_connections=4)) as thread:
         raws = [socket.create_connection(("127.0.0.1", thread.port), timeout=TIMEOUT) for _ in range(flood)]
         # what the server holds of the flood (before: all 40, each for websockets' 10 s open timeout)
-        assert _wait_for(lambda: len(thread.server._connections) == 4, timeout=5)
-        assert thread.server.dropped_handshakes == flood - 4
+        # both at once: the first four accepted also read as four held before the rest of the flood arrives
+        held = lambda: len(thread.server._connections) == 4 and thread.server.dropped_handshakes == flood - 4  # noqa: E731
+        assert _wait_for(held, timeout=5), (len(thread.server._connections), thread.server.dropped_handshakes)
         dropped = 0
         for raw in raws:
             raw.settimeout(0.05)
