@@ -1,5 +1,5 @@
-"""Small statistics (pure numpy): the evaluation summaries and the tuner's simulation both read them, so they
-live below both rather than in the evaluation harness."""
+"""Small statistics (pure numpy): the evaluation summaries, the report's tables and the tuner's simulation all
+read them, so they live below all three rather than in the evaluation harness."""
 
 from __future__ import annotations
 
@@ -38,3 +38,19 @@ def paired_difference(a: list[bool], b: list[bool], z: float = Z95) -> dict:
         return {"mean": mean, "ci95": [-1.0, 1.0], "pairs": 1}
     half = z * d.std(ddof=1) / math.sqrt(len(d))
     return {"mean": mean, "ci95": [max(-1.0, mean - half), min(1.0, mean + half)], "pairs": len(d)}
+
+
+def paired_between(lines: list[dict], a: str, b: str) -> dict:
+    """Mode ``a``'s successes minus mode ``b``'s on the episodes both ran (a paired difference).
+
+    ``lines``: episode lines (``mode``, ``episode``, ``success``), as episodes.jsonl holds them.
+    """
+    won = {mode: {x["episode"]: x["success"] for x in lines if x["mode"] == mode} for mode in (a, b)}
+    common = sorted(set(won[a]) & set(won[b]))
+    return paired_difference([won[a][i] for i in common], [won[b][i] for i in common])
+
+
+def outcome(diff: dict) -> str:
+    """``beats``, ``loses`` or ``ties`` (an interval that holds zero: no difference the run resolves)."""
+    lo, hi = diff["ci95"]
+    return "beats" if lo > 0 else "loses" if hi < 0 else "ties"

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fasa.stats import paired_difference, wilson_interval
+from fasa.stats import paired_between, wilson_interval
 
 
 def _median_or_none(values: list[float]) -> float | None:
@@ -18,19 +18,6 @@ def _median_or_none(values: list[float]) -> float | None:
 def _pooled(episodes: list[dict], key: str) -> np.ndarray:
     """One key's per-request values of every episode, pooled (requests, not episodes, are the unit)."""
     return np.array([x for e in episodes for x in e[key]], dtype=float)
-
-
-def paired_between(lines: list[dict], a: str, b: str) -> dict:
-    """Mode ``a``'s successes minus mode ``b``'s on the episodes both ran (a paired difference)."""
-    won = {mode: {x["episode"]: x["success"] for x in lines if x["mode"] == mode} for mode in (a, b)}
-    common = sorted(set(won[a]) & set(won[b]))
-    return paired_difference([won[a][i] for i in common], [won[b][i] for i in common])
-
-
-def outcome(diff: dict) -> str:
-    """``beats``, ``loses`` or ``ties`` (an interval that holds zero: no difference the run resolves)."""
-    lo, hi = diff["ci95"]
-    return "beats" if lo > 0 else "loses" if hi < 0 else "ties"
 
 
 def summarize(lines: list[dict], run: dict) -> dict:
@@ -105,4 +92,4 @@ def format_summary(summary: dict) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["format_summary", "outcome", "paired_between", "summarize"]
+__all__ = ["format_summary", "summarize"]

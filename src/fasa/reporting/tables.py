@@ -7,11 +7,11 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from fasa.eval.summary import outcome, paired_between
 from fasa.modes import is_adaptive, parse_mode
 from fasa.reporting.knee import KEPT_SUCCESS_FLOOR, fastest_kept, schedule_steps, static_curve_at
 from fasa.reporting.labels import pct, run_label, times
 from fasa.reporting.paper import PaperRow, paper_rows
+from fasa.stats import outcome, paired_between
 
 
 def main_table(summaries: list[dict], mode: str = "fasa") -> str:
