@@ -154,7 +154,7 @@ def test_the_summaries_the_experiments_end_in_are_the_committed_ones(tmp_path):
     """The summary step recomputes each committed summary.json from its reports (copied: results stay as they are)."""
     import shutil
 
-    from fasa.serve.loadtest import summarize_results
+    from fasa.serve.loadtest.summary import summarize_results
 
     for root in ("results/serve", "results/engines/serve"):
         copy = tmp_path / root
@@ -182,7 +182,7 @@ def children() -> set[int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_a_server_not_ready_in_time_is_stopped_and_named_with_its_log(tmp_path):
-    from fasa.serve.loadtest import start_server
+    from fasa.serve.loadtest.launch import start_server
 
     before = children()
     with pytest.raises(UsageError, match=r"^fasa serve was not ready after 0\.5 s \(.*serve\.log: "):
