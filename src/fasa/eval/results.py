@@ -1,6 +1,7 @@
 """A run folder's files: ``run.json`` (what was asked, with what code, on what machine),
 ``episodes.jsonl`` (one line per finished episode, appended as it finishes) and
-``summary.json`` (written once the run is complete). JSON files are written atomically."""
+``summary.json`` (written once the run is complete). JSON files are written atomically. Reading finished
+runs needs none of this: :mod:`fasa.results_io`."""
 
 from __future__ import annotations
 
@@ -15,10 +16,16 @@ from fasa.errors import UsageError
 from fasa.eval.rollout import ROLLOUT_VERSION
 from fasa.io import drop_torn_tail, read_json_lines, write_json_atomic
 from fasa.provenance import provenance
+from fasa.results_io import (
+    ENGINE_KEY,
+    EPISODES_FILE,
+    RUN_FILE,
+    SUMMARY_FILE,
+    count_lines,
+    load_run,
+    recorded_engine,
+)
 
-EPISODES_FILE = "episodes.jsonl"
-SUMMARY_FILE = "summary.json"
-RUN_FILE = "run.json"
 LOCK_FILE = ".writer.lock"
 """Held (flock) by the one process writing a run folder: two writers would append every episode twice."""
 
@@ -41,7 +48,7 @@ REQUEST_KEYS = (
 class RunFolder:
     path: Path
     run: dict
-    """run.json as written (the request, the U-Net form, the rollout version, provenance)."""
+    """run.json as written (the request, the denoiser's engine, the rollout version, provenance)."""
     lines: list[dict]
     """The episodes finished so far."""
     lock: IO | None = field(default=None, repr=False)
@@ -130,18 +137,18 @@ def _open_locked(
                     f"{path} was made with rollout {rollout}; this fasa rolls out with version {ROLLOUT_VERSION} "
                     "and resuming would mix the two (choose another --out)"
                 )
-            unet = run.get("unet", "eager")  # runs from before the option ran eagerly
+            ran_on = recorded_engine(run, "eager")  # runs from before the option ran eagerly
             engine = ("traced" if trace else "eager") if isinstance(trace, bool) else trace
-            if engine is not None and engine != unet:
+            if engine is not None and engine != ran_on:
                 raise UsageError(
-                    f"{path} was measured with the U-Net {unet}; resuming it "
+                    f"{path} was measured with the U-Net {ran_on}; resuming it "
                     f"{engine} would mix latencies (leave --trace and --engine out to resume)"
                 )
         resuming = not (path / SUMMARY_FILE).exists()
     else:
         engine = ("traced" if trace else "eager") if isinstance(trace, bool) else trace
-        # "unet": the engine that computes the denoiser calls (a name kept from when it was the U-Net's form)
-        run = {**request, "unet": engine or "traced", "rollout": ROLLOUT_VERSION}
+        # what computes the denoiser calls; a folder written before the rename keeps its "unet" as it was
+        run = {**request, ENGINE_KEY: engine or "traced", "rollout": ROLLOUT_VERSION}
         if weights is not None:
             run["weights"] = weights
         run |= provenance()
@@ -154,22 +161,6 @@ def _open_locked(
         run = {**run, "resumes": [*run.get("resumes", []), provenance()]}
         write_json_atomic(run_path, run)
     return RunFolder(path, run, lines, lock)
-
-
-def load_run(folder: Path) -> tuple[dict, list[dict]]:
-    """A finished run's summary and episodes (for the report and the tests)."""
-    folder = Path(folder)
-    summary_path = folder / SUMMARY_FILE
-    if not summary_path.exists():
-        raise UsageError(f"{folder}: no {SUMMARY_FILE} (is the evaluation finished?)")
-    lines, torn = read_json_lines(folder / EPISODES_FILE)
-    if torn:
-        raise UsageError(f"{folder / EPISODES_FILE}: the last line is torn, but the run has a summary")
-    return json.loads(summary_path.read_text()), lines
-
-
-def count_lines(folder: Path) -> int:
-    return len(read_json_lines(Path(folder) / EPISODES_FILE)[0])
 
 
 __all__ = [

@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from fasa.errors import UsageError
-from fasa.eval.results import SUMMARY_FILE, count_lines, load_run
 from fasa.modes import is_adaptive
 from fasa.reporting.args import ReportArgs
 from fasa.reporting.knee import KEPT_SUCCESS_FLOOR
@@ -30,6 +29,7 @@ from fasa.reporting.tables import (
     static_table,
     static_verdicts,
 )
+from fasa.results_io import SUMMARY_FILE, count_lines, load_run
 
 
 def _headline(runs: list[tuple[dict, list[dict]]], names: list[str], unfinished: list[Path], mode: str) -> list[str]:

@@ -53,7 +53,7 @@ def sweep_answer(summary: dict, margin: float = 0.05, statics_only: bool = True)
 
 def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int = 10, max_episodes: int = 3000):
     """The search's answer on one sweep, beside the sweep's own."""
-    from fasa.eval.results import load_run
+    from fasa.results_io import load_run
     from fasa.tuning.sequential import Plan, run_search
 
     summary, lines = load_run(folder)
