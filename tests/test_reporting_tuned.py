@@ -61,3 +61,12 @@ def test_the_readme_block_is_the_brief_table_of_the_committed_runs(result):
     begin, end = markers(BLOCK)
     readme = (ROOT / "README.md").read_text()
     assert readme.split(begin)[1].split(end)[0].strip() == brief(result).strip()
+
+
+def test_every_row_names_the_engine_its_run_json_records_under_either_name(result):
+    named = []
+    for r in result["rows"]:
+        run = json.loads((ROOT / r["folder"] / "run.json").read_text())
+        assert r["engine"] == run.get("engine", run.get("unet"))
+        named.append(r["engine"])
+    assert all(named)  # every committed tune run names its engine (the older ones as "unet")

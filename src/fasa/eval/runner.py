@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from fasa.config import FASAConfig
+from fasa.results_io import recorded_engine
 
 ROUNDED_KEYS = (
     "latency_ms",
@@ -56,7 +57,7 @@ class WorkerSetup:
 def worker_setup(args: Any, run: dict) -> WorkerSetup:
     """What every worker of an eval-like run (``fasa eval``, ``fasa tune``) loads: ``args`` is the run's
     EvalArgs, ``run`` its run.json, whose recorded engine wins so that a resumed run keeps its engine."""
-    engine = run.get("unet", "eager")
+    engine = recorded_engine(run, "eager")  # runs from before the option ran eagerly
     return WorkerSetup(
         policy=str(args.policy_dir),
         sampler=args.sampler,

@@ -18,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from fasa.results_io import RUN_FILE, recorded_engine
 from fasa.tuning.replay import DEFAULT_ROOTS, sweep_answer, sweep_folders
 
 TUNE_ROOT = Path("results/tune")
@@ -88,7 +89,7 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
         "policy": policy,
         "sampler": sampler,
         "base_steps": k,
-        "engine": json.loads((schedule_path.parent / "run.json").read_text()).get("unet"),
+        "engine": recorded_engine(json.loads((schedule_path.parent / RUN_FILE).read_text())),
         "answer": schedule["mode"],
         "mean_calls": evidence["mean_calls"],
         "step_ratio": evidence["step_ratio"],

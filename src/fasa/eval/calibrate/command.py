@@ -284,7 +284,7 @@ def calibrate(args: CalibrateArgs) -> dict:
         "policy": str(args.policy_dir),
         "sampler": args.sampler,
         "base_steps": args.base_steps,
-        "unet": policy_option(policy, "engine"),
+        "engine": policy_option(policy, "engine"),
         "obs_horizon": policy_option(policy, "obs_horizon"),
         "act_horizon": executed_actions(policy, episodes),
         "demos": {
