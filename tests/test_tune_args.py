@@ -6,7 +6,7 @@ import pytest
 
 from fasa.cli import main
 from fasa.errors import UsageError
-from fasa.eval.tune import TuneArgs, default_adaptive
+from fasa.eval.tune_args import TuneArgs, default_adaptive
 from fasa.paths import find_policy
 
 PICK = find_policy("PickCube-v1")
