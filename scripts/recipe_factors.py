@@ -306,7 +306,61 @@ def table() -> str:
                 for path in REFERENCES.values()
             ]
             lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    lines += retrain_table()
     return "\n".join(lines) + "\n"
+
+
+RETRAIN = RESULTS / "retrain"
+RETRAIN_TARGETS = {"PickCube-v1": 0.90, "PushCube-v1": 0.90, "StackCube-v1": 0.80}
+"""#23's targets at each policy's own sampler (the U-Net's DDPM K = 100), seeds 1000-1099."""
+
+
+def _success(summary: Path) -> str:
+    base = json.loads(summary.read_text())["modes"]["baseline"]
+    low, high = base["success_ci95"]
+    return f"{base['success_rate']:.0%} [{low:.0%}, {high:.0%}] ({base['episodes']})"
+
+
+def retrain_table() -> list[str]:
+    """The U-Nets retrained with `fasa train`'s default recipe (`fasa sweep experiments/retrain.toml`), each beside
+    its target and the shipped first-recipe checkpoint of the same task."""
+    rows = []
+    for task, target in RETRAIN_TARGETS.items():
+        own, ddim = RETRAIN / f"{task}-ddpm-100" / "summary.json", RETRAIN / f"{task}-ddim-16" / "summary.json"
+        manifest = Path("checkpoints/retrain") / task / "manifest.json"
+        if not own.exists():
+            continue
+        base = json.loads(own.read_text())["modes"]["baseline"]
+        met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
+        shipped = Path("results/baseline") / f"{task}-ddpm-100" / "summary.json"
+        knee = Path("results/knee") / f"{task}-ddim-16" / "episodes.jsonl"
+        versus = (
+            paired_difference(RETRAIN / f"{task}-ddim-16" / "episodes.jsonl", knee)
+            if ddim.exists() and knee.exists()
+            else "-"
+        )
+        minutes = json.loads(manifest.read_text())["train_wall_time_min"] if manifest.exists() else "-"
+        rows.append(
+            f"| {task} | {_success(own)} | {target:.0%}: {met} | {_success(shipped) if shipped.exists() else '-'} | "
+            f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {minutes} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        "## The state U-Nets retrained with the default recipe",
+        "",
+        "`fasa sweep experiments/retrain.toml`: `fasa train --recipe lerobot` (the default) on the same 100 "
+        "demonstrations per task, staged by `fasa ship` in `checkpoints/retrain/TASK` and measured on seeds from "
+        f"{SEED}. The shipped first-recipe baselines at DDPM K = 100 were measured with rollout 1 (one env reused "
+        "across resets), so they are not paired with the new ones; at DDIM K = 16 the difference is paired by seed "
+        "with the shipped U-Net's knee baseline (rollout 2), in points with a 95 % interval.",
+        "",
+        "| task | retrained, DDPM 100 | target | shipped, DDPM 100 (rollout 1) | retrained, DDIM 16 "
+        "| retrained - shipped, DDIM 16 (paired) | train min (1 core) |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 REFERENCES = {
