@@ -38,6 +38,7 @@ def api_key_or_env(given: str | None) -> str | None:
         return given
     return os.environ.get(API_KEY_VARIABLE) or None
 
+
 # websockets 17 deprecates holding a connection outside a with-block unless legacy=True says so; older
 # versions hold it that way without the flag (and refuse it)
 _LEGACY = {"legacy": True} if "legacy" in inspect.signature(websockets.sync.client.connect).parameters else {}
@@ -131,8 +132,8 @@ class RemoteRuntime:
 
     ``act(observation, force, generator)`` sends ``generator.initial_seed()`` as the request's
     seed: ``run_episode`` makes a fresh ``torch.Generator().manual_seed(request_seed(...))`` per
-    request, so the server draws the same noise. The first request after :meth:`reset` carries
-    ``reset: True``.
+    request (:func:`fasa.episodes.request_seed`), so the server draws the same noise. The first request
+    after :meth:`reset` carries ``reset: True``.
     """
 
     def __init__(self, client: WebsocketClientPolicy) -> None:
