@@ -6,6 +6,10 @@ the robot, normalized proprio) -> :class:`~fasa.controller.FASAController` -> th
 sampler at the chosen step count -> actions, returned with the decision and the time spent
 in each part. Pure Python: the policy brings its own tensors.
 
+Each request's feedback is checked against the episode's first (:class:`~fasa.feedback_shapes.FeedbackShapes`):
+a qpos that is not 1-D, a qvel of another shape, a force that is not 3 numbers per contact, or a shape that changes
+inside an episode is a one-line ValueError, where :class:`~fasa.feedback.Feedback` alone would flatten it.
+
 The runtime never returns a non-finite action: a chunk holding NaN or inf is sampled once
 more at ``max_steps`` from the same noise, and a second bad chunk raises FloatingPointError.
 """
@@ -22,6 +26,7 @@ import numpy as np
 from fasa.config import FASAConfig
 from fasa.controller import Decision, FASAController
 from fasa.feedback import Feedback
+from fasa.feedback_shapes import FeedbackShapes
 from fasa.probe import ProbeOutcome, probe_range
 
 
@@ -329,6 +334,8 @@ class FASARuntime:
         """Action requests since the last reset (the next request's 0-based index)."""
         self.chunk_shape: tuple[int, ...] | None = None
         """The shape of the policy's first chunk: every later one must have it."""
+        self.feedback_shapes = FeedbackShapes()
+        """The episode's feedback shapes, fixed by its first request."""
 
     @classmethod
     def from_schedule(
@@ -377,19 +384,25 @@ class FASARuntime:
     def reset(self) -> None:
         """Call at the start of every episode."""
         self.controller.reset()
+        self.feedback_shapes.reset()
         self.requests = 0
 
     def decide(self, observation: Any, force: np.ndarray | None = None) -> tuple[Encoding, Decision, dict[str, float]]:
         """A request's first half: the policy's encoder once, then the controller's decision; counts the request.
 
         Returns the encoding, the decision and the milliseconds in ``encode`` and ``controller``.
-        :meth:`begin` wraps it with the retry bookkeeping the request's sampling needs.
+        :meth:`begin` wraps it with the retry bookkeeping the request's sampling needs. Feedback whose shapes break
+        :mod:`fasa.feedback_shapes`' rules, or differ from the episode's first request's, is a one-line ValueError.
         """
         clock = time.perf_counter
+        request = self.requests
         self.requests += 1
         start = clock()
         encoding = self.policy.encode(observation)
         encoded = clock()
+        self.feedback_shapes.check(
+            f"request {request} since reset", encoding.qpos, encoding.qvel, encoding.vision, force
+        )
         decision = self.controller.step(
             Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
         )
