@@ -324,10 +324,10 @@ def test_a_run_folder_records_its_engine_and_refuses_another_on_resume(tmp_path)
 
     request = {"task": "PickCube-v1", "policy": "p", "sampler": "ddim", "base_steps": 16, "episodes": 1, "seed": 0}
     folder = open_run(tmp_path / "run", request, "onnxruntime")
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["unet"] == "onnxruntime"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["engine"] == "onnxruntime"
     folder.release()
     open_run(tmp_path / "run", request, None).release()  # leaving the option out resumes with the recorded one
-    with pytest.raises(UsageError, match="measured with the U-Net onnxruntime; resuming it traced would mix"):
+    with pytest.raises(UsageError, match="measured with the engine onnxruntime; resuming it traced would mix"):
         open_run(tmp_path / "run", request, True)
 
 

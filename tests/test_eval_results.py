@@ -133,7 +133,7 @@ def test_an_old_run_that_names_its_engine_unet_resumes_on_that_engine(tmp_path):
 
     old = {**REQUEST, OLD_ENGINE_KEY: "onnxruntime", "rollout": ROLLOUT_VERSION}
     (tmp_path / RUN_FILE).write_text(json.dumps(old))
-    with pytest.raises(UsageError, match="measured with the U-Net onnxruntime; resuming it traced would mix"):
+    with pytest.raises(UsageError, match="measured with the engine onnxruntime; resuming it traced would mix"):
         open_run(tmp_path, REQUEST, "traced")
     for asked in (None, "onnxruntime"):  # left out, or the same engine: resumed
         folder = open_run(tmp_path, REQUEST, asked)
@@ -167,7 +167,7 @@ def test_the_committed_part_way_tune_run_resumes_as_the_same_request(tmp_path, m
     assert len(folder.lines) == sum(1 for _ in (PART_WAY_TUNE / "episodes.jsonl").open())
     assert folder.run[OLD_ENGINE_KEY] == "onnxruntime" and ENGINE_KEY not in folder.run
     assert worker_setup(ev, folder.run).engine == "onnxruntime"
-    with pytest.raises(UsageError, match="measured with the U-Net onnxruntime"):
+    with pytest.raises(UsageError, match="measured with the engine onnxruntime"):
         tune(TuneArgs(task="StackCube-v1", sampler="ddim", base_steps=16, engine="traced", out=out))
 
 

@@ -205,7 +205,7 @@ def test_fasa_calibrate_replays_recorded_episodes_through_it(tmp_path, capsys):
     argv = ["calibrate", "--policy-format", "python", "--policy", POLICY, "--demos", str(demos), "--out", str(out)]
     main([*argv, "--candidates", "static-2", "static-10", "fasa", "--threads", "1"])
     result = json.loads((out / "calibration.json").read_text())
-    assert (result["sampler"], result["base_steps"], result["unet"]) == ("own", 10, "eager")
+    assert (result["sampler"], result["base_steps"], result["engine"]) == ("own", 10, "eager")
     # a request every 8 recorded steps (the chunk it returns), the one state it sees
     assert (result["obs_horizon"], result["act_horizon"]) == (1, 8)
     assert result["requests"] == 2 + 2 == len(range(0, 16, 8)) + len(range(0, 9, 8))
@@ -237,7 +237,7 @@ def test_fasa_eval_runs_it_paired_summarizes_and_resumes(maniskill, tmp_path, ca
         ("baseline", 1, 1001),
         ("fasa", 1, 1001),
     ]
-    assert (summary["sampler"], summary["base_steps"], summary["policy_format"], summary["unet"]) == (
+    assert (summary["sampler"], summary["base_steps"], summary["policy_format"], summary["engine"]) == (
         "own",
         10,
         "python",

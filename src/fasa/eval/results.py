@@ -141,7 +141,7 @@ def _open_locked(
             engine = ("traced" if trace else "eager") if isinstance(trace, bool) else trace
             if engine is not None and engine != ran_on:
                 raise UsageError(
-                    f"{path} was measured with the U-Net {ran_on}; resuming it "
+                    f"{path} was measured with the engine {ran_on}; resuming it "
                     f"{engine} would mix latencies (leave --trace and --engine out to resume)"
                 )
         resuming = not (path / SUMMARY_FILE).exists()
