@@ -133,7 +133,7 @@ def run_episode(setup: LeRobotSetup, config, env, seed: int, use_force: bool = T
     """One episode of the LeRobot policy under FASA config ``config``; an :class:`fasa.eval.rollout.EpisodeRecord`."""
     import torch
 
-    from fasa.eval.rollout import EpisodeRecord, as_adapter, request_seed
+    from fasa.episodes import EpisodeRecord, as_adapter, request_seed
 
     env = as_adapter(env, uses_images=False)
     policy = wrap(setup, config)
