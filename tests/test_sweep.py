@@ -128,14 +128,12 @@ def test_only_selects_steps_by_name_and_an_unknown_one_is_refused(tmp_path):
 def test_a_sweep_runs_its_real_commands_in_order_and_stops_at_a_failure(tmp_path):
     path = write(
         tmp_path,
-        '[vars]\nk = 8\n'
+        "[vars]\nk = 8\n"
         '[[step]]\nname = "synthetic"\ncommand = "bench"\nargs = { synthetic = true, base_steps = "{k}" }\n'
         '[[step]]\nname = "bad"\ncommand = "eval"\nargs = { episodes = 0 }\n'
         '[[step]]\nname = "after"\ncommand = "bench"\nargs = { synthetic = true }\n',
     )
-    done = subprocess.run(
-        [sys.executable, "-m", "fasa", "sweep", str(path)], capture_output=True, text=True, cwd=ROOT
-    )
+    done = subprocess.run([sys.executable, "-m", "fasa", "sweep", str(path)], capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 1
     assert "[1/3] fasa bench --synthetic --base-steps 8" in done.stdout and "[2/3]" in done.stdout
     assert "[3/3]" not in done.stdout  # stopped at the failed step

@@ -293,8 +293,15 @@ def test_gradient_clipping_changes_the_weights_and_a_default_run_is_unchanged_by
     explicit = saved_tensors(
         train(
             tiny(
-                demos, tmp_path / "explicit", iterations=3, action_norm="none", obs_norm="zscore", grad_clip=0.0,
-                adam_betas=(0.9, 0.999), ema=True, step_embed_dim=64,
+                demos,
+                tmp_path / "explicit",
+                iterations=3,
+                action_norm="none",
+                obs_norm="zscore",
+                grad_clip=0.0,
+                adam_betas=(0.9, 0.999),
+                ema=True,
+                step_embed_dim=64,
             )
         ).parent
     )

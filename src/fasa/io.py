@@ -112,4 +112,3 @@ def weights_digest(folder: Path) -> str | None:
             for block in iter(lambda: file.read(1 << 20), b""):
                 digest.update(block)
     return f"sha256:{digest.hexdigest()[:16]}"
-
