@@ -158,7 +158,7 @@ def check_sampling(schedule: Schedule, sampler: str, base_steps: int) -> None:
 
 
 def write_schedule(path: str | Path, data: dict) -> None:
-    """Write a schedule file atomically (``data`` as :func:`fasa.eval.tune.schedule_data` builds it)."""
+    """Write a schedule file atomically (``data`` as :func:`fasa.eval.tune_results.results` builds it)."""
     from fasa.io import write_json_atomic
 
     write_json_atomic(Path(path), data)
