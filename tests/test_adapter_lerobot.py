@@ -868,7 +868,7 @@ def test_eval_policy_format_lerobot_runs_the_harness(saved_lerobot_policy, tmp_p
     argv += ["--base-steps", "6", "--episodes", "2", "--modes", "baseline", "fasa-plus", "static-match:fasa-plus"]
     main([*argv, "--out", str(out)])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["policy_format"] == "lerobot" and summary["unet"] == "eager" and summary["base_steps"] == 6
+    assert summary["policy_format"] == "lerobot" and summary["engine"] == "eager" and summary["base_steps"] == 6
     assert summary["modes"]["baseline"]["mean_steps"] == 6 and summary["modes"]["baseline"]["requests"] == 6
     run = json.loads((out / "run.json").read_text())
     assert run["policy_format"] == "lerobot"
@@ -911,7 +911,7 @@ def test_eval_policy_format_lerobot_runs_its_unet_through_an_engine(saved_lerobo
         main([*argv, "--engine", engine, "--out", str(tmp_path / engine)])
         runs[engine] = [json.loads(x) for x in (tmp_path / engine / "episodes.jsonl").read_text().splitlines()]
         summary = json.loads((tmp_path / engine / "summary.json").read_text())
-        assert summary["unet"] == engine and {line["engine"] for line in runs[engine]} == {engine}
+        assert summary["engine"] == engine and {line["engine"] for line in runs[engine]} == {engine}
     keys = ("mode", "episode", "seed", "success", "env_steps", "steps")
     assert [{k: x[k] for k in keys} for x in runs["eager"]] == [{k: x[k] for k in keys} for x in runs["onnxruntime"]]
     with pytest.raises(SystemExit):
