@@ -357,7 +357,7 @@ def retrain_table() -> list[str]:
         "with the shipped U-Net's knee baseline (rollout 2), in points with a 95 % interval.",
         "",
         "| task | retrained, DDPM 100 | target | shipped, DDPM 100 (rollout 1) | retrained, DDIM 16 "
-        "| retrained - shipped, DDIM 16 (paired) | train min (1 core) |",
+        "| retrained - shipped, DDIM 16 (paired) | train wall min (manifest; the CPU was shared) |",
         "|---|---|---|---|---|---|---|",
         *rows,
     ]
