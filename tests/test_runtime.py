@@ -204,3 +204,23 @@ def test_a_request_sampled_elsewhere_gets_the_runtimes_decision_retry_and_error_
     with pytest.raises(FloatingPointError) as offered:
         pending.offer(np.full((4, 2), np.inf), 0.0)
     assert str(offered.value) == str(acted.value) and str(acted.value).startswith("request 3 since reset")
+
+
+def test_a_request_sampled_in_a_foreign_loop_is_timed_by_offer_and_named_as_the_runtime_says():
+    """What the LeRobot adapter uses: begin(started=...) where its loop began the request before, offer without
+    denoise_ms (it times each sampling itself), torch tensors checked as they are, and errors naming chunks."""
+    torch = pytest.importorskip("torch")
+    import time
+
+    runtime = FASARuntime(FlakyPolicy(), request_name="chunk")
+    began = time.perf_counter() - 1.0  # the loop's own part of the request: a second before begin
+    pending = runtime.begin(np.zeros(5), started=began)
+    assert pending.offer(torch.full((4, 2), np.nan)) is None and pending.steps == 10
+    result = pending.offer(torch.ones(4, 2))
+    assert isinstance(result.actions, torch.Tensor) and result.retried and result.steps == 10
+    assert result.timing_ms["denoise"] >= 0 and result.timing_ms["retry"] >= 0
+    assert result.timing_ms["total"] >= 1000 + result.timing_ms["denoise"] + result.timing_ms["retry"]
+    pending = runtime.begin(np.zeros(5))
+    assert pending.offer(torch.full((4, 2), np.inf)) is None
+    with pytest.raises(FloatingPointError, match=r"^chunk 1 since reset sampled non-finite actions at 6 steps"):
+        pending.offer(torch.full((4, 2), np.nan))

@@ -203,27 +203,31 @@ def _rewinder(generator: Any) -> Callable[[], None]:
     return lambda: None
 
 
-def _checked_chunk(actions: Any, request: int, expected: tuple[int, ...] | None) -> np.ndarray:
+def _checked_chunk(actions: Any, request: str, expected: tuple[int, ...] | None) -> np.ndarray:
     """``actions`` if it is what ``generate`` promises (a 2-D float numpy array of the shape the policy's first
-    chunk had), else a one-line error naming the request: a tensor or a batch passed on would fail later, far away."""
+    chunk had), else a one-line error naming ``request`` ("request 3 since reset"): a tensor or a batch passed on
+    would fail later, far away."""
     if not isinstance(actions, np.ndarray) or actions.ndim != 2 or not np.issubdtype(actions.dtype, np.floating):
         shape = getattr(actions, "shape", None)
         got = f"a {type(actions).__module__}.{type(actions).__name__}" + (f" of shape {tuple(shape)}" if shape else "")
         if isinstance(actions, np.ndarray):
             got = f"a {actions.dtype} numpy array of shape {actions.shape}"
         raise TypeError(
-            f"request {request} since reset: generate returned {got}; it must return the chunk to execute as a "
+            f"{request}: generate returned {got}; it must return the chunk to execute as a "
             "float numpy array (actions, action_dim) (a torch tensor: .detach().cpu().numpy(); a batch: its row)"
         )
     if expected is not None and actions.shape != expected:
         raise ValueError(
-            f"request {request} since reset: generate returned a chunk of shape {actions.shape}, "
-            f"the policy's first chunk had {expected}"
+            f"{request}: generate returned a chunk of shape {actions.shape}, the policy's first chunk had {expected}"
         )
     return actions
 
 
 def _finite(actions: Any) -> bool:
+    """No NaN or inf in ``actions``: a numpy array, or a tensor with ``isfinite()`` (torch), checked on its device."""
+    isfinite = getattr(actions, "isfinite", None)
+    if callable(isfinite):
+        return bool(isfinite().all())
     return bool(np.isfinite(np.asarray(actions)).all())
 
 
@@ -235,15 +239,25 @@ class PendingRequest:
     ``steps`` denoising steps and hands the chunk to :meth:`offer`. A finite chunk gives the
     :class:`ActionResult`; a chunk holding NaN or inf gives None, and ``steps`` becomes ``max_steps``: the caller
     samples once more from the noise the first sampling drew, and a second bad chunk raises FloatingPointError.
-    ``act`` samples with the policy's ``generate``, `fasa serve`'s continuous batcher with its batched denoiser;
-    both get their retry, their error text and their timing from here, so the two cannot drift apart.
+    ``act`` samples with the policy's ``generate``, `fasa serve`'s continuous batcher with its batched denoiser,
+    the LeRobot adapter with LeRobot's own loop (:mod:`fasa.adapters.lerobot`); all get their retry, their error
+    text and their timing from here, so they cannot drift apart.
     """
 
     def __init__(
-        self, request: int, encoding: Encoding, decision: Decision, max_steps: int, timing_ms: dict, started: float
+        self,
+        request: int,
+        encoding: Encoding,
+        decision: Decision,
+        max_steps: int,
+        timing_ms: dict,
+        started: float,
+        name: str = "request",
     ) -> None:
         self.request = request
         """The request's 0-based index since reset (what errors name)."""
+        self.label = f"{name} {request} since reset"
+        """How errors name the request ("request 3 since reset"; a LeRobot wrapper's are "chunk 3 since reset")."""
         self.encoding = encoding
         self.decision = decision
         self.max_steps = max_steps
@@ -255,15 +269,27 @@ class PendingRequest:
         self._first: tuple[int, int, ProbeOutcome | None] | None = None
         """(steps, denoiser calls, probe) of the first sampling, once offered."""
         self._done = False
+        self._mark = time.perf_counter()
+        """When the sampling that the next :meth:`offer` hands over began, as far as this request knows: the
+        decision, then the first offer."""
 
-    def offer(self, actions: Any, denoise_ms: float, probe: ProbeOutcome | None = None) -> ActionResult | None:
+    def offer(
+        self, actions: Any, denoise_ms: float | None = None, probe: ProbeOutcome | None = None
+    ) -> ActionResult | None:
         """A sampled chunk and the milliseconds its sampling took (``probe``: the probe chose its step count).
+
+        ``denoise_ms`` None: the time since the decision (the first sampling) or since the first offer (the retry),
+        for a caller that samples on its own thread right after (a batching server passes its own measure, which
+        leaves out the wait in its queue). ``actions`` may be a numpy array or a tensor (torch: checked on its own
+        device); it is passed on as it is.
 
         Returns the request's result, or None when the chunk is not finite and the retry at ``max_steps`` is due;
         a non-finite retry raises FloatingPointError naming the request and both step counts.
         """
+        if denoise_ms is None:
+            denoise_ms = (time.perf_counter() - self._mark) * 1e3
         if self._done:
-            raise RuntimeError(f"request {self.request} since reset already has its result")
+            raise RuntimeError(f"{self.label} already has its result")
         if self._first is None:
             steps = probe.steps if probe is not None else self.decision.steps
             calls = probe.calls if probe is not None else self.decision.steps
@@ -272,13 +298,14 @@ class PendingRequest:
             self.timing_ms["retry"] = 0.0
             if not _finite(actions):
                 self.retried, self.steps = True, self.max_steps
+                self._mark = time.perf_counter()
                 return None
         else:
             self.timing_ms["retry"] = float(denoise_ms)
             if not _finite(actions):
                 self._done = True
                 raise FloatingPointError(
-                    f"request {self.request} since reset sampled non-finite actions at {self._first[0]} steps "
+                    f"{self.label} sampled non-finite actions at {self._first[0]} steps "
                     f"and again at the retry with max_steps={self.max_steps}"
                 )
         self._done = True
@@ -315,7 +342,9 @@ def _weights_identity(policy: Any, weights: Any, schedule: Any) -> tuple[str, st
 class FASARuntime:
     """Drives a :class:`FASAPolicy` with a FASA controller, one episode at a time."""
 
-    def __init__(self, policy: FASAPolicy, config: FASAConfig | None = None) -> None:
+    def __init__(self, policy: FASAPolicy, config: FASAConfig | None = None, *, request_name: str = "request") -> None:
+        """``request_name``: what errors call one request, "request 3 since reset" by default (a LeRobot wrapper's
+        requests are its action chunks: "chunk 3 since reset")."""
         if not isinstance(policy, FASAPolicy):
             raise TypeError(f"{type(policy).__name__} does not implement FASAPolicy (base_steps, encode, generate)")
         config = config if config is not None else FASAConfig(base_steps=policy.base_steps)
@@ -332,6 +361,7 @@ class FASARuntime:
         self.controller = FASAController(self.config)
         self.requests = 0
         """Action requests since the last reset (the next request's 0-based index)."""
+        self.request_name = request_name
         self.chunk_shape: tuple[int, ...] | None = None
         """The shape of the policy's first chunk: every later one must have it."""
         self.feedback_shapes = FeedbackShapes()
@@ -401,7 +431,7 @@ class FASARuntime:
         encoding = self.policy.encode(observation)
         encoded = clock()
         self.feedback_shapes.check(
-            f"request {request} since reset", encoding.qpos, encoding.qvel, encoding.vision, force
+            f"{self.request_name} {request} since reset", encoding.qpos, encoding.qvel, encoding.vision, force
         )
         decision = self.controller.step(
             Feedback(qpos=encoding.qpos, qvel=encoding.qvel, vision=encoding.vision, force=force)
@@ -409,16 +439,22 @@ class FASARuntime:
         timing = {"encode": (encoded - start) * 1e3, "controller": (clock() - encoded) * 1e3}
         return encoding, decision, timing
 
-    def begin(self, observation: Any, force: np.ndarray | None = None) -> PendingRequest:
+    def begin(
+        self, observation: Any, force: np.ndarray | None = None, *, started: float | None = None
+    ) -> PendingRequest:
         """A request up to its sampling (:meth:`decide`), as a :class:`PendingRequest` that takes the sampled chunks.
 
-        :meth:`act` samples with the policy's ``generate``; a server that batches requests samples elsewhere and
-        hands its chunks to the same PendingRequest, so both retry and time a request alike.
+        :meth:`act` samples with the policy's ``generate``; a server that batches requests samples elsewhere, the
+        LeRobot adapter in LeRobot's own loop, and both hand their chunks to the same PendingRequest, so all retry
+        and time a request alike. ``started``: the ``time.perf_counter()`` at which the request began, where the
+        caller's own loop ran part of it before this call (its ``total`` counts from there; default: now).
         """
-        started = time.perf_counter()
+        started = time.perf_counter() if started is None else started
         request = self.requests
         encoding, decision, timing = self.decide(observation, force)
-        return PendingRequest(request, encoding, decision, self.config.max_steps, timing, started)
+        return PendingRequest(
+            request, encoding, decision, self.config.max_steps, timing, started, name=self.request_name
+        )
 
     def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None) -> ActionResult:
         """One action request: encode, decide the step count, denoise.
@@ -430,10 +466,8 @@ class FASARuntime:
         ``timing_ms["retry"]`` record it. Non-finite actions again raise FloatingPointError naming
         the request (counted from 0 since reset) and the step counts.
         """
-        clock = time.perf_counter
         pending = self.begin(observation, force)
         decision, encoding = pending.decision, pending.encoding
-        decided = clock()
         rewind = _rewinder(generator)
         probe = None
         if self.config.probe_tau is not None and not decision.fallback:
@@ -441,16 +475,16 @@ class FASARuntime:
             actions, probe = self.policy.generate_probed(encoding, self.config.probe_tau, lo, hi, generator)
         else:
             actions = self.policy.generate(encoding, pending.steps, generator)
-        actions = self._checked(actions, pending.request)
-        denoised = clock()
-        result = pending.offer(actions, (denoised - decided) * 1e3, probe)
+        # offer times each sampling itself: from the decision, and the retry from the first offer
+        result = pending.offer(self._checked(actions, pending.label), probe=probe)
         if result is None:
             rewind()
-            actions = self._checked(self.policy.generate(encoding, pending.steps, generator), pending.request)
-            result = pending.offer(actions, (clock() - denoised) * 1e3)
+            result = pending.offer(
+                self._checked(self.policy.generate(encoding, pending.steps, generator), pending.label)
+            )
         return result
 
-    def _checked(self, actions: Any, request: int) -> np.ndarray:
+    def _checked(self, actions: Any, request: str) -> np.ndarray:
         """``actions`` checked against generate's contract (:func:`_checked_chunk`); the first chunk sets the shape."""
         actions = _checked_chunk(actions, request, self.chunk_shape)
         self.chunk_shape = actions.shape
