@@ -315,7 +315,7 @@ def test_diffusion_nan_feedback_falls_back_to_max_steps():
 
     strict = FASALeRobotPolicy(diffusion_policy(), FASAConfig(base_steps=10, on_invalid="raise"))
     with pytest.raises(ValueError, match="Feedback.force"):
-        strict.select_action(next(observations(1)), force=[math.inf])
+        strict.select_action(next(observations(1)), force=[math.inf, 0.0, 0.0])
     # The failed call left the policy as LeRobot's: no hook, its own K.
     assert no_hooks_left(strict.policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
     assert strict.policy.diffusion.num_inference_steps == 10
@@ -350,6 +350,37 @@ def test_diffusion_nan_chunk_is_resampled_at_max_steps_from_the_same_noise():
     with pytest.raises(FloatingPointError, match="chunk 0 since reset"):
         fasa.select_action(dict(batch))
     assert no_hooks_left(policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
+
+
+def test_chunks_are_the_runtimes_requests_with_its_shape_check_and_timing():
+    """Each chunk goes through the wrapper's FASARuntime: its feedback shapes checked (one line naming the field and
+    both shapes, the policy left clean), its timing the runtime's."""
+    policy = diffusion_policy("DDIM", steps=10)
+    fasa = FASALeRobotPolicy(policy)
+    batches = list(observations(2 * N_ACTION_STEPS))
+    fasa.select_action(dict(batches[0]), force=np.zeros(6))
+    assert fasa.runtime.requests == 1 and fasa.runtime.controller is fasa.controller
+    assert set(fasa.last.timing_ms) == {"encode", "controller", "denoise", "retry", "total"}
+    assert fasa.last.timing_ms["total"] >= fasa.last.timing_ms["encode"] + fasa.last.timing_ms["denoise"]
+    shapes = fasa.runtime.feedback_shapes.fixed
+    assert (shapes["qpos"], shapes["qvel"], shapes["force"]) == ((STATE_DIM,), (STATE_DIM,), (6,))
+    for _ in range(N_ACTION_STEPS - 1):  # the queue's actions: no chunk, no request, so no check
+        fasa.select_action(dict(batches[0]), force=np.zeros(2))
+    with pytest.raises(ValueError, match=r"^chunk 1 since reset: Feedback.force has shape \(3,\), .* had \(6,\)"):
+        fasa.select_action(dict(batches[1]), force=np.zeros(3))
+    assert no_hooks_left(policy.diffusion, "_prepare_global_conditioning", "conditional_sample")
+    assert policy.diffusion.num_inference_steps == 10
+
+    for force in (np.zeros(2), torch.zeros(1, 3)):  # 3 numbers per contact, 1-D (a batch's forces concatenated)
+        fresh = FASALeRobotPolicy(diffusion_policy())
+        with pytest.raises(ValueError, match=r"^chunk 0 since reset: Feedback.force must be 1-D") as error:
+            fresh.select_action(dict(batches[0]), force=force)
+        assert "\n" not in str(error.value) and fresh.records == []
+    uneven = FASALeRobotPolicy(diffusion_policy(), joint_slice=slice(0, 3), velocity_slice=slice(3, 4))
+    with pytest.raises(ValueError, match=r"Feedback.qvel must have qpos's shape \(3,\), got \(1,\)"):
+        uneven.select_action(dict(batches[0]))
+    with pytest.raises(TypeError, match="sampled by LeRobot's own loop"):
+        fasa.runtime.act(None)
 
 
 def test_diffusion_without_images_uses_the_environment_state():
