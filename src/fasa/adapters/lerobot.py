@@ -122,13 +122,18 @@ class _HookedEncoder:
         self.base_steps = base_steps
 
     def encode(self, observation: Callable[[], Encoding]) -> Encoding:
+        if not callable(observation):  # runtime.act called from outside: no encoder step is held
+            raise TypeError(_NOT_ACT)
         return observation()
 
     def generate(self, encoding: Encoding, num_steps: int, generator: Any = None) -> np.ndarray:
-        raise TypeError(
-            "a FASALeRobotPolicy's chunks are sampled by LeRobot's own loop: call its select_action or "
-            "predict_action_chunk, not runtime.act"
-        )
+        raise TypeError(_NOT_ACT)
+
+
+_NOT_ACT = (
+    "a FASALeRobotPolicy's chunks are sampled by LeRobot's own loop: call its select_action or "
+    "predict_action_chunk, not runtime.act"
+)
 
 
 class _Call(Chunks):
