@@ -67,7 +67,7 @@ class EpisodeRecord:
         self.steps.append(steps)
         self.latency_ms.append(timing_ms["total"])
         self.controller_us.append(timing_ms["controller"] * 1e3)
-        if "encode" in timing_ms:  # absent where a timing has no encoder part of its own (the LeRobot wrapper now reports one)
+        if "encode" in timing_ms:  # absent where a timing has no encoder part of its own
             self.encode_ms.append(timing_ms["encode"])
         self.s_min.append(decision.s_min)
         self.s_max.append(decision.s_max)
