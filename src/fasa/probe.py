@@ -16,16 +16,25 @@ The probe's calls are real denoiser calls and are counted. A call the sampling t
 again, bit for bit, is answered from the probe's record: routed to ``lo``, the run reuses both (as
 ProbeFlow reuses its probe when it routes to 2), and a flow run always starts with the t = 1 call.
 ``calls`` is what the denoiser actually ran.
+
+The probe is an add-on, not part of FASA's rule: a configuration turns it on with ``probe_tau``, a policy offers it
+with ``generate_probed`` (:class:`ProbedPolicy`), and :meth:`fasa.runtime.FASARuntime.act` runs it through
+:func:`probed_sampling`. :func:`check_probe_host` is the one place that says where it runs and refuses it elsewhere
+(`fasa serve`, the LeRobot wrapper) with one text.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
 
 from fasa.config import FASAConfig
 from fasa.controller import Decision
+from fasa.errors import UsageError
+from fasa.policy_protocol import Encoding, FASAPolicy
 
 PROBE_BASE = 2
 """ProbeFlow's fewest steps, and the probe's own evaluations: a range starts at 2 or above."""
@@ -70,6 +79,53 @@ class ProbeOutcome:
     lo: int
     hi: int
     """The range it chose in."""
+
+
+@runtime_checkable
+class ProbedPolicy(FASAPolicy, Protocol):
+    """A policy that can also let the denoiser-consistency probe pick the step count (``FASAConfig.probe_tau``)."""
+
+    def generate_probed(
+        self, encoding: Encoding, tau: float, lo: int, hi: int, generator: Any = None
+    ) -> tuple[np.ndarray, ProbeOutcome]:
+        """Sample an action chunk at the step count the probe picks in [lo, hi]."""
+
+
+class ProbeUnsupported(UsageError, TypeError):
+    """A configuration sets ``probe_tau`` where the probe cannot run (a TypeError too: the policy or host lacks
+    the capability)."""
+
+
+def check_probe_host(config: FASAConfig, subject: str, host: str | None = None, policy: Any = None) -> None:
+    """Refuse ``config``'s probe where it cannot run; the one place that says where it runs.
+
+    The probe runs in :meth:`fasa.runtime.FASARuntime.act` (``host`` None), for a ``policy`` with
+    ``generate_probed``. Any other ``host`` refuses it: `fasa serve` (its batcher fixes a request's step count
+    before the sampling starts, where the probe decides it from the sampling's first two calls) and the LeRobot
+    wrapper (LeRobot's own loop samples). ``subject`` names what asked for it (a mode, ``FASAConfig.probe_tau``).
+    """
+    if config.probe_tau is None:
+        return
+    if host is None:
+        if isinstance(policy, ProbedPolicy):
+            return
+        host = f"{type(policy).__name__} (no generate_probed)"
+    raise ProbeUnsupported(
+        f"{subject}: {host} does not run the denoiser-consistency probe (probe_tau); it runs through "
+        "FASARuntime.act, for a policy with generate_probed; choose a mode without the probe"
+    )
+
+
+def probed_sampling(
+    policy: Any, config: FASAConfig, encoding: Encoding, decision: Decision, generator: Any = None
+) -> tuple[Any, ProbeOutcome] | None:
+    """A request's first sampling with the probe: the chunk at the step count the probe picks inside the decided
+    range (:func:`probe_range`), and what it measured. None where ``config`` runs no probe or the controller fell
+    back to ``max_steps`` (the request samples at ``decision.steps`` then)."""
+    if config.probe_tau is None or decision.fallback:
+        return None
+    lo, hi = probe_range(config, decision)
+    return policy.generate_probed(encoding, config.probe_tau, lo, hi, generator)
 
 
 class _ReplayingDenoiser:
@@ -137,4 +193,15 @@ def sample_probed(
     return sample, ProbeOutcome(cosine=cosine, steps=steps, calls=counted.calls, lo=lo, hi=hi)
 
 
-__all__ = ["PROBE_BASE", "ProbeOutcome", "cosine_of", "probe_range", "probe_steps", "sample_probed"]
+__all__ = [
+    "PROBE_BASE",
+    "ProbeOutcome",
+    "ProbeUnsupported",
+    "ProbedPolicy",
+    "check_probe_host",
+    "cosine_of",
+    "probe_range",
+    "probe_steps",
+    "probed_sampling",
+    "sample_probed",
+]
