@@ -16,51 +16,18 @@ floating-point reductions over a larger batch (well within 1e-5 for the shipped 
 
 :class:`ContinuousBatch` is the single-threaded engine (``add`` / ``iterate``);
 :class:`~fasa.serve.worker.BatchWorker` runs it on a thread of its own, fed through a queue, for the server.
-The kernels and the worker's names are importable from here too.
+The lanes', the kernels' and the worker's names are importable from here too.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
 from fasa.sampling import Denoiser
-from fasa.serve.kernels import DDIMKernel, FlowEulerKernel, Kernel, SchedulerKernel, batching_for, kernel_for
+from fasa.serve.kernels import DDIMKernel, FlowEulerKernel, Kernel, Lane, SchedulerKernel, batching_for, kernel_for
 from fasa.serve.worker import Abandoned, BatchWorker, Job, SampleRequest, SampleResult
-
-
-@dataclass(eq=False)
-class Lane:
-    """One sample in flight: its state, its schedule and how far along it is."""
-
-    sample: torch.Tensor
-    """The current noisy sample (1, *sample_shape)."""
-    condition: Any
-    """The denoiser's condition for this sample (a (1, ...) tensor)."""
-    timesteps: list
-    """The schedule: the timestep (or flow time) of each of its denoiser calls."""
-    num_steps: int
-    generator: torch.Generator | None = None
-    state: Any = None
-    """A kernel's private per-sample state (SchedulerKernel: the sample's own scheduler)."""
-    position: int = 0
-    """Denoiser calls done so far."""
-    tag: Any = None
-    """The caller's handle (the server's job)."""
-    cancelled: bool = False
-    """Set (from any thread) to drop the sample at the next iteration."""
-    batch_sizes: list[int] = field(default_factory=list)
-    """The batch size of every denoiser call this sample took part in."""
-
-    @property
-    def done(self) -> bool:
-        return self.position >= self.num_steps
-
-    @property
-    def timestep(self) -> Any:
-        return self.timesteps[self.position]
 
 
 def use_engine(batch: ContinuousBatch, policy: Any, engine: str, device: str = "cpu") -> None:

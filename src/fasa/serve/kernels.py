@@ -13,12 +13,14 @@ timesteps and step counts:
   DDPM's variance noise): each sample gets a private scheduler instance that steps its slice
   of the batched model output, so even these share the denoiser call.
 
-Step counts and schedules are checked by :mod:`fasa.sampling.schedule`, as the samplers check them.
+Step counts and schedules are checked by :mod:`fasa.sampling.schedule`, as the samplers check them. A lane
+(:class:`Lane`, one sample in flight) is defined here, below the batcher and its worker that both hold lanes.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import torch
 
@@ -26,8 +28,37 @@ from fasa.sampling import Denoiser, euler, initial_noise
 from fasa.sampling.ddim import DDIM
 from fasa.sampling.schedule import set_timesteps
 
-if TYPE_CHECKING:
-    from fasa.serve.batching import Lane
+
+@dataclass(eq=False)
+class Lane:
+    """One sample in flight: its state, its schedule and how far along it is."""
+
+    sample: torch.Tensor
+    """The current noisy sample (1, *sample_shape)."""
+    condition: Any
+    """The denoiser's condition for this sample (a (1, ...) tensor)."""
+    timesteps: list
+    """The schedule: the timestep (or flow time) of each of its denoiser calls."""
+    num_steps: int
+    generator: torch.Generator | None = None
+    state: Any = None
+    """A kernel's private per-sample state (SchedulerKernel: the sample's own scheduler)."""
+    position: int = 0
+    """Denoiser calls done so far."""
+    tag: Any = None
+    """The caller's handle (the server's job)."""
+    cancelled: bool = False
+    """Set (from any thread) to drop the sample at the next iteration."""
+    batch_sizes: list[int] = field(default_factory=list)
+    """The batch size of every denoiser call this sample took part in."""
+
+    @property
+    def done(self) -> bool:
+        return self.position >= self.num_steps
+
+    @property
+    def timestep(self) -> Any:
+        return self.timesteps[self.position]
 
 
 class Kernel(Protocol):

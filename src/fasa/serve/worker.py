@@ -10,12 +10,31 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 
-if TYPE_CHECKING:
-    from fasa.serve.batching import ContinuousBatch, Lane
+from fasa.serve.kernels import Lane
+
+
+class LaneBatch(Protocol):
+    """What the worker drives: :class:`~fasa.serve.batching.ContinuousBatch`'s lanes, admission and iteration
+    (named here, so that the worker needs the batcher's interface, not its module)."""
+
+    lanes: list[Lane]
+
+    @property
+    def room(self) -> int | None:
+        """How many more lanes may join now (None: no limit)."""
+
+    def add(self, condition: Any, num_steps: int, generator: torch.Generator | None = None, tag: Any = None) -> Lane:
+        """Start a sample that joins at the next iteration."""
+
+    def drop_cancelled(self) -> list[Lane]:
+        """Remove the lanes marked cancelled; returns them."""
+
+    def iterate(self) -> list[Lane]:
+        """One batched denoiser call over the lanes; returns those that finished."""
 
 
 @dataclass
@@ -73,7 +92,7 @@ class BatchWorker:
     arrives while others are being denoised joins at the next denoiser call.
     """
 
-    def __init__(self, batch: ContinuousBatch, name: str = "fasa-batcher") -> None:
+    def __init__(self, batch: LaneBatch, name: str = "fasa-batcher") -> None:
         self.batch = batch
         self._queue: queue.Queue[Job | None] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -171,4 +190,4 @@ class BatchWorker:
                 job.future.set_exception(RuntimeError("the batch worker stopped"))
 
 
-__all__ = ["Abandoned", "BatchWorker", "Job", "SampleRequest", "SampleResult"]
+__all__ = ["Abandoned", "BatchWorker", "Job", "LaneBatch", "SampleRequest", "SampleResult"]
