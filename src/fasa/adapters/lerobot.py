@@ -57,6 +57,7 @@ import numpy as np
 from fasa.adapters.lerobot_hooks import SUPPORTED, Chunks, DiffusionDriver, FlowDriver, device, driver_for
 from fasa.config import FASAConfig
 from fasa.controller import Decision, FASAController
+from fasa.probe import check_probe_host
 from fasa.runtime import Encoding, FASARuntime, PendingRequest
 
 INSTALL_HINT = (
@@ -250,8 +251,7 @@ class FASALeRobotPolicy:
             raise ValueError(
                 f"FASAConfig.base_steps={config.base_steps} differs from the policy's K={base} ({driver.where})"
             )
-        if config.probe_tau is not None:
-            raise ValueError("FASAConfig.probe_tau: the denoiser-consistency probe is not offered for LeRobot policies")
+        check_probe_host(config, "FASAConfig.probe_tau", "the LeRobot wrapper")
         if driver.max_supported is not None and config.max_steps > driver.max_supported:
             raise ValueError(
                 f"FASAConfig.max_steps={config.max_steps} exceeds the scheduler's num_train_timesteps="

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from fasa.config import FASAConfig
+from fasa.probe import check_probe_host
 from fasa.runtime import ActionResult, FASARuntime, PendingRequest, policy_batching, policy_option
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
 from fasa.serve.protocol import FORCE_SHAPE, STATE_LIMIT_STD, ArraySpec, Request, RequestSpec
@@ -397,14 +398,6 @@ def _serve_format(name: str) -> Any:
     return policy_format(name, "fasa serve", ("fasa", "python"))
 
 
-def _refuse_probe(mode: str, config: FASAConfig) -> None:
-    from fasa.errors import UsageError
-
-    if config.probe_tau is not None:
-        # the probe's two evaluations decide a request's steps mid-sampling, which the batcher does not do
-        raise UsageError(f"{mode}: fasa serve does not run the denoiser-consistency probe; serve another mode")
-
-
 def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, trace: bool) -> tuple:
     """The project's checkpoint folder: (policy, config, name, weights)."""
     from pathlib import Path
@@ -419,7 +412,7 @@ def _load_checkpoint(policy_dir: str, sampler: str, base_steps: int, mode: str, 
     trained = policy_config(folder)
     check_sampler(folder, trained, sampler)
     config = runnable_configs([mode], base_steps, meta.get("fasa_stats"), trained.max_steps)[mode]
-    _refuse_probe(mode, config)
+    check_probe_host(config, mode, "fasa serve")
     policy = _serve_format("fasa").load(str(folder), sampler, base_steps)
     if trace:
         policy.trace_for_inference()
@@ -434,7 +427,7 @@ def _load_python(spec: str, sampler: str, base_steps: int, mode: str, trace: boo
 
     policy = _serve_format("python").load(spec, sampler, base_steps)
     config = runnable_configs([mode], base_steps, policy_option(policy, "fasa_stats"), None)[mode]
-    _refuse_probe(mode, config)
+    check_probe_host(config, mode, "fasa serve")
     if trace and callable(getattr(policy, "use_engine", None)):
         policy.use_engine("traced", "cpu")
     return policy, config, spec, None
