@@ -12,6 +12,7 @@ import sys
 import tyro
 
 # the commands that lived here before they moved beside their libraries: importable from here as before
+from fasa.adapters.lerobot_export_command import ExportLeRobotArgs, export_lerobot
 from fasa.bench.command import (
     SWEEPS,
     SYNTHETIC_MODES,
@@ -27,7 +28,7 @@ from fasa.bench.command import (
     tuned_schedule_file,
 )
 from fasa.bench.timing_command import TimingArgs, timing
-from fasa.data.commands import DataArgs, ExportLeRobotArgs, data, export_lerobot
+from fasa.data.commands import DataArgs, data
 from fasa.errors import UsageError
 
 

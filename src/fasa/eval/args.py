@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import fasa.adapters.lerobot_format  # noqa: F401  (registers --policy-format lerobot before FORMATS is read)
 from fasa.errors import UsageError
 from fasa.modes import check_modes, help_text, parse_mode
 from fasa.policies.formats import FORMATS, policy_format

@@ -81,6 +81,7 @@ _WORKER: dict = {}
 def init_worker(setup: WorkerSetup) -> None:
     import torch
 
+    import fasa.adapters.lerobot_format  # noqa: F401  (registers --policy-format lerobot in a spawned worker)
     from fasa.envs.registry import make_adapter
     from fasa.policies.formats import policy_format, prepare_engine
     from fasa.runtime import policy_option

@@ -4,7 +4,8 @@ policy, one registry for every command.
 - ``fasa``: a checkpoint folder of this project (config.json + model.safetensors), loaded through the project's
   safetensors + JSON loader.
 - ``lerobot``: LeRobot's saved DiffusionPolicy folder, run with LeRobot's own processors in its own episode loop
-  (``fasa eval`` only; needs LeRobot's venv).
+  (``fasa eval`` only; needs LeRobot's venv). The LeRobot integration registers it
+  (:mod:`fasa.adapters.lerobot_format`, with :func:`register_format`): the policy layer does not import it.
 - ``python``: ``MODULE:FACTORY`` (a dotted module path) or ``path/to/file.py:FACTORY``; the factory is called with
   no arguments and must return a :class:`fasa.runtime.FASAPolicy` (base_steps, encode, generate; the optional
   members of :data:`fasa.runtime.POLICY_DEFAULTS` where it has them). The code is imported and run, nothing is
@@ -120,42 +121,6 @@ def _fasa_describe(source: str) -> tuple[dict, int | None]:
 
     config = policy_config(Path(source))
     return read_json_object(Path(source) / "config.json"), config.max_steps
-
-
-# -- lerobot -------------------------------------------------------------------------------
-
-
-def _lerobot_load(source: str, sampler: str, base_steps: int) -> Any:
-    from fasa.adapters.lerobot_eval import load_policy
-
-    return load_policy(Path(source), sampler, base_steps)
-
-
-def _lerobot_own(source: str) -> tuple[str, int] | None:
-    from fasa.adapters.lerobot_eval import own_sampling, read_config
-
-    return own_sampling(read_config(Path(source)))
-
-
-def _lerobot_check(source: str, sampler: str, base_steps: int, own: tuple[str, int] | None) -> None:
-    from fasa.adapters.lerobot_eval import SCHEDULERS
-
-    if sampler not in SCHEDULERS:
-        raise UsageError(f"--sampler {sampler}: a LeRobot DiffusionPolicy samples with {', '.join(SCHEDULERS)}")
-
-
-def _lerobot_describe(source: str) -> tuple[dict, int | None]:
-    # LeRobot's config.json; FASA's statistics in fasa_stats.json beside it
-    from fasa.adapters.lerobot_eval import read_config, read_stats
-
-    config = read_config(Path(source))
-    return {"fasa_stats": read_stats(Path(source)), "lerobot_config": config}, config["num_train_timesteps"]
-
-
-def _lerobot_episode(*args: Any, **kwargs: Any) -> Any:
-    from fasa.adapters.lerobot_eval import run_episode
-
-    return run_episode(*args, **kwargs)
 
 
 # -- python --------------------------------------------------------------------------------
@@ -286,15 +251,6 @@ FORMATS: dict[str, PolicyFormat] = {
     for entry in (
         PolicyFormat("fasa", "a checkpoint folder of this project", _fasa_load, _fasa_own, _fasa_describe, _fasa_check),
         PolicyFormat(
-            "lerobot",
-            "LeRobot's saved DiffusionPolicy folder (fasa eval, in LeRobot's venv)",
-            _lerobot_load,
-            _lerobot_own,
-            _lerobot_describe,
-            _lerobot_check,
-            run_episode=_lerobot_episode,
-        ),
-        PolicyFormat(
             "python",
             "MODULE:FACTORY or path/to/file.py:FACTORY returning a FASAPolicy",
             _python_load,
@@ -305,7 +261,23 @@ FORMATS: dict[str, PolicyFormat] = {
         ),
     )
 }
-"""Every policy format, by the name --policy-format takes."""
+"""Every policy format, by the name --policy-format takes: this layer's own two, and those the integrations above
+it add with :func:`register_format` (``lerobot``: :mod:`fasa.adapters.lerobot_format`)."""
+
+
+def register_format(entry: PolicyFormat) -> PolicyFormat:
+    """Add ``entry`` to :data:`FORMATS` under its name, so every command that looks formats up finds it.
+
+    For a format whose code lives above the policy layer: its module registers it when imported, and the commands
+    that take it import that module (the policy layer never imports it). Registering the same entry again is a
+    no-op; another entry under a taken name is a ValueError."""
+    known = FORMATS.get(entry.name)
+    if known is not None and known != entry:
+        raise ValueError(f"a policy format named {entry.name!r} is already registered")
+    FORMATS[entry.name] = entry
+    for name in sorted(FORMATS):  # listed by name, whichever module registered first
+        FORMATS[name] = FORMATS.pop(name)
+    return entry
 
 
 def policy_format(name: str, command: str = "this command", allowed: tuple[str, ...] | None = None) -> PolicyFormat:
@@ -313,6 +285,8 @@ def policy_format(name: str, command: str = "this command", allowed: tuple[str, 
     names = tuple(FORMATS) if allowed is None else allowed
     if name not in names:
         raise UsageError(f"--policy-format must be one of {names} for {command}, got {name!r}")
+    if name not in FORMATS:
+        raise UsageError(f"--policy-format {name}: not registered in this process (its integration registers it)")
     return FORMATS[name]
 
 
@@ -338,5 +312,6 @@ __all__ = [
     "policy_config",
     "policy_format",
     "prepare_engine",
+    "register_format",
     "runs_as_is",
 ]
