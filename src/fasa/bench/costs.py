@@ -109,7 +109,7 @@ def train_speed(args: TrainSpeedArgs) -> dict:
     import torch
 
     from fasa.policies.diffusion_policy import training
-    from fasa.train import POLICY_CLASSES, TrainArgs
+    from fasa.policies.diffusion_policy.training_args import POLICY_CLASSES, TrainArgs
 
     torch.set_num_threads(1)
     runs = {}
