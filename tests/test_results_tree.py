@@ -1,8 +1,9 @@
-"""The committed results agree with themselves and with the shipped checkpoints.
+"""The committed results agree with themselves and with the checkpoints they measured.
 
-Every finished run folder under results/ (one with a summary.json and its episodes.jsonl beside
-it) recomputes from its episodes with today's `summarize()`; each checkpoint's manifest quotes
-the baseline numbers of the summary it names.
+Every finished run folder under results/ and legacy/results/ (one with a summary.json and its
+episodes.jsonl beside it) recomputes from its episodes with today's `summarize()`; each checkpoint's
+manifest, shipped (checkpoints/) or retired (legacy/checkpoints/), quotes the baseline numbers of the
+summary it names, measured on those very weights.
 """
 
 import json
@@ -12,8 +13,12 @@ import pytest
 
 from fasa.eval.results import EPISODES_FILE, RUN_FILE, SUMMARY_FILE, load_run
 from fasa.eval.summary import summarize
+from fasa.io import weights_digest
 
 ROOT = Path(__file__).resolve().parents[1]
+LEGACY = ROOT / "legacy"
+"""Retired checkpoints and the results that measured them, under the paths they had (legacy/README.md)."""
+RESULT_ROOTS = (ROOT / "results", LEGACY / "results")
 REQUEST = ("task", "policy", "sampler", "base_steps", "episodes", "seed")
 
 MODE_KEYS = (
@@ -38,7 +43,7 @@ NEWER_KEYS = {"encode_ms"}
 def _finished_runs() -> list[Path]:
     """Run folders with a summary, its episodes, and the request (in run.json or the summary)."""
     folders = []
-    for path in sorted((ROOT / "results").rglob(SUMMARY_FILE)):
+    for path in sorted(p for root in RESULT_ROOTS for p in root.rglob(SUMMARY_FILE)):
         folder = path.parent
         if not (folder / EPISODES_FILE).exists():
             continue
@@ -49,7 +54,7 @@ def _finished_runs() -> list[Path]:
 
 
 def _manifests() -> list[Path]:
-    return sorted((ROOT / "checkpoints").glob("*/manifest.json"))
+    return [path for root in (ROOT, LEGACY) for path in sorted((root / "checkpoints").glob("*/manifest.json"))]
 
 
 RUNS = _finished_runs()
@@ -78,6 +83,7 @@ def _assert_close(stored, recomputed, where: str) -> None:
 
 def test_the_results_tree_has_finished_runs_and_the_checkpoints_manifests():
     assert RUNS, f"no {SUMMARY_FILE} with an {EPISODES_FILE} beside it under {ROOT / 'results'}"
+    assert any(folder.is_relative_to(LEGACY) for folder in RUNS), f"no finished run under {LEGACY / 'results'}"
     assert MANIFESTS, f"no checkpoints/*/manifest.json under {ROOT}"
 
 
@@ -122,18 +128,42 @@ def test_finished_run_holds_every_paired_episode_once(folder):
             assert run["modes"] == list(summary["modes"])
 
 
+NOT_YET_SORTED = ("results/tune/",)
+"""Run folders another change is re-measuring or retiring (#23: the tune runs of the first-recipe U-Nets)."""
+
+
+@pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
+def test_a_run_under_results_measured_the_weights_its_policy_folder_holds_now(folder):
+    """A result that names a checkpoint folder measured the weights shipped there (run.json's hash); results of
+    weights no longer shipped live under legacy/results."""
+    run_path = folder / RUN_FILE
+    run = json.loads(run_path.read_text()) if run_path.exists() else {}
+    policy, digest = run.get("policy"), run.get("weights")
+    if folder.is_relative_to(LEGACY) or _rel(folder).startswith(NOT_YET_SORTED):
+        return
+    if not digest or not str(policy).startswith("checkpoints/") or not (ROOT / policy).is_dir():
+        return  # no hash recorded (older runs), or a policy that is not a checkpoint (a training run's)
+    assert digest == weights_digest(ROOT / policy), f"{_rel(folder)} measured other weights than {policy} holds"
+
+
 @pytest.mark.parametrize("manifest_path", MANIFESTS, ids=[_rel(p) for p in MANIFESTS])
 def test_manifest_quotes_its_baseline_summary(manifest_path):
     manifest = json.loads(manifest_path.read_text())
     quoted = manifest["baseline"]
+    retired = manifest_path.is_relative_to(LEGACY)
+    # a retired checkpoint's results moved with it, under legacy/ and the same relative path
+    results_root = ("legacy", "results") if retired else ("results",)
     # a suite's policy (MT10) quotes one baseline per task, each with the sampler, K and seeds of the whole
     measured = {task: quoted | one for task, one in quoted["per_task"].items()} if "per_task" in quoted else {}
     for task, one in measured.items() or [(manifest["task"], quoted)]:
         results = Path(one["results"])
-        assert not results.is_absolute() and results.parts[:2] == ("results", "baseline"), one["results"]
+        # a shipped policy's baseline is under results/baseline, or where its retraining measured it before it
+        # was promoted (results/recipe); never under legacy/
+        assert not results.is_absolute() and results.parts[: len(results_root)] == results_root, one["results"]
+        assert results.parts[len(results_root)] in ("baseline", "recipe"), one["results"]
         path = ROOT / results
         assert path.is_file(), one["results"]
-        assert path.resolve().is_relative_to((ROOT / "results" / "baseline").resolve())
+        assert path.resolve().is_relative_to(ROOT.joinpath(*results.parts[: len(results_root) + 1]).resolve())
         summary = json.loads(path.read_text())
         baseline = summary["modes"]["baseline"]
         assert one["success_once"] == baseline["success_rate"]
@@ -142,10 +172,16 @@ def test_manifest_quotes_its_baseline_summary(manifest_path):
         assert one["env_seeds"] == [summary["seed"], summary["seed"] + summary["episodes"] - 1]
         assert (one["sampler"], one["steps"]) == (summary["sampler"], summary["base_steps"])
         run_path = path.parent / RUN_FILE
+        run = json.loads(run_path.read_text()) if run_path.exists() else {}
         if run_path.exists():  # the episode cap it was measured with, if any
-            assert one.get("max_episode_steps") == json.loads(run_path.read_text()).get("max_episode_steps")
-        # measured on this very checkpoint, for its task
-        assert summary["policy"] == _rel(manifest_path.parent)
+            assert one.get("max_episode_steps") == run.get("max_episode_steps")
+        # measured on this very checkpoint, for its task: by the weights' hash where run.json records it, else
+        # by the folder the run named (a retired one by the path it had then, checkpoints/NAME)
+        if run.get("weights"):
+            assert run["weights"] == weights_digest(manifest_path.parent), "measured other weights"
+        else:
+            named = manifest_path.parent.relative_to(LEGACY if retired else ROOT).as_posix()
+            assert summary["policy"] == named
         assert summary["task"] == task
 
 
