@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fasa.standardize import MIN_STD, floored_std, moments, standardize
+
 _EPS = 1e-8
 _SQUARES = (2.0**-900, 2.0**900)
 """A vector whose sum of squares lies in this range needs no rescaling: its dot products neither overflow nor lose
@@ -137,13 +139,14 @@ def motion_index(qpos: np.ndarray, qvel: np.ndarray, previous_qpos: np.ndarray |
 
 @dataclass(frozen=True)
 class ProprioNormalizer:
-    """Standardizes joint positions and velocities with a dataset's per-joint statistics."""
+    """Standardizes joint positions and velocities with a dataset's per-joint statistics (:mod:`fasa.standardize`'s
+    formula and floor, in float64)."""
 
     qpos_mean: np.ndarray
     qpos_std: np.ndarray
     qvel_mean: np.ndarray
     qvel_std: np.ndarray
-    min_std: float = 1e-2
+    min_std: float = MIN_STD
     """Joints that barely move in the data (std below this) are scaled by this, not by ~0."""
 
     def __post_init__(self) -> None:
@@ -155,12 +158,12 @@ class ProprioNormalizer:
             raise ValueError("ProprioNormalizer: standard deviations must be >= 0")
 
     @classmethod
-    def fit(cls, qpos: np.ndarray, qvel: np.ndarray, min_std: float = 1e-2) -> ProprioNormalizer:
+    def fit(cls, qpos: np.ndarray, qvel: np.ndarray, min_std: float = MIN_STD) -> ProprioNormalizer:
         """Statistics of (N, joints) arrays of positions and velocities."""
         qpos, qvel = np.asarray(qpos, dtype=np.float64), np.asarray(qvel, dtype=np.float64)
         if qpos.ndim != 2 or qvel.ndim != 2 or len(qpos) < 2 or len(qvel) < 2:
             raise ValueError(f"ProprioNormalizer.fit needs (N>=2, joints) arrays, got {qpos.shape=}, {qvel.shape=}")
-        return cls(qpos.mean(0), qpos.std(0), qvel.mean(0), qvel.std(0), min_std)
+        return cls(*moments(qpos), *moments(qvel), min_std)
 
     def normalize(self, qpos, qvel) -> tuple[np.ndarray, np.ndarray]:
         qpos = np.asarray(qpos, dtype=np.float64).reshape(-1)
@@ -171,8 +174,8 @@ class ProprioNormalizer:
                 f"velocities, got {qpos.size} and {qvel.size}"
             )
         return (
-            (qpos - self.qpos_mean) / np.maximum(self.qpos_std, self.min_std),
-            (qvel - self.qvel_mean) / np.maximum(self.qvel_std, self.min_std),
+            standardize(qpos, self.qpos_mean, floored_std(self.qpos_std, self.min_std)),
+            standardize(qvel, self.qvel_mean, floored_std(self.qvel_std, self.min_std)),
         )
 
     def to_dict(self) -> dict:

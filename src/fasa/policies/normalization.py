@@ -1,28 +1,21 @@
-"""Per-dim standardization with a dataset's statistics: the one place a policy's inputs are normalized.
+"""A policy's per-dim standardization, stored as torch buffers in its checkpoint: the one place a policy's inputs
+are normalized.
 
 Training (the policy's observation, its auxiliary targets, the demonstrations' MotionIndex
 statistics) and inference (the denoiser's condition, FASA's ``qpos``/``qvel``) all go through
 :class:`Normalizer`, so the units a denoiser was trained in are the units it is fed.
-Arithmetic stays in float32, as the policy computes, in torch and in numpy alike.
+Arithmetic stays in float32, as the policy computes, in torch and in numpy alike. The formula, the statistics and
+their floor are the core's (:mod:`fasa.standardize`), which FASA's own ``ProprioNormalizer`` uses too; ``MIN_STD``
+and ``standardize`` are importable from here as before.
 """
 
 from __future__ import annotations
-
-from typing import TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
-Values = TypeVar("Values", np.ndarray, torch.Tensor)
-
-MIN_STD = 1e-2
-"""Dims that barely vary in the data are divided by this, not by ~0."""
-
-
-def standardize(x: Values, mean: Values, std: Values) -> Values:
-    """``(x - mean) / std`` for tensors or arrays: the formula is written here only."""
-    return (x - mean) / std
+from fasa.standardize import MIN_STD, floored_std, moments, standardize, unstandardize
 
 
 class Normalizer(nn.Module):
@@ -41,7 +34,7 @@ class Normalizer(nn.Module):
                 f"Normalizer needs 1-d mean and std of one shape, got {tuple(mean.shape)=}, {tuple(std.shape)=}"
             )
         self.register_buffer("mean", mean.clone())
-        self.register_buffer("std", std.clamp_min(MIN_STD).clone())
+        self.register_buffer("std", floored_std(std).clone())
 
     @classmethod
     def identity(cls, dims: int) -> Normalizer:
@@ -54,7 +47,7 @@ class Normalizer(nn.Module):
         data = np.asarray(data)
         if data.ndim != 2 or len(data) < 1:
             raise ValueError(f"Normalizer.fit needs an (N>=1, dims) array, got {data.shape=}")
-        return cls(data.mean(0), data.std(0))
+        return cls(*moments(data))
 
     @classmethod
     def fit_range(cls, data: np.ndarray) -> Normalizer:
@@ -77,7 +70,7 @@ class Normalizer(nn.Module):
 
     def denormalize(self, x: torch.Tensor) -> torch.Tensor:
         """The inverse of :meth:`forward`: ``x * std + mean``."""
-        return x * self.std + self.mean
+        return unstandardize(x, self.mean, self.std)
 
     @property
     def dims(self) -> int:
@@ -95,3 +88,6 @@ class Normalizer(nn.Module):
         if index is not None:
             mean, std = mean[index], std[index]
         return standardize(x, mean, std).astype(np.float32)
+
+
+__all__ = ["MIN_STD", "Normalizer", "standardize"]
