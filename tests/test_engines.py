@@ -25,7 +25,15 @@ from fasa.sampling.engines import (
 )
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_shipped import CHECKPOINTS, GOLDEN, SAMPLERS, SHIPPED, golden_observation, numerics_environment  # noqa: E402
+from test_shipped import (  # noqa: E402
+    CHECKPOINTS,
+    GOLDEN,
+    SAMPLERS,
+    SHIPPED,
+    golden_index,
+    golden_observation,
+    numerics_environment,
+)
 
 ACTION_TOLERANCE = 1e-5
 """The issue's contract: an engine's actions within 1e-5 of torch's, for every shipped checkpoint."""
@@ -71,7 +79,7 @@ def test_every_shipped_checkpoint_samples_its_golden_actions_under_the_engine(ta
     got = sampled(policy)
     reference = sampled(DiffusionPolicy.load(CHECKPOINTS / task))  # the eager module, this machine's bits
     golden = np.load(GOLDEN)
-    exact = str(golden["environment"]) == numerics_environment()
+    exact = golden_index(golden)[1][task] == numerics_environment()
     for key, actions in got.items():
         assert np.abs(actions - reference[key]).max() <= ACTION_TOLERANCE, (task, engine, key)
         if exact:  # the golden traced actions, where they were written on this torch and CPU

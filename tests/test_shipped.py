@@ -1,5 +1,5 @@
 """The checkpoints shipped in checkpoints/: small, documented, sampling the recorded actions, and
-working in the simulator."""
+working in the simulator; the retired ones in legacy/checkpoints/ still load and sample theirs."""
 
 import json
 import sys
@@ -10,14 +10,34 @@ import pytest
 import torch
 
 from fasa import FASAConfig, FASARuntime
+from fasa.io import weights_digest
 from fasa.policies.diffusion_policy import DiffusionPolicy
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+RETIRED_CHECKPOINTS = Path(__file__).resolve().parents[1] / "legacy" / "checkpoints"
+RETIRED_PREFIX = "legacy/"
+"""A retired checkpoint's name in the fixture: legacy/NAME for legacy/checkpoints/NAME."""
 SHIPPED = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "model.safetensors").exists())
+RETIRED = sorted(RETIRED_PREFIX + p.name for p in RETIRED_CHECKPOINTS.iterdir() if (p / "model.safetensors").exists())
 GOLDEN = Path(__file__).parent / "fixtures" / "shipped_actions.npz"
-"""Each shipped policy's encoding of a fixed observation and its actions from it (written by
-``python tests/test_shipped.py --write-golden``: only for a change meant to alter the numbers)."""
+"""Each policy's encoding of a fixed observation and its actions from it, with the weights' hash and the numerics
+environment each was recorded with (JSON maps by name, ``weights`` and ``environment``). ``python
+tests/test_shipped.py --write-golden`` records the shipped checkpoints whose weights it lacks and keeps every other
+entry; ``--write-golden NAME ...`` rewrites the named ones (only for a change meant to alter the numbers). A retired
+checkpoint's entries are never rewritten by default: they are what those weights gave, and still must."""
 SAMPLERS = (("ddpm", 100), ("ddim", 16), ("ddim", 4))
+
+
+def checkpoint_folder(name: str) -> Path:
+    """checkpoints/NAME, or legacy/checkpoints/NAME for a retired one (legacy/NAME)."""
+    if name.startswith(RETIRED_PREFIX):
+        return RETIRED_CHECKPOINTS / name.removeprefix(RETIRED_PREFIX)
+    return CHECKPOINTS / name
+
+
+def golden_index(golden) -> tuple[dict[str, str], dict[str, str]]:
+    """The fixture's weights hash and numerics environment of each name."""
+    return json.loads(str(golden["weights"])), json.loads(str(golden["environment"]))
 
 
 def golden_observation(policy: DiffusionPolicy) -> np.ndarray | dict:
@@ -56,9 +76,10 @@ def test_pickcube_is_shipped():
     assert "PickCube-v1" in SHIPPED
 
 
-@pytest.mark.parametrize("task", SHIPPED)
-def test_checkpoint_is_small_and_has_a_manifest(task):
-    folder = CHECKPOINTS / task
+@pytest.mark.parametrize("name", SHIPPED + RETIRED)
+def test_checkpoint_is_small_and_has_a_manifest(name):
+    folder = checkpoint_folder(name)
+    task = folder.name
     assert (folder / "model.safetensors").stat().st_size <= 10 * 1024 * 1024
     manifest = json.loads((folder / "manifest.json").read_text())
     assert manifest.get("name", manifest["task"]) == task
@@ -79,15 +100,24 @@ def test_checkpoint_is_small_and_has_a_manifest(task):
     assert policy.extra["fasa_stats"]["motion_std"] > 0
 
 
-@pytest.mark.parametrize("task", SHIPPED)
+def test_every_shipped_and_retired_checkpoint_has_recorded_actions():
+    weights, environments = golden_index(np.load(GOLDEN))
+    assert set(weights) == set(environments) == set(SHIPPED + RETIRED)
+
+
+@pytest.mark.parametrize("task", SHIPPED + RETIRED)
 def test_shipped_policies_sample_the_recorded_actions(task):
     # single-threaded, as conftest sets it: a reduction split over threads rounds differently
     assert torch.get_num_threads() == 1
     """Same observation, step count and seed: the same actions, bit for bit, eager and traced."""
     golden = np.load(GOLDEN)
-    arrays = golden_arrays(CHECKPOINTS / task)
+    weights, environments = golden_index(golden)
+    folder = checkpoint_folder(task)
+    # the entries were recorded from these very weights (new weights need --write-golden, not a looser test)
+    assert weights[task] == weights_digest(folder), f"{task}: the fixture recorded other weights"
+    arrays = golden_arrays(folder)
     assert {key for key in golden.files if key.startswith(f"{task}/")} == {f"{task}/{key}" for key in arrays}
-    exact = str(golden["environment"]) == numerics_environment()
+    exact = environments[task] == numerics_environment()
     for key, value in arrays.items():
         expected = golden[f"{task}/{key}"]
         assert value.dtype == expected.dtype and value.shape == expected.shape, key
@@ -115,8 +145,38 @@ def test_shipped_pickcube_policy_rolls_in_the_simulator(maniskill):
     env.close()
 
 
-if __name__ == "__main__" and sys.argv[1:] == ["--write-golden"]:
+def write_golden(names: list[str]) -> None:
+    """Record the named checkpoints (default: the shipped ones whose weights the fixture lacks), keeping the
+    entries of every other checkpoint still in the tree as they are."""
     torch.set_num_threads(1)
-    arrays = {f"{task}/{key}": value for task in SHIPPED for key, value in golden_arrays(CHECKPOINTS / task).items()}
-    np.savez_compressed(GOLDEN, environment=np.array(numerics_environment()), **arrays)
-    print(f"wrote {len(arrays)} arrays to {GOLDEN}")
+    golden = np.load(GOLDEN)
+    weights, environments = golden_index(golden)
+    present = SHIPPED + RETIRED
+    unknown = [name for name in names if name not in present]
+    if unknown:
+        sys.exit(f"--write-golden: no checkpoint named {unknown} (shipped: {SHIPPED}; retired: {RETIRED})")
+    names = names or [n for n in SHIPPED if weights.get(n) != weights_digest(checkpoint_folder(n))]
+    arrays = {
+        key: golden[key]
+        for key in golden.files
+        if key not in ("weights", "environment") and _name_of(key) in present and _name_of(key) not in names
+    }
+    weights = {n: d for n, d in weights.items() if n in present}
+    environments = {n: e for n, e in environments.items() if n in present}
+    for name in names:
+        folder = checkpoint_folder(name)
+        arrays |= {f"{name}/{key}": value for key, value in golden_arrays(folder).items()}
+        weights[name], environments[name] = weights_digest(folder), numerics_environment()
+    np.savez_compressed(
+        GOLDEN, weights=np.array(json.dumps(weights)), environment=np.array(json.dumps(environments)), **arrays
+    )
+    print(f"recorded {names or 'nothing new'}; {len(arrays)} arrays in {GOLDEN}")
+
+
+def _name_of(key: str) -> str:
+    """The checkpoint name of a fixture key: NAME/MODE/ARRAY, NAME possibly legacy/NAME."""
+    return key.rsplit("/", 2)[0]
+
+
+if __name__ == "__main__" and sys.argv[1:2] == ["--write-golden"]:
+    write_golden(sys.argv[2:])
