@@ -1,6 +1,7 @@
 """`fasa bench` (`make bench`): the shipped PickCube policy's baseline against the schedule `fasa tune` chose for it
 (the committed results/tune/PickCube-v1-ddim-16/schedule.json), after that file's evidence; where no tuned
-schedule fits, one line says why and the knee sweeps' modes run instead. The simulator run is a tiny budget."""
+schedule fits (none, another sampler or K, or tuned for other weights), one line says why and the knee sweeps' modes
+run instead. The simulator run is a tiny budget."""
 
 from __future__ import annotations
 
@@ -13,38 +14,65 @@ import pytest
 from fasa.cli import BenchArgs, bench_plan, main, tuned_schedule_file
 from fasa.errors import UsageError
 from fasa.paths import find_policy
-from fasa.tuning.schedule import read_schedule
+from fasa.tuning.schedule import folder_sha256, read_schedule
 
 PICK = find_policy("PickCube-v1")
-TUNED = tuned_schedule_file("PickCube-v1")
+COMMITTED = tuned_schedule_file("PickCube-v1")
 pytestmark = pytest.mark.skipif(
-    PICK is None or not TUNED.is_file(), reason="needs the shipped PickCube policy and its committed tune"
+    PICK is None or not COMMITTED.is_file(), reason="needs the shipped PickCube policy and its committed tune"
 )
 
 
-def test_bench_runs_the_baseline_against_the_tuned_schedule_after_its_evidence():
-    plan = bench_plan(BenchArgs(), PICK)
-    tuned = read_schedule(TUNED)
+@pytest.fixture
+def tuned_path(tmp_path) -> Path:
+    """The committed tune where it was tuned on the shipped weights; else the same file (its search and evidence)
+    as `fasa tune` would have written it for them, so that the plan's own path is tested either way."""
+    if folder_sha256(PICK) == read_schedule(COMMITTED).weights_sha256:
+        return COMMITTED
+    data = json.loads(COMMITTED.read_text())
+    data["policy"] = data["policy"] | {"path": str(PICK), "weights_sha256": folder_sha256(PICK)}
+    path = tmp_path / "tune" / "PickCube-v1-ddim-16" / "schedule.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_bench_runs_the_baseline_against_the_tuned_schedule_after_its_evidence(tuned_path):
+    plan = bench_plan(BenchArgs(), PICK, tuned_path)
+    tuned = read_schedule(tuned_path)
     assert (plan.sampler, plan.base_steps) == (tuned.sampler, tuned.base_steps) == ("ddim", 16)
-    assert plan.modes == ("baseline", f"schedule:{TUNED}")
+    assert plan.modes == ("baseline", f"schedule:{tuned_path}")
     evidence = tuned.data["evidence"]
     (note,) = plan.notes
-    assert f"{TUNED}: {tuned.mode} on ddim K=16" in note
+    assert f"{tuned_path}: {tuned.mode} on ddim K=16" in note
     assert f"chosen: {tuned.mode} " in note and f"step ratio {evidence['step_ratio']:.2f}x" in note
     assert f"paired difference {100 * evidence['paired_difference']:+.1f} points" in note
     assert f"lower bound {100 * evidence['lower_bound']:+.1f}" in note
     assert f"{evidence['episodes_spent']} episodes in all" in note
 
 
+def test_a_committed_schedule_tuned_for_other_weights_gives_way_in_one_line(tuned_path, tmp_path):
+    data = json.loads(tuned_path.read_text())
+    data["policy"]["weights_sha256"] = "0" * 64  # as a tune of the weights the checkpoint held before
+    other = tmp_path / "other" / "schedule.json"
+    other.parent.mkdir()
+    other.write_text(json.dumps(data))
+    plan = bench_plan(BenchArgs(), PICK, other)
+    (note,) = plan.notes
+    assert note.startswith(f"fasa bench: {other} was tuned for other weights than {PICK}'s; running baseline, fasa")
+    assert "\n" not in note and not any(m.startswith("schedule:") for m in plan.modes)
+
+
 @pytest.mark.parametrize(
     ("options", "why"),
     [
-        ({"base_steps": 3}, f"{TUNED} was tuned on ddim K=16, not ddim K=3"),
-        ({"sampler": "dpm"}, f"{TUNED} was tuned on ddim K=16, not dpm K=16"),
+        ({"base_steps": 3}, "{} was tuned on ddim K=16, not ddim K=3"),
+        ({"sampler": "dpm"}, "{} was tuned on ddim K=16, not dpm K=16"),
     ],
 )
-def test_a_schedule_tuned_on_another_sampler_or_k_gives_way_in_one_line(options, why):
-    plan = bench_plan(BenchArgs(**options), PICK)
+def test_a_schedule_tuned_on_another_sampler_or_k_gives_way_in_one_line(options, why, tuned_path):
+    why = why.format(tuned_path)
+    plan = bench_plan(BenchArgs(**options), PICK, tuned_path)
     (note,) = plan.notes
     assert note.startswith(f"fasa bench: {why}; running baseline, fasa") and "\n" not in note
     assert plan.modes[:2] == ("baseline", "fasa") and not any(m.startswith("schedule:") for m in plan.modes)
@@ -77,16 +105,17 @@ def test_the_synthetic_bench_needs_no_k(capsys):
 
 
 @pytest.mark.sim
-def test_bench_runs_the_tuned_schedule_in_the_simulator(maniskill, tmp_path, capsys):
+def test_bench_runs_the_tuned_schedule_in_the_simulator(maniskill, tmp_path, capsys, tuned_path):
     out = tmp_path / "bench"
-    main(["bench", "--episodes", "1", "--workers", "1", "--out", str(out)])
+    given = [] if tuned_path == COMMITTED else ["--schedule", str(tuned_path)]  # the committed one, where it fits
+    main(["bench", "--episodes", "1", "--workers", "1", "--out", str(out), *given])
     printed = capsys.readouterr().out
-    tuned = read_schedule(TUNED)
+    tuned = read_schedule(tuned_path)
     assert printed.index("chosen: ") < printed.index("per-episode traces and summary.json")
     summary = json.loads((out / "summary.json").read_text())
-    mode = f"schedule:{TUNED}"
+    mode = f"schedule:{tuned_path}"
     assert set(summary["modes"]) == {"baseline", mode} and (summary["sampler"], summary["base_steps"]) == ("ddim", 16)
     if tuned.mode.startswith("static-"):  # the committed one is: every request at its N
         assert summary["modes"][mode]["mean_steps"] == int(tuned.mode.removeprefix("static-"))
-    digest = hashlib.sha256(Path(TUNED).read_bytes()).hexdigest()
+    digest = hashlib.sha256(Path(tuned_path).read_bytes()).hexdigest()
     assert summary["schedule_sha256"] == json.loads((out / "run.json").read_text())["schedule_sha256"] == {mode: digest}

@@ -175,7 +175,7 @@ def test_a_committed_run_summarizes_its_engine_under_engine():
     from fasa.eval.args import EvalArgs
     from fasa.eval.run_summary import eval_summary
 
-    folder = ROOT / "results/engines/pickcube/onnxruntime"
+    folder = ROOT / "legacy/results/engines/pickcube/onnxruntime"  # the first-recipe U-Net under ONNX Runtime
     summary, lines = load_run(folder)
     run = json.loads((folder / RUN_FILE).read_text())
     assert recorded_engine(summary) == summary[OLD_ENGINE_KEY] == recorded_engine(run) == "onnxruntime"

@@ -1,5 +1,6 @@
 """`fasa loadtest --serve`: one configuration's server started, driven, stopped, resumed; the experiment files
-that sweep it plan what results/serve and results/engines/serve hold."""
+that sweep it plan what the committed sweeps hold (legacy/results/serve and legacy/results/engines/serve: both
+measured the first-recipe PickCube U-Net, now legacy/checkpoints/PickCube-v1)."""
 
 import json
 import re
@@ -118,23 +119,30 @@ def option(argv: tuple[str, ...], flag: str) -> list[str]:
     return list(argv[start:end])
 
 
+RETIRED_POLICY = {"policy": "legacy/checkpoints/PickCube-v1"}
+"""The weights the committed sweeps served (checkpoints/PickCube-v1 when they ran), where they are now."""
+
+
 @pytest.mark.parametrize(
     ("name", "root", "overrides"),
     [
-        ("loadtest.toml", "results/serve", {"duration": 15, "warmup": 2}),  # how results/serve was measured
-        ("engines-loadtest.toml", "results/engines/serve", {}),
+        # how the committed sweep was measured (15 s per point after a 2 s warm-up)
+        ("loadtest.toml", "legacy/results/serve", {"duration": 15, "warmup": 2}),
+        ("engines-loadtest.toml", "legacy/results/engines/serve", {}),
     ],
 )
 def test_each_experiment_plans_exactly_the_committed_sweep(name, root, overrides):
     """Every committed configuration folder is one planned server, every clients-N.json one of its counts
-    under the same options (so the sweep, run again, skips them all), and the last step is the summary."""
+    under the same options (so the sweep, run again on the weights it served, skips them all), and the last step
+    is the summary."""
+    overrides = overrides | RETIRED_POLICY | {"out": root}
     runs = loadtest_runs(name, **overrides)
     *serves, summary = runs
     assert summary.argv == ("loadtest", "--summarize", root, "--budget-ms", "200")
     committed = {p.parent.name for p in (ROOT / root).glob("*/clients-*.json")}
     assert {Path(option(r.argv, "--out")[0]).name for r in serves} == committed
     for run in serves:
-        assert "--serve" in run.argv and option(run.argv, "--policy") == ["checkpoints/PickCube-v1"]
+        assert "--serve" in run.argv and option(run.argv, "--policy") == [RETIRED_POLICY["policy"]]
         assert option(run.argv, "--sampler") == ["ddim"] and option(run.argv, "--base-steps") == ["16"]
         folder = ROOT / option(run.argv, "--out")[0]
         label = option(run.argv, "--label")[0]
@@ -156,7 +164,7 @@ def test_the_summaries_the_experiments_end_in_are_the_committed_ones(tmp_path):
 
     from fasa.serve.loadtest.summary import summarize_results
 
-    for root in ("results/serve", "results/engines/serve"):
+    for root in ("legacy/results/serve", "legacy/results/engines/serve"):
         copy = tmp_path / root
         for path in (ROOT / root).glob("*/clients-*.json"):
             (copy / path.parent.name).mkdir(parents=True, exist_ok=True)
