@@ -23,32 +23,104 @@ import subprocess
 import sys
 from pathlib import Path
 
+LEGACY = "legacy/"
+"""Where the first-recipe PickCube and PushCube U-Nets and everything that measured them went (legacy/README.md)."""
 CASES = [
-    # (calibration folder under results/calibrate, the sweep with the static curve, policy, sampler, K); the
-    # three DDIM ones are the committed `fasa sweep experiments/calibrate.toml` runs (candidates up to 8)
-    ("PickCube-v1-ddim-16", "results/knee/PickCube-v1-ddim-16", "checkpoints/PickCube-v1", "ddim", 16),
-    ("PushCube-v1-ddim-16", "results/knee/PushCube-v1-ddim-16", "checkpoints/PushCube-v1", "ddim", 16),
-    ("StackCube-v1-ddim-16", "results/knee/StackCube-v1-ddim-16", "checkpoints/StackCube-v1", "ddim", 16),
-    ("PickCube-v1-dit-dpm-5", "results/eval/PickCube-v1-dit-dpm-5", "checkpoints/PickCube-v1-dit", "dpm", 5),
-    ("PushCube-v1-dit-dpm-5", "results/eval/PushCube-v1-dit-dpm-5", "checkpoints/PushCube-v1-dit", "dpm", 5),
-    ("PickCube-v1-dit-dpm-10", "results/eval/PickCube-v1-dit-dpm-10", "checkpoints/PickCube-v1-dit", "dpm", 10),
-    ("PushCube-v1-dit-dpm-10", "results/eval/PushCube-v1-dit-dpm-10", "checkpoints/PushCube-v1-dit", "dpm", 10),
+    # (the calibration folder, the sweep with the static curve, policy, sampler, K). The DDIM U-Net ones are
+    # `fasa sweep experiments/calibrate.toml` runs (candidates up to 8); PickCube's and PushCube's measured the
+    # first-recipe U-Nets, which they keep as cases under legacy/ (weights, calibrations and sweeps together).
     (
-        "PickCube-v1-flow-euler-10",
+        f"{LEGACY}results/calibrate/PickCube-v1-ddim-16",
+        f"{LEGACY}results/knee/PickCube-v1-ddim-16",
+        f"{LEGACY}checkpoints/PickCube-v1",
+        "ddim",
+        16,
+    ),
+    (
+        f"{LEGACY}results/calibrate/PushCube-v1-ddim-16",
+        f"{LEGACY}results/knee/PushCube-v1-ddim-16",
+        f"{LEGACY}checkpoints/PushCube-v1",
+        "ddim",
+        16,
+    ),
+    (
+        "results/calibrate/StackCube-v1-ddim-16",
+        "results/knee/StackCube-v1-ddim-16",
+        "checkpoints/StackCube-v1",
+        "ddim",
+        16,
+    ),
+    (
+        "results/calibrate/PickCube-v1-dit-dpm-5",
+        "results/eval/PickCube-v1-dit-dpm-5",
+        "checkpoints/PickCube-v1-dit",
+        "dpm",
+        5,
+    ),
+    (
+        "results/calibrate/PushCube-v1-dit-dpm-5",
+        "results/eval/PushCube-v1-dit-dpm-5",
+        "checkpoints/PushCube-v1-dit",
+        "dpm",
+        5,
+    ),
+    (
+        "results/calibrate/PickCube-v1-dit-dpm-10",
+        "results/eval/PickCube-v1-dit-dpm-10",
+        "checkpoints/PickCube-v1-dit",
+        "dpm",
+        10,
+    ),
+    (
+        "results/calibrate/PushCube-v1-dit-dpm-10",
+        "results/eval/PushCube-v1-dit-dpm-10",
+        "checkpoints/PushCube-v1-dit",
+        "dpm",
+        10,
+    ),
+    (
+        "results/calibrate/PickCube-v1-flow-euler-10",
         "results/eval/PickCube-v1-flow-euler-10",
         "checkpoints/PickCube-v1-flow",
         "euler",
         10,
     ),
     (
-        "PushCube-v1-flow-euler-10",
+        "results/calibrate/PushCube-v1-flow-euler-10",
         "results/eval/PushCube-v1-flow-euler-10",
         "checkpoints/PushCube-v1-flow",
         "euler",
         10,
     ),
-    ("PickCube-v1-dpm-16", "results/knee/PickCube-v1-dpm-16", "checkpoints/PickCube-v1", "dpm", 16),
-    ("PushCube-v1-dpm-16", "results/knee/PushCube-v1-dpm-16", "checkpoints/PushCube-v1", "dpm", 16),
+    (
+        f"{LEGACY}results/calibrate/PickCube-v1-dpm-16",
+        f"{LEGACY}results/knee/PickCube-v1-dpm-16",
+        f"{LEGACY}checkpoints/PickCube-v1",
+        "dpm",
+        16,
+    ),
+    (
+        f"{LEGACY}results/calibrate/PushCube-v1-dpm-16",
+        f"{LEGACY}results/knee/PushCube-v1-dpm-16",
+        f"{LEGACY}checkpoints/PushCube-v1",
+        "dpm",
+        16,
+    ),
+    # the retrained U-Nets, once their knee (experiments/knee.toml) is committed: `--run` calibrates them then
+    (
+        "results/calibrate/PickCube-v1-ddim-16",
+        "results/knee/PickCube-v1-ddim-16",
+        "checkpoints/PickCube-v1",
+        "ddim",
+        16,
+    ),
+    (
+        "results/calibrate/PushCube-v1-ddim-16",
+        "results/knee/PushCube-v1-ddim-16",
+        "checkpoints/PushCube-v1",
+        "ddim",
+        16,
+    ),
 ]
 FIT_TASKS = ("PickCube-v1",)
 """The fit split; every other task's cases are held out."""
@@ -63,18 +135,23 @@ ROOT = Path("results/calibrate")
 EPISODES = 5
 
 
+def case_name(folder: str) -> str:
+    """A case's name: its calibration folder's (TASK-[CLASS-]SAMPLER-K)."""
+    return Path(folder).name
+
+
 def task_of(name: str) -> str:
     return name.split("-v1")[0] + "-v1"
 
 
-def calibrate_command(name: str, policy: str, sampler: str, k: int) -> list[str]:
+def calibrate_command(folder: str, policy: str, sampler: str, k: int) -> list[str]:
     """The `fasa calibrate` run of one case: every static N in 1..K-1, on the task's recorded demonstrations."""
-    task = task_of(name)
+    task = task_of(case_name(folder))
     candidates = [f"static-{n}" for n in range(1, k)]
     return [
         "fasa", "calibrate", "--task", task, "--policy", policy, "--demos", f"data/demos/{task}",
         "--sampler", sampler, "--base-steps", str(k), "--episodes", str(EPISODES),
-        "--candidates", *candidates, "--out", str(ROOT / name),
+        "--candidates", *candidates, "--out", folder,
     ]  # fmt: skip
 
 
@@ -119,23 +196,24 @@ def verdict(n_cal: int, sim: tuple[int | None, int], k: int) -> dict:
 
 def validate() -> dict:
     cases = []
-    for name, sweep, _policy, _sampler, k in CASES:
-        path = ROOT / name / "calibration.json"
-        if not path.is_file():
-            continue
-        cases.append((name, json.loads(path.read_text()), simulator_answer(Path(sweep)), k, sweep))
+    for folder, sweep, policy, _sampler, k in CASES:
+        path = Path(folder) / "calibration.json"
+        if not path.is_file() or not (Path(sweep) / "summary.json").is_file():
+            continue  # not calibrated yet, or its static curve is still being measured
+        cases.append((case_name(folder), json.loads(path.read_text()), simulator_answer(Path(sweep)), k, sweep, policy))
     fit = [c for c in cases if task_of(c[0]) in FIT_TASKS]
     result = {"statistics": {}}
     for stat, what in STATISTICS.items():
         safe_taus = [t for t in TAUS if all(verdict(calibrate_answer(c[1], stat, t), c[2], c[3])["safe"] for c in fit)]
         tau = max(safe_taus, default=min(TAUS))
         rows = []
-        for name, calibration, sim, k, sweep in cases:
+        for name, calibration, sim, k, sweep, policy in cases:
             v = verdict(calibrate_answer(calibration, stat, tau), sim, k)
             rows.append(
                 {
                     "case": name,
                     "split": "fit" if task_of(name) in FIT_TASKS else "held-out",
+                    "policy": policy,
                     "sweep": sweep,
                     "K": k,
                     "simulator_fastest_kept_N": sim[0],
@@ -160,7 +238,7 @@ def validate() -> dict:
 
     # the fast end as calibrate chose it before: the fewest static N with mean deviation <= 0.5 x noise_spread
     before = []
-    for name, calibration, sim, k, _sweep in cases:
+    for name, calibration, sim, k, _sweep, _policy in cases:
         within = [
             int(m[7:])
             for m, row in calibration["candidates"].items()
@@ -220,9 +298,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.run:
         fasa = str(Path(sys.executable).with_name("fasa"))
-        for name, _sweep, policy, sampler, k in CASES:
-            if not (ROOT / name / "calibration.json").is_file():
-                command = calibrate_command(name, policy, sampler, k)
+        for folder, sweep, policy, sampler, k in CASES:
+            if not (Path(folder) / "calibration.json").is_file() and (Path(sweep) / "summary.json").is_file():
+                command = calibrate_command(folder, policy, sampler, k)
                 print(" ".join(command), flush=True)
                 subprocess.run([fasa, *command[1:]], check=True)
     result = validate()
