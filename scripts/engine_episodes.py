@@ -5,6 +5,8 @@
     (the same with --engine onnxruntime --out results/engines/pickcube/onnxruntime)
     .venv/bin/python scripts/engine_episodes.py results/engines/pickcube/traced results/engines/pickcube/onnxruntime
 
+The committed pair, legacy/results/engines/pickcube, ran on the first-recipe U-Net (legacy/checkpoints/PickCube-v1).
+
 Writes comparison.json beside the two run folders: per mode the success of each, how many paired episodes agree
 in success, env steps and every request's step count, and for the others the first request whose recorded
 signals (steps, motion index, rounded as the run files store them) differ: where the trajectories part.

@@ -3,9 +3,11 @@
 For 40 random (demo, step) windows of a task's demonstrations, each policy predicts the next 8
 actions from the demo's own observations (fixed noise); the mean absolute difference to the
 demo's actions says how well it fits the data it was trained on, apart from any closed-loop
-drift. Without arguments: PickCube-v1's state and camera U-Nets at DDIM-16, written to
-results/probe/PickCube-v1-openloop.json. With --task and policy folders: each policy at its
-own sampler and K (state policies), written to results/probe/TASK-openloop.json.
+drift. Without arguments: PickCube-v1's first-recipe state U-Net (legacy/checkpoints/PickCube-v1, whose
+frozen denoiser the camera policies were trained on) and camera U-Nets at DDIM-16, written to
+legacy/results/probe/PickCube-v1-openloop.json (which names the state one by its path then,
+checkpoints/PickCube-v1). With --task and policy folders: each policy at its own sampler and K
+(state policies), written to results/probe/TASK-openloop.json.
 
     .venv/bin/python scripts/probe_openloop.py
     .venv/bin/python scripts/probe_openloop.py --task StackCube-v1 checkpoints/StackCube-v1 checkpoints/StackCube-v1-dit
@@ -22,7 +24,7 @@ from fasa.data.demos import demo_dir, load_demos, load_rgb_demos, rgb_demo_dir
 from fasa.policies.diffusion_policy import DiffusionPolicy
 
 POLICIES = {
-    "state (checkpoints/PickCube-v1)": "checkpoints/PickCube-v1",
+    "state (legacy/checkpoints/PickCube-v1)": "legacy/checkpoints/PickCube-v1",
     "rgb64, first run": "runs/train/PickCube-v1-rgb64-first/policy",
     "rgb64, privileged head": "runs/train/PickCube-v1-rgb64/policy",
 }
@@ -64,7 +66,7 @@ def pickcube_default(root: Path) -> None:
 
         errors[name] = errors_of(policy, 16, windows, observe, actions)
         print(name, errors[name])
-    out = Path("results/probe/PickCube-v1-openloop.json")
+    out = Path("legacy/results/probe/PickCube-v1-openloop.json")
     out.write_text(json.dumps({"windows": len(windows), "sampler": "ddim-16", "errors": errors}, indent=2) + "\n")
 
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Ray backend on 1 and then 2 CPUs of this machine: the same 20 paired PickCube-v1 episodes (baseline and
 # fasa, DDIM K = 8), wall time of each run into results/ray/scaling.json. Run it on an otherwise idle
-# machine: it measures scaling, so other jobs on the cores make it meaningless.
+# machine: it measures scaling, so other jobs on the cores make it meaningless. The committed figure,
+# legacy/results/ray/scaling.json, ran on the first-recipe U-Net (legacy/checkpoints/PickCube-v1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FASA=${FASA:-.venv/bin/fasa}

@@ -54,7 +54,7 @@ lerobot`, read from results/lerobot/train/train_config.json and LeRobot's Diffus
 widths, kernel, groups, horizons, DDPM 100 squaredcos epsilon with clipping, lr 1e-4, cosine with 500 warm-up
 steps, weight decay 1e-6) is the same in both."""
 PROJECT = RECIPES["first"]
-"""The project's first recipe (`fasa train --recipe first`), which trained the shipped checkpoints."""
+"""The project's first recipe (`fasa train --recipe first`), which trained the first shipped checkpoints."""
 FACTOR_GROUPS = {
     "act": ("action_norm",),
     "obs": ("obs_norm",),
@@ -294,7 +294,7 @@ def table() -> str:
     if full:
         lines += [
             "",
-            "Full-budget runs against the shipped U-Net and LeRobot's own Diffusion Policy on the same env seeds "
+            "Full-budget runs against the first-recipe U-Net and LeRobot's own Diffusion Policy on the same env seeds "
             "(paired by seed; each policy draws its own sampler noise): success difference in points, 95 % interval.",
             "",
             "| run | " + " | ".join(REFERENCES) + " |",
@@ -321,28 +321,46 @@ def _success(summary: Path) -> str:
     return f"{base['success_rate']:.0%} [{low:.0%}, {high:.0%}] ({base['episodes']})"
 
 
+def first_recipe(relative: str) -> Path:
+    """A first-recipe U-Net's result: under legacy/ where its checkpoint was retired (PickCube, PushCube), else
+    where it still is (StackCube's, still shipped)."""
+    retired = Path("legacy") / relative
+    return retired if retired.exists() else Path(relative)
+
+
+def retrain_manifest(task: str) -> Path:
+    """The retrained checkpoint's manifest: staged in checkpoints/retrain/TASK, or promoted to checkpoints/TASK."""
+    staged = Path("checkpoints/retrain") / task / "manifest.json"
+    return staged if staged.exists() else Path("checkpoints") / task / "manifest.json"
+
+
 def retrain_table() -> list[str]:
     """The U-Nets retrained with `fasa train`'s default recipe (`fasa sweep experiments/retrain.toml`), each beside
-    its target and the shipped first-recipe checkpoint of the same task."""
+    its target and the first-recipe checkpoint of the same task."""
     rows = []
     for task, target in RETRAIN_TARGETS.items():
         own, ddim = RETRAIN / f"{task}-ddpm-100" / "summary.json", RETRAIN / f"{task}-ddim-16" / "summary.json"
-        manifest = Path("checkpoints/retrain") / task / "manifest.json"
+        manifest = retrain_manifest(task)
         if not own.exists():
             continue
         base = json.loads(own.read_text())["modes"]["baseline"]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
-        shipped = Path("results/baseline") / f"{task}-ddpm-100" / "summary.json"
-        knee = Path("results/knee") / f"{task}-ddim-16" / "episodes.jsonl"
+        first = first_recipe(f"results/baseline/{task}-ddpm-100/summary.json")
+        knee = first_recipe(f"results/knee/{task}-ddim-16/episodes.jsonl")
         versus = (
             paired_difference(RETRAIN / f"{task}-ddim-16" / "episodes.jsonl", knee)
             if ddim.exists() and knee.exists()
             else "-"
         )
-        minutes = json.loads(manifest.read_text())["train_wall_time_min"] if manifest.exists() else "-"
+        quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
+        # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
+        minutes = (
+            quoted.get("train_wall_time_min", "-") if quoted.get("baseline", {}).get("results") == str(own) else "-"
+        )
+        where = "checkpoints/" + task if manifest.parent.parent.name == "checkpoints" else "staged"
         rows.append(
-            f"| {task} | {_success(own)} | {target:.0%}: {met} | {_success(shipped) if shipped.exists() else '-'} | "
-            f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {minutes} |"
+            f"| {task} | {_success(own)} | {target:.0%}: {met} | {_success(first) if first.exists() else '-'} | "
+            f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {minutes} | {where if quoted else '-'} |"
         )
     if not rows:
         return []
@@ -352,19 +370,21 @@ def retrain_table() -> list[str]:
         "",
         "`fasa sweep experiments/retrain.toml`: `fasa train --recipe lerobot` (the default) on the same 100 "
         "demonstrations per task, staged by `fasa ship` in `checkpoints/retrain/TASK` and measured on seeds from "
-        f"{SEED}. The shipped first-recipe baselines at DDPM K = 100 were measured with rollout 1 (one env reused "
-        "across resets), so they are not paired with the new ones; at DDIM K = 16 the difference is paired by seed "
-        "with the shipped U-Net's knee baseline (rollout 2), in points with a 95 % interval.",
+        f"{SEED}; a staged one that beats the first-recipe checkpoint is promoted to `checkpoints/TASK`, and the "
+        "first-recipe one with every result that measured it moves to `legacy/` (legacy/README.md). The first-recipe "
+        "baselines at DDPM K = 100 were measured with rollout 1 (one env reused across resets), so they are not "
+        "paired with the new ones; at DDIM K = 16 the difference is paired by seed with the first-recipe U-Net's "
+        "knee baseline (rollout 2), in points with a 95 % interval.",
         "",
-        "| task | retrained, DDPM 100 | target | shipped, DDPM 100 (rollout 1) | retrained, DDIM 16 "
-        "| retrained - shipped, DDIM 16 (paired) | train wall min (manifest; the CPU was shared) |",
-        "|---|---|---|---|---|---|---|",
+        "| task | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) | retrained, DDIM 16 "
+        "| retrained - first recipe, DDIM 16 (paired) | train wall min (manifest; the CPU was shared) | shipped as |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
 
 REFERENCES = {
-    "shipped checkpoints/PickCube-v1 (DDIM 16)": "results/knee/PickCube-v1-ddim-16/episodes.jsonl",
+    "first-recipe U-Net, now legacy/ (DDIM 16)": "legacy/results/knee/PickCube-v1-ddim-16/episodes.jsonl",
     "LeRobot's lerobot-train DP (DDIM 16)": "results/lerobot/eval/PickCube-v1-lerobot-dp-ddim-16/episodes.jsonl",
 }
 """The committed baselines of the same task, sampler and seeds that a full-budget run is held against."""
