@@ -4,6 +4,7 @@
 * :mod:`fasa.serve.batching`: denoising samples at different step counts in one batch;
 * :mod:`fasa.serve.server`: the websocket server (connections, limits, health, shutdown);
 * :mod:`fasa.serve.service`: the policy side: one :class:`~fasa.runtime.FASARuntime` per connection, the reply;
+* :mod:`fasa.serve.loading`: which policy a server runs, under which mode (``load_service``);
 * :mod:`fasa.serve.client`: a light client shaped like openpi's ``WebsocketClientPolicy``;
 * :mod:`fasa.serve.loadtest`: simulated robots replaying recorded episodes against a server.
 

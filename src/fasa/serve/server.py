@@ -30,6 +30,7 @@ from websockets.http11 import Request as HttpRequest
 from websockets.protocol import OPEN
 
 from fasa.serve.limits import AcceptErrors, ConnectionLimits, GuardedConnection
+from fasa.serve.loading import load_service
 from fasa.serve.protocol import (
     DEFAULT_ASSEMBLY_TIMEOUT_S,
     DEFAULT_IDLE_TIMEOUT_S,
@@ -44,7 +45,7 @@ from fasa.serve.protocol import (
     unpackb,
     validate_request,
 )
-from fasa.serve.service import PolicyService, Session, load_service, request_spec
+from fasa.serve.service import PolicyService, Session, request_spec
 
 logger = logging.getLogger("fasa.serve")
 
