@@ -17,7 +17,7 @@ and only when the policy generates a new chunk do the hooks fire. Each chunk is 
    (normalized by LeRobot's preprocessor), the force from the caller, and the controller's decision sets the
    step count;
 2. around the denoising, the hook counts denoiser calls and hands the chunk to the request
-   (:meth:`PendingRequest.offer <fasa.runtime.PendingRequest.offer>`): should it hold a NaN or inf, LeRobot
+   (:meth:`PendingRequest.offer <fasa.request.PendingRequest.offer>`): should it hold a NaN or inf, LeRobot
    samples it once more at ``max_steps`` from the same noise (torch's global generators rewound), and a second
    bad chunk raises FloatingPointError naming the chunk.
 
@@ -90,7 +90,7 @@ class ChunkRecord:
     """True when the first sampling held a NaN or inf and the chunk comes from the retry at ``max_steps``."""
     timing_ms: dict[str, float] = field(default_factory=dict)
     """Milliseconds in the chunk's ``encode`` (LeRobot's encoder step), ``controller``, ``denoise``, ``retry`` (0
-    without one) and the whole chunk (``total``), as :attr:`fasa.runtime.ActionResult.timing_ms`."""
+    without one) and the whole chunk (``total``), as :attr:`fasa.request.ActionResult.timing_ms`."""
 
 
 def _numpy(value: Any) -> np.ndarray:
@@ -116,7 +116,7 @@ def _rng_rewinder(where: Any) -> Callable[[], None]:
 
 class _HookedEncoder:
     """The FASAPolicy a wrapper's runtime drives. Its observation is the encoder step the hook holds, as a function
-    returning the request's :class:`~fasa.runtime.Encoding`; LeRobot's own loop samples, so nothing calls
+    returning the request's :class:`~fasa.policy_protocol.Encoding`; LeRobot's own loop samples, so nothing calls
     ``generate``."""
 
     def __init__(self, base_steps: int) -> None:

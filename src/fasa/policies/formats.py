@@ -7,8 +7,8 @@ policy, one registry for every command.
   (``fasa eval`` only; needs LeRobot's venv). The LeRobot integration registers it
   (:mod:`fasa.adapters.lerobot_format`, with :func:`register_format`): the policy layer does not import it.
 - ``python``: ``MODULE:FACTORY`` (a dotted module path) or ``path/to/file.py:FACTORY``; the factory is called with
-  no arguments and must return a :class:`fasa.runtime.FASAPolicy` (base_steps, encode, generate; the optional
-  members of :data:`fasa.runtime.POLICY_DEFAULTS` where it has them). The code is imported and run, nothing is
+  no arguments and must return a :class:`fasa.policy_protocol.FASAPolicy` (base_steps, encode, generate; the optional
+  members of :data:`fasa.policy_protocol.POLICY_DEFAULTS` where it has them). The code is imported and run, nothing is
   unpickled: a factory is code you trust, as any import is.
 
 The sampler and K a command runs a policy at follow one rule, :func:`fasa.policies.loading.resolve`: each format
@@ -173,7 +173,7 @@ def _one_line(error: BaseException) -> str:
 def load_python_policy(spec: str) -> Any:
     """The policy ``FACTORY()`` returns for ``spec`` = ``MODULE:FACTORY`` or ``path/to/file.py:FACTORY``, checked
     to be a FASAPolicy; every mistake (no module, no attribute, not a policy) is a one-line UsageError."""
-    from fasa.runtime import missing_members
+    from fasa.policy_protocol import missing_members
 
     spec = str(spec)
     if spec in _LOADED:
@@ -216,7 +216,7 @@ def runs_as_is(spec: str) -> bool:
 
 
 def _python_load(source: str, sampler: str, base_steps: int) -> Any:
-    from fasa.runtime import policy_option
+    from fasa.policy_protocol import policy_option
 
     policy = load_python_policy(source)
     if (policy_option(policy, "sampler_name"), policy.base_steps) != (sampler, base_steps):
@@ -231,15 +231,15 @@ def _python_load(source: str, sampler: str, base_steps: int) -> Any:
 
 
 def _python_own(source: str) -> tuple[str, int]:
-    from fasa.runtime import policy_option
+    from fasa.policy_protocol import policy_option
 
     policy = load_python_policy(source)
     return policy_option(policy, "sampler_name"), policy.base_steps
 
 
 def _python_describe(source: str) -> tuple[dict, int | None]:
-    # the policy's own members (fasa.runtime.POLICY_DEFAULTS); its K is unbounded as far as fasa knows
-    from fasa.runtime import policy_option
+    # the policy's own members (fasa.policy_protocol.POLICY_DEFAULTS); its K is unbounded as far as fasa knows
+    from fasa.policy_protocol import policy_option
 
     policy = load_python_policy(source)
     image_size = policy_option(policy, "image_size") if policy_option(policy, "uses_images") else None
@@ -293,7 +293,7 @@ def policy_format(name: str, command: str = "this command", allowed: tuple[str, 
 def prepare_engine(policy: Any, engine: str | None, device: str = "cpu", source: str = "the policy") -> str:
     """Point ``policy`` at ``engine`` on ``device`` through its ``use_engine`` where it has one; a policy without
     takes only eager on the CPU (it runs as it is). Returns the engine that samples."""
-    from fasa.runtime import policy_option
+    from fasa.policy_protocol import policy_option
 
     use = getattr(policy, "use_engine", None)
     if callable(use):

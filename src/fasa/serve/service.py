@@ -7,7 +7,7 @@ worker thread; for one with it, :meth:`FASARuntime.begin <fasa.runtime.FASARunti
 policy's encoder once, the controller's decision) and then, instead of ``policy.generate``, the
 continuous batcher (:mod:`fasa.serve.batching`), where the sample is denoised together with the
 other connections' samples at their own step counts; the chunk goes back to the runtime's
-:class:`~fasa.runtime.PendingRequest`, which retries and times it as ``act`` does. All torch work
+:class:`~fasa.request.PendingRequest`, which retries and times it as ``act`` does. All torch work
 (encoder, controller, denoiser) runs on the worker's thread, so the event loop keeps accepting,
 validating and answering while a batch denoises.
 
@@ -316,7 +316,7 @@ class _SerialJob:
 
 
 def _reply(result: ActionResult, seed: int, infer_ms: float, queue_ms: float, sizes: list[int]) -> dict:
-    """The reply map of one request's :class:`~fasa.runtime.ActionResult` (the batched and the unbatched path
+    """The reply map of one request's :class:`~fasa.request.ActionResult` (the batched and the unbatched path
     alike): ``sizes`` holds the batch size of each of its denoiser calls, the retry's included."""
     decision, timing = result.decision, result.timing_ms
     return {
