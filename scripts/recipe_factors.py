@@ -383,6 +383,47 @@ def retrain_table() -> list[str]:
     ]
 
 
+README_BEGIN = "<!-- scripts/recipe_factors.py retrain: begin -->"
+README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
+
+
+def retrain_brief() -> list[str]:
+    """The README's lines on the retrained U-Nets: each one's baselines against its target, and where it ships."""
+    rows = []
+    for task, target in RETRAIN_TARGETS.items():
+        own, ddim = RETRAIN / f"{task}-ddpm-100" / "summary.json", RETRAIN / f"{task}-ddim-16" / "summary.json"
+        if not own.exists():
+            continue
+        manifest = retrain_manifest(task)
+        quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
+        promoted = manifest.parent.parent.name == "checkpoints" and quoted.get("baseline", {}).get("results") == str(
+            own
+        )
+        rows.append(
+            f"| {task} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
+            f"{f'`checkpoints/{task}`' if promoted else 'not yet (staged)'} |"
+        )
+    return [
+        "| task | retrained U-Net, DDPM 100 | target | DDIM 16 | shipped as |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        f"Success [95 % CI] (episodes) on seeds from {SEED}, from `results/recipe/retrain/*/summary.json` "
+        "(`python scripts/recipe_factors.py --table --readme README.md`); the factors and the first recipe beside "
+        "them: [recipe factors](docs/recipe.md).",
+    ]
+
+
+def write_readme_block(readme: Path) -> None:
+    """Replace the text between README_BEGIN and README_END in ``readme`` with :func:`retrain_brief`."""
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise SystemExit(f"{readme} has no retrain markers ({README_BEGIN} ... {README_END})")
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    readme.write_text(head + README_BEGIN + "\n" + "\n".join(retrain_brief()) + "\n" + README_END + tail)
+
+
 REFERENCES = {
     "first-recipe U-Net, now legacy/ (DDIM 16)": "legacy/results/knee/PickCube-v1-ddim-16/episodes.jsonl",
     "LeRobot's lerobot-train DP (DDIM 16)": "results/lerobot/eval/PickCube-v1-lerobot-dp-ddim-16/episodes.jsonl",
@@ -415,6 +456,7 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", help="run these names only (default: all, in order)")
     parser.add_argument("--parallel", type=int, default=2, help="runs at once (one core each)")
     parser.add_argument("--table", action="store_true", help="only write the table of the finished runs")
+    parser.add_argument("--readme", type=Path, help="also write the retrained U-Nets' lines into this README's block")
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     if not args.table:
@@ -429,6 +471,8 @@ def main() -> None:
                     print(f"error: {error}", flush=True)
                 PAGE.write_text(table())
     PAGE.write_text(table())
+    if args.readme is not None:
+        write_readme_block(args.readme)
     print(table())
 
 

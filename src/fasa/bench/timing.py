@@ -183,20 +183,23 @@ def engine_timing(
     import numpy as np
     import torch
 
+    from fasa.io import weights_digest
     from fasa.paths import find_policy
     from fasa.policies.diffusion_policy import DiffusionPolicy
     from fasa.runtime import FASARuntime
 
     previous_threads = torch.get_num_threads()
-    policies = {}
+    policies, weights = {}, {}
     for net, task in ENGINE_NETWORKS.items():
         folder = find_policy(task)
         if folder is None:
             raise FileNotFoundError(f"the shipped checkpoint {task} is missing (fasa timing times it)")
         policies[net] = DiffusionPolicy.load(folder).to(device)
+        weights[net] = weights_digest(folder)
     result: dict = {
         "device": device,
         "networks": ENGINE_NETWORKS,
+        "weights": weights,  # which checkpoint each network's figures timed (fasa.io.weights_digest)
         "reference": REFERENCE_ENGINE,
         "rounds": rounds,
         "versions": _engine_versions(),
