@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from test_shipped import CHECKPOINTS, SAMPLERS, SHIPPED, golden_observation  # noqa: E402
 
-from fasa.io import write_json_atomic  # noqa: E402
+from fasa.io import weights_digest, write_json_atomic  # noqa: E402
 from fasa.policies.diffusion_policy import DiffusionPolicy  # noqa: E402
 from fasa.provenance import cpu_model, machine  # noqa: E402
 from fasa.sampling.engines import exporter_versions  # noqa: E402
@@ -65,6 +65,7 @@ def main() -> None:
         "versions": exporter_versions(),
         "worst": worst,
         "checkpoints": rows,
+        "weights": {task: weights_digest(CHECKPOINTS / task) for task in rows},  # which weights each row measured
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(OUT, result)
