@@ -128,10 +128,6 @@ def test_finished_run_holds_every_paired_episode_once(folder):
             assert run["modes"] == list(summary["modes"])
 
 
-NOT_YET_SORTED = ("results/tune/",)
-"""Run folders another change is re-measuring or retiring (#23: the tune runs of the first-recipe U-Nets)."""
-
-
 @pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
 def test_a_run_under_results_measured_the_weights_its_policy_folder_holds_now(folder):
     """A result that names a checkpoint folder measured the weights shipped there (run.json's hash); results of
@@ -139,7 +135,7 @@ def test_a_run_under_results_measured_the_weights_its_policy_folder_holds_now(fo
     run_path = folder / RUN_FILE
     run = json.loads(run_path.read_text()) if run_path.exists() else {}
     policy, digest = run.get("policy"), run.get("weights")
-    if folder.is_relative_to(LEGACY) or _rel(folder).startswith(NOT_YET_SORTED):
+    if folder.is_relative_to(LEGACY):
         return
     if not digest or not str(policy).startswith("checkpoints/") or not (ROOT / policy).is_dir():
         return  # no hash recorded (older runs), or a policy that is not a checkpoint (a training run's)
