@@ -85,8 +85,8 @@ def test_the_camera_policys_other_modes_reuse_k10s_static_curve_at_k32():
 
 
 def test_vars_are_overridden_per_run_and_from_the_command_line():
-    knee = planned("knee.toml", tasks=["PickCube-v1", "StackCube-v1"], workers=1)
-    ddim = [r.argv for r in knee if r.step == "ddim-16"]
+    probe = planned("probe.toml", tasks=["PickCube-v1", "StackCube-v1"], workers=1)
+    ddim = [r.argv for r in probe if r.step == "probe"]
     assert [option(a, "--episodes") for a in ddim] == [["300"], ["100"]]  # StackCube's own count
     assert all(option(a, "--workers") == ["1"] for a in ddim)
     assert parse_overrides(("tasks=['a', 'b']", "workers=3", "out=some/where")) == {
