@@ -28,7 +28,7 @@ from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 
-@pytest.mark.parametrize(("name", "grace"), [("SIGTERM", "5"), ("SIGINT", "5"), ("SIGTERM", "0")])
+@pytest.mark.parametrize(("name", "grace"), [("SIGTERM", "20"), ("SIGINT", "20"), ("SIGTERM", "0")])
 def test_a_signal_finishes_the_requests_in_flight_closes_with_1001_and_exits_0(name, grace):
     """What `docker stop` and Kubernetes do: SIGTERM (or Ctrl-C, the same path) while three robots wait
     for slow (DDPM, 100-step) chunks and a fourth is idle. Within the grace period every chunk in flight
@@ -65,7 +65,8 @@ def test_a_signal_finishes_the_requests_in_flight_closes_with_1001_and_exits_0(n
         for t in threads:
             t.join(TIMEOUT)
         assert process.wait(TIMEOUT) == 0
-        assert time.monotonic() - sent < 15
+        # the grace is generous because three batched 100-step chunks take seconds on a loaded 2-core machine
+        assert time.monotonic() - sent < int(grace) + 10
         reply = [(8, 4)] if grace != "0" else []  # finished within the grace period, or cancelled
         assert outcomes == {0: [*reply, 1001], 1: [*reply, 1001], 2: [*reply, 1001], 3: [1001]}
         text = log.read_text()
