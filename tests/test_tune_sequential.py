@@ -5,6 +5,7 @@ runs, on every problem, stated in the assertion."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -15,12 +16,16 @@ from fasa.tuning.sequential import (
     Plan,
     Search,
     alpha_split,
+    antichain_weights,
     bisection_depths,
+    bisection_tree,
     bounds,
     decide,
+    heaviest_left_antichain,
     monotonicity,
     resume,
     run_search,
+    tree_root,
 )
 from fasa.tuning.simulate import (
     BASE,
@@ -98,13 +103,92 @@ def test_kept_is_exactly_a_lower_bound_at_or_above_minus_margin():
     assert tied.status == "kept" and -MARGIN <= tied.lower <= 0.0
 
 
+def _left_ancestors(tree: dict) -> dict[int, set[int]]:
+    """Each node's ancestors that hold it in their left subtree."""
+    out: dict[int, set[int]] = {}
+
+    def walk(node, above: frozenset) -> None:
+        if node is None:
+            return
+        out[node] = set(above)
+        left, right = tree[node]
+        walk(left, above | {node})
+        walk(right, above)
+
+    walk(tree_root(tree), frozenset())
+    return out
+
+
+def _brute_heaviest_left_antichain(tree: dict, weights: dict) -> float:
+    """Every subset of the nodes, kept where no member lies in another's left subtree."""
+    above = _left_ancestors(tree)
+    nodes = sorted(tree)
+    best = 0.0
+    for r in range(1, len(nodes) + 1):
+        for subset in itertools.combinations(nodes, r):
+            if all(not (above[n] & set(subset)) for n in subset):
+                best = max(best, sum(weights[n] for n in subset))
+    return best
+
+
 def test_alpha_split_follows_the_bisection_tree():
     depths = bisection_depths(range(1, K), K)
     assert depths[8] == 0 and depths[4] == depths[12] == 1
     assert {depths[n] for n in (2, 6, 10, 14)} == {2} and {depths[n] for n in range(1, K, 2)} == {3}
+    tree = bisection_tree(range(1, K), K)
+    assert tree_root(tree) == 8 and tree[8] == (4, 12) and tree[4] == (2, 6) and tree[1] == (None, None)
     split = alpha_split(list(range(1, K)), ["fasa-plus"], K)
-    assert math.isclose(sum(split.values()), ALPHA)
-    assert split["static-8"] == split["fasa-plus"] == 2 * split["static-4"] == 8 * split["static-3"]
+    # the union bound's terms: the heaviest set of statics that can hold the first wrong keep, and the adaptive one
+    statics = {n: split[f"static-{n}"] for n in range(1, K)}
+    assert math.isclose(heaviest_left_antichain(tree, statics) + split["fasa-plus"], ALPHA)
+    assert math.isclose(_brute_heaviest_left_antichain(tree, statics) + split["fasa-plus"], ALPHA)
+    assert split["static-8"] == split["fasa-plus"] == 2 * split["static-4"] == 4 * split["static-3"]
+    assert split["static-3"] == split["static-2"]  # a node weighs as much as the heaviest set below its left
+    # about twice the plain Bonferroni share of every node over the tree (weights 2^-depth over 4 levels and fasa-plus)
+    assert split["static-8"] > 1.6 * ALPHA / 5 and split["static-3"] > 3 * ALPHA / 5 / 8
+
+
+@pytest.mark.parametrize(
+    ("steps", "base_steps"),
+    [(range(1, 16), 16), (range(1, 5), 5), (range(1, 10), 10), ((1, 2, 3, 4, 5, 6, 8), 16), ((3, 5, 9, 10), 12)],
+)
+def test_every_left_antichain_weighs_at_most_one(steps, base_steps):
+    tree = bisection_tree(steps, base_steps)
+    weights = antichain_weights(steps, base_steps)
+    assert sorted(weights) == sorted(steps)
+    assert math.isclose(_brute_heaviest_left_antichain(tree, weights), 1.0)
+    assert math.isclose(heaviest_left_antichain(tree, weights), 1.0)
+
+
+def test_a_search_that_only_goes_left_is_a_fixed_sequence_at_the_whole_alpha():
+    """Statics 2, 4, 8 of K = 16: each is tested only after the slower one was kept, so each gets all of alpha."""
+    split = alpha_split([2, 4, 8], [], K)
+    assert all(math.isclose(split[f"static-{n}"], ALPHA) for n in (2, 4, 8))
+
+
+def test_the_search_walks_a_path_of_the_tree_it_splits_alpha_over():
+    """The validity argument needs it: a node is tested after its parent, in the parent's left subtree only when the
+    parent was kept, in its right subtree only when not."""
+    rng = np.random.default_rng(8)
+    tree = bisection_tree(range(1, K), K)
+    for rates in (knee(), non_monotone(), below_margin_plateau()):
+        data = outcomes({"baseline": BASE} | {f"static-{n}": p for n, p in rates.items()}, rng, 300)
+        plan = Plan(K, tuple(rates), (), margin=MARGIN, max_pairs=300, max_episodes=10**6)
+        order: list[str] = []
+
+        def outcome(mode: str, i: int, data=data, order=order) -> tuple[bool, float, int]:
+            if mode != "baseline" and mode not in order:
+                order.append(mode)
+            return bool(data[mode][i]), 0.0, 1
+
+        search = run_search(plan, outcome)
+        node = tree_root(tree)
+        for mode in order:
+            n = int(mode.removeprefix("static-"))
+            assert n == node, f"tested {n} where the tree's path is at {node}"
+            left, right = tree[n]
+            node = left if search.candidates[mode].status == "kept" else right
+        assert node is None  # the walk ended at a leaf's child: the bracket holds no more statics
 
 
 def test_monotonicity_check_flags_a_faster_schedule_that_wins():

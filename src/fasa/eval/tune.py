@@ -4,9 +4,10 @@ Candidates are every static N in 1..K-1 and adaptive modes (by default fasa-plus
 floor and the denoiser-consistency probe; any `fasa eval` mode name may be added). "Kept" is
 `fasa eval`'s paired comparison against the baseline (same env seeds, same sampler noise): the
 paired success difference's lower 95 % bound is at least ``-margin`` points. The search is
-:mod:`fasa.tuning.sequential` (anytime-valid bisection: betting confidence sequences with a
-weighted Bonferroni split over the candidates, so the chance of answering with a schedule that
-truly loses more than the margin stays under 5 % however many looks the search takes).
+:mod:`fasa.tuning.sequential` (anytime-valid bisection: betting confidence sequences, alpha
+split over the sets of candidates the search's first wrong keep can lie in, so the chance of
+answering with a schedule that truly loses more than the margin stays under 5 % however many
+looks the search takes).
 
 Episodes run through `fasa eval`'s machinery: the same jobs, workers and Ray backends, every
 finished episode appended to ``episodes.jsonl`` at once, the folder's writer lock, and a killed

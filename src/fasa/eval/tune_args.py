@@ -26,11 +26,15 @@ class TuneArgs:
     and write it to schedule.json.
 
     Procedure: anytime-valid bisection. Each candidate's paired success difference to the baseline gets a
-    betting confidence sequence (Waudby-Smith and Ramdas 2024), valid at every look; alpha = 5 % is split over
-    the candidates before any episode runs (weighted Bonferroni), so the chance that the answer truly loses
-    more than --margin points is at most 5 %, however many looks the search takes and whether or not success
-    is monotone in N. Bisection over N chooses what to test next; the monotonicity it assumes is checked on
-    the episodes and reported.
+    betting confidence sequence (Waudby-Smith and Ramdas 2024), valid at every look. Bisection over N tests the
+    midpoint first and moves to fewer steps only after a keep, so the first schedule it could keep wrongly is one
+    whose kept ancestors were all right; such schedules never lie in one another's left subtree, and alpha = 5 % is
+    split before any episode runs so that every such set holds at most its part (weighted Bonferroni over the
+    left-antichains of the bisection tree; each adaptive candidate gets the root's share). So the chance that
+    the answer truly loses more than --margin points is at most 5 %, however many looks the search takes and
+    whether or not success is monotone in N. Dropping a schedule that has clearly lost, or giving up on one that
+    cannot be kept by --max-pairs, only steers the search; the monotonicity it assumes is checked on the episodes
+    and reported.
     """
 
     task: str = "PickCube-v1"

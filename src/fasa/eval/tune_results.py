@@ -4,16 +4,20 @@ rebuild them from the episodes), the answer's latency ratio, and the table `fasa
 from __future__ import annotations
 
 from fasa.eval.tune_args import TuneArgs
-from fasa.tuning.sequential import ALPHA
+from fasa.tuning.sequential import ALPHA, PROCEDURE_VERSION
 
 PROCEDURE = (
     "anytime-valid bisection: per candidate a betting confidence sequence for the paired success difference "
     "(Waudby-Smith and Ramdas 2024; a nonnegative supermartingale, so Ville's inequality bounds the chance of "
-    "ever keeping a candidate that loses more than the margin by its share of alpha, at any number of looks), "
-    "alpha = 5 % split over the candidate set before any episode (weighted Bonferroni: static N by 2^-depth in "
-    "the bisection tree, adaptive ones as the root), so P(answer loses more than the margin) <= 5 % whatever "
-    "the search looks at and whether or not success is monotone in N; bisection over N (monotonicity used only "
-    "to choose what to test next, checked on the data afterwards)"
+    "ever keeping a candidate that loses more than the margin by its share of alpha, at any number of looks); "
+    "bisection over N (kept: try fewer steps; else more), so the first wrong keep can only be a candidate none "
+    "of whose kept ancestors lies above it in the tree, and two such never lie in one another's left subtree; "
+    "alpha = 5 % is split before any episode so that every such set of statics (a left-antichain of the "
+    "bisection tree) holds at most the statics' part, each adaptive candidate the root's share (weighted "
+    "Bonferroni over the sets the first wrong keep can lie in), so P(answer loses more than the margin) <= 5 % "
+    "whatever the search looks at and whether or not success is monotone in N; futility (not expected to be "
+    "kept by the pair cap at an edge 1.5 standard errors above its estimate) and drops only steer the search; "
+    "monotonicity is used only to choose what to test next and checked on the data afterwards"
 )
 
 
@@ -90,6 +94,7 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
         },
         "search": {
             "procedure": PROCEDURE,
+            "procedure_version": PROCEDURE_VERSION,
             "alpha": ALPHA,
             "block": args.block,
             "max_pairs": args.max_pairs,

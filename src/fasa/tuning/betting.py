@@ -26,6 +26,8 @@ MU_TOP = 0.25
 still valid); the margin must stay below it."""
 PRIOR_PAIRS = 2.0
 """Pseudo-pairs (mean 0, variance 1/4) the bet's mean and variance start from, so the first bets are modest."""
+FUTILITY_VAR_FLOOR = 0.01
+"""The variance the futility rule's standard error assumes at least, so that a run of ties is not read as certainty."""
 
 
 class Wealth:
@@ -65,15 +67,18 @@ class Wealth:
         self.total += d
         self.squares += d * d
 
-    def reachable(self, pairs: int, alpha: float, optimism: float = 3.0) -> bool:
-        """Whether the lower test could still reject by ``pairs`` pairs if the remaining ones grew its wealth
-        ``optimism`` times as fast as the pairs so far predict (the growth-optimal rate at the running mean and
-        variance). A futility rule: it only decides where the search goes next, never what is kept."""
+    def reachable(self, pairs: int, alpha: float, z: float = 1.5) -> bool:
+        """Whether the lower test could still reject by ``pairs`` pairs if the remaining ones grew its wealth at
+        the growth-optimal rate of an edge ``z`` standard errors above the running estimate (optimism that
+        shrinks as pairs accrue). A futility rule: it only decides where the search goes next, never what is kept.
+        """
         mean = self.total / self.n
         var = max(self.squares / self.n - mean * mean, 1e-4)
-        edge = mean + self.margin
-        rate = edge * edge / (2 * (var + edge * edge)) if edge > 0 else 0.0
-        return self.log_lower + optimism * rate * (pairs - self.n) >= math.log(1 / alpha)
+        edge = mean + self.margin + z * math.sqrt(max(var, FUTILITY_VAR_FLOOR) / self.n)
+        # the growth-optimal rate, at most what any bet can earn a pair at that mean edge (by Jensen, the wealth
+        # grows by at most log(1 + BET_CAP edge) a pair): a run of ties cannot promise more than ties pay
+        rate = min(edge * edge / (2 * (var + edge * edge)), math.log1p(BET_CAP * edge)) if edge > 0 else 0.0
+        return self.log_lower + rate * (pairs - self.n) >= math.log(1 / alpha)
 
     def status(self, alpha: float, drop_alpha: float) -> str:
         """``kept`` when the lower test rejects at level ``alpha``, ``dropped`` when the upper one does at
@@ -175,4 +180,14 @@ def bounds(d: Sequence[float], margin: float, alpha: float, looks: Iterable[int]
     return Bounds(look, float(d[:look].mean()), lower, upper, status, look)
 
 
-__all__ = ["ALPHA", "BET_CAP", "MU_TOP", "PRIOR_PAIRS", "Bounds", "Wealth", "bounds", "decide"]
+__all__ = [
+    "ALPHA",
+    "BET_CAP",
+    "FUTILITY_VAR_FLOOR",
+    "MU_TOP",
+    "PRIOR_PAIRS",
+    "Bounds",
+    "Wealth",
+    "bounds",
+    "decide",
+]

@@ -4,30 +4,40 @@ The question: which schedule with the fewest mean denoiser calls keeps the fixed
 success, "kept" meaning that the paired success difference d = candidate - baseline (same env
 seed, same sampler noise; d in {-1, 0, 1}) has a lower 95 % bound of at least ``-margin``?
 
-**The procedure: betting confidence sequences with a weighted Bonferroni split, searched by
-bisection** ("anytime-valid bisection").
+**The procedure: anytime-valid bisection**, betting confidence sequences searched by bisection
+over N, with alpha split over the candidates that could be the search's first wrong keep.
 
 * For each candidate c the pairs d_c,1, d_c,2, ... (episode i of c against episode i of the
   baseline) feed a one-sided test of H0: E[d] <= mu by betting (Waudby-Smith and Ramdas,
   "Estimating means of bounded random variables by betting", JRSS-B 2024): the wealth
   W_n(mu) = prod_i (1 + lambda_i (d_i - mu)) with lambda_i >= 0 chosen from d_1..d_i-1 only
   (predictable) is a nonnegative supermartingale under H0, so by Ville's inequality
-  P(sup_n W_n(mu) >= 1/alpha_c) <= alpha_c, whatever the stopping rule. Rejecting every
-  mu <= L gives a lower confidence sequence L_n; its running maximum is valid at every n
-  at once. Kept: L >= -margin at some look.
-* alpha_c: the family's alpha (5 %) split over the candidate set fixed before any episode
-  (static N by its depth in the bisection tree over 1..K-1, weight 2^-depth; each adaptive
-  candidate the root's weight), sum alpha_c = alpha. With a union bound over the candidates,
-  P(any candidate whose true difference is below -margin is ever kept) <= alpha. This holds
-  whatever the search looks at next, whenever it stops, however the candidates' outcomes
-  depend on each other (they share the baseline's episodes), and whether or not success is
-  monotone in N: the answer is always a kept candidate (or the baseline itself).
-* Dropping a candidate (its upper bound below -margin, by the mirrored test at the
-  unsplit alpha) or giving up on it at the pair cap only decides where the search goes
-  next: an error there can make the answer slower, never unsafe.
-* The search uses monotonicity in N only to choose what to test: bisection over the static
-  N between the fastest dropped and the slowest kept (a candidate not kept is treated as
-  too fast). :func:`monotonicity` checks the assumption on the episodes afterwards.
+  P(sup_n W_n(mu) >= 1/alpha_c) <= alpha_c, whatever the stopping rule. Kept: the test at
+  mu = -margin rejects at some look (equivalently, the always-valid lower bound is >= -margin).
+* The bisection walks the tree over the static N in 1..K-1 (the midpoint of (0, K) first, then
+  the midpoint of the half the result points to): kept means go left (try fewer steps), any
+  other exit go right. So the search only reaches a node in the *left* subtree of an ancestor
+  after keeping that ancestor. The first candidate the search wrongly keeps (true difference
+  below -margin) is therefore one whose left-ancestors were all rightly kept; two such
+  candidates never lie in one another's left subtree. Call a set of nodes none of which lies in
+  another's left subtree a left-antichain: the first wrong keep lies in the left-antichain of
+  the wrongly keepable nodes, a set fixed by the truth alone.
+* alpha_c: the statics' weights w_N are fixed before any episode so that every left-antichain
+  sums to at most 1 (:func:`antichain_weights`); each adaptive candidate weighs as much as the
+  root; alpha_c = alpha w_c / (1 + the adaptive weights). Union bound: P(the answer truly loses
+  more than the margin) <= P(some candidate is wrongly kept) <= sum over that left-antichain of
+  alpha_N, plus the adaptive shares, <= alpha. It holds whether or not success is monotone in
+  N, however the candidates' outcomes depend on each other (they share the baseline's episodes),
+  and whenever the search stops. A plain Bonferroni split over all K-1 statics would count
+  every node; a left-antichain holds at most half of a complete tree's weight, so each static
+  gets about twice the share, and a chain that only ever goes left (statics 8, 4, 2: a fixed
+  sequence) gets the whole of alpha at every step.
+* Dropping a candidate (its upper bound below -margin, by the mirrored test at the unsplit
+  alpha), giving up on it (futility: not expected to be kept by the pair cap even at an edge
+  1.5 standard errors above its estimate) or reaching the pair cap only decides where the
+  search goes next: an error there can make the answer slower, never unsafe.
+* The search uses monotonicity in N only to choose what to test: a candidate not kept is
+  treated as too fast. :func:`monotonicity` checks the assumption on the episodes afterwards.
   Adaptive candidates run after the statics and win if kept at fewer mean calls.
 
 Decisions are taken every ``block`` pairs; the test is valid at any look, so the block only
@@ -47,8 +57,14 @@ import numpy as np
 
 from fasa.tuning.betting import ALPHA, BET_CAP, MU_TOP, PRIOR_PAIRS, Bounds, Wealth, bounds, decide
 
-FUTILITY_AFTER = 100
+FUTILITY_AFTER = 20
 """Pairs before the futility rule (:meth:`Wealth.reachable`) may stop testing a candidate."""
+FUTILITY_Z = 1.5
+"""The futility rule's optimism: the edge it projects is this many standard errors above the estimate."""
+PROCEDURE_VERSION = 2
+"""schedule.json's ``search.procedure_version``: 1 split alpha over every node of the bisection tree (weight
+2^-depth) and gave up on a candidate after 100 pairs at three times its growth rate; 2 splits it over the
+left-antichains and gives up from 20 pairs (:data:`FUTILITY_Z`)."""
 
 
 def bisection_depths(steps: Sequence[int], base_steps: int) -> dict[int, int]:
@@ -73,14 +89,71 @@ def bisection_depths(steps: Sequence[int], base_steps: int) -> dict[int, int]:
     return depths
 
 
+def bisection_tree(steps: Sequence[int], base_steps: int) -> dict[int, tuple[int | None, int | None]]:
+    """Each static N's (left child, right child) in the bisection tree over (0, K), built by the rule the search
+    follows: in an interval, the N nearest its midpoint (the smaller on a tie), then the two halves."""
+    wanted = sorted(set(steps))
+    tree: dict[int, tuple[int | None, int | None]] = {}
+
+    def build(lo: int, hi: int) -> int | None:
+        options = [n for n in wanted if lo < n < hi]
+        if not options:
+            return None
+        mid = min(options, key=lambda n: (abs(n - (lo + hi) / 2), n))
+        tree[mid] = (build(lo, mid), build(mid, hi))
+        return mid
+
+    build(0, base_steps)
+    return tree
+
+
+def tree_root(tree: Mapping[int, tuple[int | None, int | None]]) -> int | None:
+    children = {c for pair in tree.values() for c in pair if c is not None}
+    return next((n for n in tree if n not in children), None)
+
+
+def heaviest_left_antichain(tree: Mapping[int, tuple[int | None, int | None]], weights: Mapping[int, float]) -> float:
+    """The largest total weight of a left-antichain (nodes none of which lies in another's left subtree): a node
+    and the best of its right subtree, or the best of its left subtree and of its right one."""
+
+    def best(node: int | None) -> float:
+        if node is None:
+            return 0.0
+        left, right = tree[node]
+        return best(right) + max(weights[node], best(left))
+
+    return best(tree_root(tree))
+
+
+def antichain_weights(steps: Sequence[int], base_steps: int) -> dict[int, float]:
+    """Weights for the static candidates with which every left-antichain of the bisection tree sums to at most 1
+    (exactly 1 at the heaviest): a node weighs as much as the heaviest left-antichain of its left subtree (1 where
+    it has none), so that keeping it or any set below its left costs the same share; then all are scaled."""
+    tree = bisection_tree(steps, base_steps)
+    raw: dict[int, float] = {}
+
+    def best(node: int | None) -> float:
+        if node is None:
+            return 0.0
+        left, right = tree[node]
+        below = best(left)
+        raw[node] = below if left is not None else 1.0
+        return best(right) + max(raw[node], below)
+
+    total = best(tree_root(tree))
+    return {n: w / total for n, w in raw.items()}
+
+
 def alpha_split(statics: Sequence[int], adaptive: Sequence[str], base_steps: int, alpha: float = ALPHA) -> dict:
-    """Each candidate's share of ``alpha``: weight 2^-depth for a static N (its depth in the bisection
-    tree), 1 for an adaptive one, normalized to sum to ``alpha`` (a weighted Bonferroni split fixed
-    before any episode runs)."""
-    depths = bisection_depths(statics, base_steps)
-    weights = {f"static-{n}": 2.0 ** -depths[n] for n in statics}
-    weights.update({name: 1.0 for name in adaptive})
-    total = sum(weights.values())
+    """Each candidate's share of ``alpha``, fixed before any episode: static N by :func:`antichain_weights`, each
+    adaptive one as much as the root; normalized so that the statics' heaviest left-antichain and the adaptive
+    candidates together sum to ``alpha`` (the union bound of the module's docstring)."""
+    weights = {f"static-{n}": w for n, w in antichain_weights(statics, base_steps).items()}
+    tree = bisection_tree(statics, base_steps)
+    root = tree_root(tree)
+    adaptive_weight = weights[f"static-{root}"] if root is not None else 1.0
+    weights.update({name: adaptive_weight for name in adaptive})
+    total = (1.0 if statics else 0.0) + adaptive_weight * len(adaptive)
     return {name: alpha * w / total for name, w in weights.items()}
 
 
@@ -118,6 +191,10 @@ class Plan:
     """Pairs after which an undecided candidate counts as not kept."""
     max_episodes: int = 3000
     """All episodes of the search (baseline included); the search ends, answering with what is kept, at it."""
+    split_over: tuple[tuple[int, ...], tuple[str, ...]] | None = None
+    """(statics, adaptive) that alpha is split over when that set is larger than the candidates searched: a replay
+    of a sweep searches the sweep's N but prices each at the share tune's full candidate set would give it. None:
+    the candidates themselves (what `fasa tune` does, and what the guarantee is stated for)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.margin < MU_TOP:
@@ -156,7 +233,8 @@ class Search:
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
-        shares = alpha_split(plan.statics, plan.adaptive, plan.base_steps, plan.alpha)
+        statics, adaptive = plan.split_over or (plan.statics, plan.adaptive)
+        shares = alpha_split(statics, adaptive, plan.base_steps, plan.alpha)
         self.candidates = {
             f"static-{n}": Candidate(f"static-{n}", float(n), shares[f"static-{n}"]) for n in plan.statics
         }
@@ -259,7 +337,9 @@ class Search:
             self._settle(candidate, "dropped: its upper bound is below -margin")
         elif done.stop >= self.plan.max_pairs:
             self._settle(candidate, f"undecided at the pair cap ({self.plan.max_pairs}): not kept")
-        elif done.stop >= FUTILITY_AFTER and not candidate.wealth.reachable(self.plan.max_pairs, candidate.alpha):
+        elif done.stop >= FUTILITY_AFTER and not candidate.wealth.reachable(
+            self.plan.max_pairs, candidate.alpha, FUTILITY_Z
+        ):
             self._settle(candidate, f"futile: not expected to be kept by the pair cap ({self.plan.max_pairs})")
         elif done.candidate in self.plan.adaptive and (candidate.calls or 0.0) >= self._answer_calls():
             self._settle(candidate, "no faster than the answer so far")
@@ -343,6 +423,9 @@ __all__ = [
     "PRIOR_PAIRS",
     "Bounds",
     "Candidate",
+    "FUTILITY_AFTER",
+    "FUTILITY_Z",
+    "PROCEDURE_VERSION",
     "Plan",
     "Round",
     "Search",
@@ -350,8 +433,12 @@ __all__ = [
     "bisection_depths",
     "bounds",
     "Wealth",
+    "antichain_weights",
+    "bisection_tree",
     "decide",
+    "heaviest_left_antichain",
     "monotonicity",
     "resume",
     "run_search",
+    "tree_root",
 ]

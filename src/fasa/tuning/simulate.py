@@ -20,13 +20,15 @@ from statistics import NormalDist
 import numpy as np
 
 from fasa.stats import wilson_interval
-from fasa.tuning.sequential import Plan, run_search
+from fasa.tuning.sequential import PROCEDURE_VERSION, Plan, run_search
 
 K = 16
 MARGIN = 0.05
 BASE = 0.52
 NOISE = 0.25  # per-mode noise on the shared difficulty: up to 11 % discordant pairs at equal rates
 ADAPTIVE_CALLS = 5.0
+HIGH_BASE = 0.9
+LOW_KNEE_BASE = 0.95
 
 
 def outcomes(rates: dict[str, float], rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
@@ -46,14 +48,21 @@ def outcomes(rates: dict[str, float], rng: np.random.Generator, n: int) -> dict[
     return out
 
 
-def simulate(statics: dict[int, float], adaptive: dict[str, float], runs: int, seed: int, max_pairs: int = 200):
-    """The procedure's answers over ``runs`` independent problems with these true rates."""
+def simulate(
+    statics: dict[int, float],
+    adaptive: dict[str, float],
+    runs: int,
+    seed: int,
+    max_pairs: int = 200,
+    base: float = BASE,
+):
+    """The procedure's answers over ``runs`` independent problems with these true rates (``base``: the baseline's)."""
     rng = np.random.default_rng(seed)
-    truth = {f"static-{n}": p - BASE for n, p in statics.items()} | {m: p - BASE for m, p in adaptive.items()}
+    truth = {f"static-{n}": p - base for n, p in statics.items()} | {m: p - base for m, p in adaptive.items()}
     truth["baseline"] = 0.0
     plan = Plan(K, tuple(sorted(statics)), tuple(adaptive), margin=MARGIN, max_pairs=max_pairs, max_episodes=10**6)
     answers, episodes = [], []
-    rates = {"baseline": BASE} | {f"static-{n}": p for n, p in statics.items()} | adaptive
+    rates = {"baseline": base} | {f"static-{n}": p for n, p in statics.items()} | adaptive
     for _ in range(runs):
         data = outcomes(rates, rng, max_pairs)
 
@@ -71,6 +80,17 @@ def simulate(statics: dict[int, float], adaptive: dict[str, float], runs: int, s
 def knee() -> dict[int, float]:
     """Success rising with N to the baseline's, the shipped U-Net's shape (losses of 50, 30, 15, 4.5 points...)."""
     return {1: 0.01, 2: 0.02, 3: 0.21, 4: 0.37, 5: 0.475, 6: 0.495, 7: 0.505} | {n: BASE for n in range(8, K)}
+
+
+def high_knee() -> dict[int, float]:
+    """The same rise at a 90 % baseline (the retrained U-Nets' and the LeRobot policy's shape): fast N fail
+    outright, N >= 8 are as good as K."""
+    return {1: 0.001, 2: 0.01, 3: 0.08, 4: 0.46, 5: 0.76, 6: 0.82, 7: 0.87} | {n: HIGH_BASE for n in range(8, K)}
+
+
+def low_knee() -> dict[int, float]:
+    """Meta-World's shape: from N = 2 on as good as K at 95 %."""
+    return {1: 0.3} | {n: LOW_KNEE_BASE for n in range(2, K)}
 
 
 def below_margin_plateau() -> dict[int, float]:
@@ -94,11 +114,13 @@ def state(runs: int, wrong: int, what: str) -> str:
 
 
 PROBLEMS = {
-    "knee": (knee, {"fasa-plus-probe[min=4]": BASE - MARGIN - 0.01}),
-    "plateau just below the margin": (below_margin_plateau, {"fasa-plus": BASE - MARGIN - 0.005}),
-    "non-monotone": (non_monotone, {}),
+    "knee": (knee, {"fasa-plus-probe[min=4]": BASE - MARGIN - 0.01}, BASE),
+    "knee at a 90 % baseline": (high_knee, {"fasa-plus-probe[min=4]": HIGH_BASE - MARGIN - 0.01}, HIGH_BASE),
+    "low knee (N >= 2 as good as K)": (low_knee, {}, LOW_KNEE_BASE),
+    "plateau just below the margin": (below_margin_plateau, {"fasa-plus": BASE - MARGIN - 0.005}, BASE),
+    "non-monotone": (non_monotone, {}, BASE),
 }
-"""name -> (the static rates, the adaptive candidates' rates)."""
+"""name -> (the static rates, the adaptive candidates' rates, the baseline's rate)."""
 
 
 def naive_search(data: dict[str, np.ndarray], statics: list[int], max_pairs: int, block: int = 10) -> str:
@@ -128,19 +150,30 @@ def main(argv: list[str] | None = None) -> None:
     from fasa.io import write_json_atomic
 
     rows = {}
-    for seed, (name, (statics, adaptive)) in enumerate(PROBLEMS.items()):
-        answers, wrong, episodes, truth = simulate(statics(), adaptive, args.runs, seed=100 + seed, max_pairs=400)
+    for seed, (name, (statics, adaptive, base)) in enumerate(PROBLEMS.items()):
+        answers, wrong, episodes, truth = simulate(
+            statics(), adaptive, args.runs, seed=100 + seed, max_pairs=400, base=base
+        )
         lo, hi = wilson_interval(wrong, args.runs)
         kept = sum(a != "baseline" for a in answers)
+        calls = [K if a == "baseline" else ADAPTIVE_CALLS if a in adaptive else int(a[7:]) for a in answers]
+        fastest = min(
+            [n for n, p in statics().items() if p - base >= -MARGIN]
+            + [ADAPTIVE_CALLS for p in adaptive.values() if p - base >= -MARGIN],
+            default=K,
+        )
         rows[name] = {
             "runs": args.runs,
+            "baseline_rate": base,
             "wrong": wrong,
             "error_rate": wrong / args.runs,
             "error_ci95": [lo, hi],
             "found_a_faster_schedule": kept / args.runs,
+            "mean_calls": float(np.mean(calls)),
+            "fastest_truly_kept_calls": float(fastest),
             "mean_episodes": episodes,
         }
-        print(f"{state(args.runs, wrong, name)}; mean episodes {episodes:.0f}")
+        print(f"{state(args.runs, wrong, name)}; mean calls {np.mean(calls):.2f}; mean episodes {episodes:.0f}")
     rng = np.random.default_rng(7)
     rates = {"baseline": BASE} | {f"static-{n}": p for n, p in below_margin_plateau().items()}
     naive_runs = args.runs // 4
@@ -150,6 +183,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     result = {
         "command": f"python -m fasa.tuning.simulate --out {args.out} --runs {args.runs}",
+        "procedure_version": PROCEDURE_VERSION,
         "contract": "the rate of answering with a schedule whose true paired loss exceeds the margin is <= 5 %",
         "margin": MARGIN,
         "K": K,
