@@ -26,8 +26,12 @@ def result(request):
 
 
 def test_every_committed_tune_run_has_a_row_naming_its_schedule_and_evidence(result):
-    folders = sorted(p.parent.name for p in (ROOT / "results/tune").glob("*/schedule.json"))
-    assert sorted(Path(r["folder"]).name for r in result["rows"]) == folders
+    folders = sorted(
+        str(p.parent.relative_to(ROOT))
+        for root in ("results/tune", "legacy/results/tune")
+        for p in (ROOT / root).glob("*/schedule.json")
+    )
+    assert sorted(r["folder"] for r in result["rows"]) == folders
     for r in result["rows"]:
         schedule = json.loads((ROOT / r["folder"] / "schedule.json").read_text())
         assert r["answer"] == schedule["mode"] and r["episodes"] == schedule["evidence"]["episodes_spent"]
@@ -35,7 +39,8 @@ def test_every_committed_tune_run_has_a_row_naming_its_schedule_and_evidence(res
 
 
 def test_the_sweep_answer_is_its_fastest_static_whose_fixed_n_interval_clears_the_margin(result):
-    pick = next(r for r in result["rows"] if r["folder"].endswith("PickCube-v1-ddim-16"))
+    pick = next(r for r in result["rows"] if r["folder"] == "legacy/results/tune/PickCube-v1-ddim-16")
+    assert pick["sweep"] == "legacy/results/knee/PickCube-v1-ddim-16"  # the first-recipe policy's own sweep
     summary = json.loads((ROOT / pick["sweep"] / "summary.json").read_text())
     kept = [
         m
@@ -44,8 +49,21 @@ def test_the_sweep_answer_is_its_fastest_static_whose_fixed_n_interval_clears_th
     ]
     assert pick["sweep_answer"] == sweep_answer(summary) == min(kept, key=lambda m: int(m[7:]))
     assert pick["agreement"] == ("same" if pick["answer"] == pick["sweep_answer"] else "slower (safer)")
-    lines = (ROOT / pick["sweep"] / "episodes.jsonl").read_text().splitlines()
-    assert pick["sweep_episodes"] == len(lines) and pick["episodes_ratio"] == pick["episodes"] / len(lines)
+    lines = [json.loads(x) for x in (ROOT / pick["sweep"] / "episodes.jsonl").read_text().splitlines()]
+    # the sweep's cost: its episodes in the modes tune's candidates cover (the baseline and its static N < 16)
+    covered = [
+        x for x in lines if x["mode"] == "baseline" or (x["mode"].startswith("static-") and int(x["mode"][7:]) < 16)
+    ]
+    assert pick["sweep_episodes"] == len(covered) < pick["sweep_episodes_all_modes"] == len(lines)
+    assert pick["episodes_ratio"] == pick["episodes"] / len(covered)
+
+
+def test_a_replaced_policys_tune_is_held_against_its_own_sweeps_only(result):
+    """legacy/ holds the first-recipe PickCube and PushCube U-Nets' runs; the retrained weights at the same checkpoint
+    path have sweeps of their own, which a legacy tune run must not be held against (nor the other way round)."""
+    for r in result["rows"]:
+        assert all(Path(s).parts[0] == "legacy" for s in r["sweeps"]) == r["legacy"] or not r["sweeps"]
+        assert r["procedure_version"] in (1, 2)
 
 
 def test_the_table_has_a_line_per_run_and_states_the_target(result):
@@ -61,6 +79,7 @@ def test_the_readme_block_is_the_brief_table_of_the_committed_runs(result):
     begin, end = markers(BLOCK)
     readme = (ROOT / "README.md").read_text()
     assert readme.split(begin)[1].split(end)[0].strip() == brief(result).strip()
+    assert "legacy" not in brief(result)  # what a user deploys: the shipped policies' schedules
 
 
 def test_every_row_names_the_engine_its_run_json_records_under_either_name(result):

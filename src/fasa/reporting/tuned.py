@@ -1,13 +1,17 @@
 """Every committed `fasa tune` run beside the committed sweep of the same policy, sampler and K.
 
-For each ``results/tune/*/schedule.json``: the schedule tune chose, its evidence (paired difference, always-valid
-lower bound, pairs, seeds, step and latency ratios) and the episodes it spent; beside it the sweeps of the same
-(task, policy, sampler, K) under ``results/``, the one with the longest static curve: the sweep's own answer
-(its fastest static N whose fixed-n paired 95 % interval clears -margin, no correction for its many
-comparisons), the N it tested, and the episodes all its modes spent (other sweeps of the same policy, a probe
-sweep say, are listed but not counted). Agreement: "same", "slower (safer)" when
-tune's schedule takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran
-(tune tests every N in 1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
+For each ``results/tune/*/schedule.json`` (the shipped policies) and ``legacy/results/tune/*/schedule.json``
+(policies since replaced: the first-recipe PickCube and PushCube U-Nets): the schedule tune chose, its evidence
+(paired difference, always-valid lower bound, pairs, seeds, step and latency ratios), the episodes it spent and
+the version of the search that spent them; beside it the sweeps of the same (task, policy, sampler, K), from the
+same side (a legacy tune run beside the legacy sweeps, a shipped one beside the others; and never a sweep whose
+run.json names other weights), the one with the longest static curve: the sweep's own answer (its fastest
+static N whose fixed-n paired 95 % interval clears -margin, no correction for its many comparisons), the N it
+tested, and its cost: the episodes of its modes that tune's candidates cover
+(:func:`fasa.tuning.replay.covered_episodes`; all its modes' episodes are given beside). Other sweeps of the
+same policy, a probe sweep say, are listed but not counted. Agreement: "same", "slower (safer)" when tune's
+schedule takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran (tune
+tests every N in 1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
 
     python -m fasa.reporting.tuned --out results/tune/measured.json --doc docs/tuning.md --readme README.md
 """
@@ -19,13 +23,15 @@ import json
 from pathlib import Path
 
 from fasa.results_io import RUN_FILE, recorded_engine
-from fasa.tuning.replay import DEFAULT_ROOTS, sweep_answer, sweep_folders
+from fasa.tuning.replay import DEFAULT_ROOTS, covered_episodes, sweep_answer, sweep_folders
 
 TUNE_ROOT = Path("results/tune")
-VALIDATION_ROOT = TUNE_ROOT / "validation"
+LEGACY_TUNE_ROOT = Path("legacy/results/tune")
+"""Tune runs of policies since replaced (their sweeps are under legacy/results/ too)."""
+VALIDATION = "validation"
 """``fasa eval --schedule`` runs of a tuned schedule on seeds the search never saw (eval's, from 1000, for a search
-on tune's own seeds from 5000; from 5000 for the searches that ran from 1000): VALIDATION_ROOT/NAME for the tune
-folder results/tune/NAME."""
+on tune's own seeds from 5000; from 5000 for the searches that ran from 1000): ROOT/validation/NAME for the tune
+folder ROOT/NAME."""
 BLOCK = "tune"
 """The docs page's generated block: ``<!-- fasa report tune: begin -->`` ... ``end -->``."""
 
@@ -45,9 +51,13 @@ def _statics(summary: dict) -> list[int]:
     )
 
 
-def validation(name: str, root: Path = VALIDATION_ROOT) -> dict | None:
+def _legacy(path: Path | str) -> bool:
+    return Path(path).parts[:1] == ("legacy",)
+
+
+def validation(tune_folder: Path) -> dict | None:
     """The tuned schedule's paired difference to the baseline on unseen seeds, where such a run is committed."""
-    path = root / name / "summary.json"
+    path = tune_folder.parent / VALIDATION / tune_folder.name / "summary.json"
     if not path.is_file():
         return None
     summary = json.loads(path.read_text())
@@ -73,9 +83,15 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
     evidence = schedule["evidence"]
     task, sampler, k = schedule["task"], schedule["sampler"], schedule["base_steps"]
     policy = _policy_key(schedule["policy"]["path"])
+    tune_run = json.loads((schedule_path.parent / RUN_FILE).read_text())
     matching = []
     for folder in sweeps:
+        if _legacy(folder) != _legacy(schedule_path):
+            continue  # a replaced policy's runs are compared with each other only
         summary = json.loads((folder / "summary.json").read_text())
+        weights = json.loads((folder / RUN_FILE).read_text()).get("weights")
+        if weights and tune_run.get("weights") and weights != tune_run["weights"]:
+            continue  # the same path, other weights
         if (summary["task"], _policy_key(summary["policy"]), summary["sampler"], summary["base_steps"]) == (
             task,
             policy,
@@ -89,7 +105,9 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
         "policy": policy,
         "sampler": sampler,
         "base_steps": k,
-        "engine": recorded_engine(json.loads((schedule_path.parent / RUN_FILE).read_text())),
+        "legacy": _legacy(schedule_path),
+        "procedure_version": schedule["search"].get("procedure_version", 1),
+        "engine": recorded_engine(tune_run),
         "answer": schedule["mode"],
         "mean_calls": evidence["mean_calls"],
         "step_ratio": evidence["step_ratio"],
@@ -111,7 +129,7 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
         "monotone": schedule.get("monotonicity", {}).get("monotone"),
         "monotonicity_pairs": schedule.get("monotonicity", {}).get("pairs_checked"),
         "sweeps": [str(folder) for folder, _ in matching],
-        "validation": validation(schedule_path.parent.name),
+        "validation": validation(schedule_path.parent),
     }
     if not matching:
         return {**entry, "sweep_answer": None, "agreement": "no sweep"}
@@ -121,34 +139,46 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
     answer = sweep_answer(summary)
     tune_calls, sweep_calls = entry["mean_calls"], _calls(summary, answer)
     agreement = "same" if answer == entry["answer"] else "slower (safer)" if tune_calls > sweep_calls else "faster"
-    with (folder / "episodes.jsonl").open() as lines:
-        episodes = sum(1 for _ in lines)  # all the sweep's modes: what finding its answer cost
+    cost = covered_episodes(folder)  # what finding the sweep's answer cost, in the modes tune also tests
     return {
         **entry,
         "sweep": str(folder),
         "sweep_statics": _statics(summary),
         "sweep_pairs": summary["episodes"],
         "sweep_answer": answer,
-        "sweep_episodes": episodes,
-        "episodes_ratio": entry["episodes"] / episodes,
+        "sweep_covered_modes": cost["covered_modes"],
+        "sweep_episodes": cost["covered"],
+        "sweep_episodes_all_modes": cost["all_modes"],
+        "episodes_ratio": entry["episodes"] / cost["covered"],
+        "episodes_ratio_all_modes": entry["episodes"] / cost["all_modes"],
         "agreement": agreement,
     }
 
 
-def measure(root: Path = TUNE_ROOT, roots: tuple[str, ...] = DEFAULT_ROOTS) -> dict:
-    sweeps = sweep_folders(roots)
-    rows = [row(path, sweeps) for path in sorted(root.glob("*/schedule.json"))]
-    compared = [r for r in rows if r.get("episodes_ratio") is not None]
+def _mean(rows: list[dict], key: str) -> float | None:
+    values = [r[key] for r in rows if r.get(key) is not None]
+    return sum(values) / len(values) if values else None
+
+
+def measure(roots: tuple[Path, ...] = (TUNE_ROOT, LEGACY_TUNE_ROOT), sweep_roots: tuple[str, ...] = DEFAULT_ROOTS):
+    sweeps = sweep_folders(sweep_roots)
+    rows = [row(path, sweeps) for root in roots for path in sorted(Path(root).glob("*/schedule.json"))]
     return {
         "command": "python -m fasa.reporting.tuned --out results/tune/measured.json --doc docs/tuning.md "
         "--readme README.md",
         "note": "each committed fasa tune run beside the committed sweep(s) of the same task, policy, sampler and K; "
-        "the sweep's answer is its fastest static N whose fixed-n paired 95 % interval clears -5 points",
+        "the sweep's answer is its fastest static N whose fixed-n paired 95 % interval clears -5 points; its cost is "
+        "its episodes in the modes tune's candidates cover (baseline, static N < K, tune's default adaptive one)",
         "runs": len(rows),
         "agreement": {
             k: sum(r["agreement"] == k for r in rows) for k in ("same", "slower (safer)", "faster", "no sweep")
         },
-        "mean_episodes_ratio": sum(r["episodes_ratio"] for r in compared) / len(compared) if compared else None,
+        "mean_episodes_ratio": _mean(rows, "episodes_ratio"),
+        "mean_episodes_ratio_all_modes": _mean(rows, "episodes_ratio_all_modes"),
+        "by_procedure_version": {
+            str(v): _mean([r for r in rows if r["procedure_version"] == v], "episodes_ratio")
+            for v in sorted({r["procedure_version"] for r in rows})
+        },
         "target_mean_episodes_ratio": 1 / 3,
         "rows": rows,
     }
@@ -158,27 +188,28 @@ def _label(r: dict) -> str:
     policy = Path(r["policy"]).name
     kind = "DiT" if policy.endswith("-dit") else "flow" if policy.endswith("-flow") else "U-Net"
     where = r["task"] if policy != "MT10" else f"{r['task']} (MT10)"
-    return f"{where} {kind}"
+    return f"{where} {kind}" + (" (first recipe, legacy)" if r.get("legacy") else "")
 
 
 def table(result: dict) -> str:
     lines = [
         "| policy | sampler, K | tune's schedule | step ratio | success (baseline), pairs | paired difference "
-        "[always-valid lower bound] | episodes | sweep's schedule (N tested) | sweep's episodes | ratio | agreement |",
+        "[always-valid lower bound] | episodes (search) | sweep's schedule (N tested) | sweep's episodes: covered "
+        "(all modes) | ratio | agreement |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         if r.get("sweep_answer"):  # the sweep's answer, the N it tested, its cost and tune's share of it
             statics = ", ".join(map(str, r["sweep_statics"]))
-            sweep = f"{r['sweep_answer']} (N {statics}; {r['sweep_pairs']} pairs) | {r['sweep_episodes']:,} "
-            sweep += f"| {r['episodes_ratio']:.2f}"
+            sweep = f"{r['sweep_answer']} (N {statics}; {r['sweep_pairs']} pairs) "
+            sweep += f"| {r['sweep_episodes']:,} ({r['sweep_episodes_all_modes']:,}) | {r['episodes_ratio']:.2f}"
         else:
             sweep = "none | - | -"
         lines.append(
             f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
             f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %), {r['pairs']} "
-            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] | {r['episodes']:,} | {sweep} "
-            f"| {r['agreement']} |"
+            f"| {100 * r['paired_difference']:+.1f} [{100 * r['lower_bound']:+.1f}] "
+            f"| {r['episodes']:,} (v{r['procedure_version']}) | {sweep} | {r['agreement']} |"
         )
     lines.append("")
     for r in result["rows"]:
@@ -196,14 +227,19 @@ def table(result: dict) -> str:
             f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of statics. "
             f"`{r['command']}`"
         )
-    ratio = result["mean_episodes_ratio"]
+    ratio, all_modes = result["mean_episodes_ratio"], result["mean_episodes_ratio_all_modes"]
     agreement = ", ".join(f"{n} {k}" for k, n in result["agreement"].items() if n)
+    versions = ", ".join(
+        f"v{v}: {mean:.2f}" for v, mean in result.get("by_procedure_version", {}).items() if mean is not None
+    )
     lines += [
         "",
-        f"{result['runs']} tuned policies: {agreement}. Mean episodes against the sweep's: "
-        + (f"{ratio:.2f} (target at most 0.33)." if ratio is not None else "-.")
-        + " Generated by `python -m fasa.reporting.tuned` from `results/tune/*/schedule.json` and the sweeps' "
-        "folders ([measured.json](../results/tune/measured.json)).",
+        f"{result['runs']} tuned policies: {agreement}. Mean episodes against the sweep's covered ones: "
+        + (f"{ratio:.2f} (target at most 0.33; against all the sweep's modes {all_modes:.2f})" if ratio else "-")
+        + (f"; by the search's version, {versions}." if versions else ".")
+        + " Generated by `python -m fasa.reporting.tuned` from `results/tune/*/schedule.json`, "
+        "`legacy/results/tune/*/schedule.json` and the sweeps' folders "
+        "([measured.json](../results/tune/measured.json)).",
     ]
     return "\n".join(lines)
 
@@ -226,6 +262,8 @@ def brief(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
+        if r.get("legacy"):
+            continue  # the README lists what a user deploys: the shipped policies
         lines.append(
             f"| {_label(r)} | {r['sampler']}-{r['base_steps']} | **{r['answer']}** | {r['step_ratio']:.2f}x "
             f"| {100 * r['success_rate']:.1f} % ({100 * r['baseline_success_rate']:.1f} %) "

@@ -5,8 +5,16 @@ Every committed run folder holding the baseline and at least two static schedule
 i of every mode ran on env seed SEED + i with the same sampler noise. The replay runs
 :class:`~fasa.tuning.sequential.Search` over the sweep's static N (the candidates it has; tune proper would
 test every N in 1..K-1) and answers each request for episode i of a mode from the sweep's line. Pairs are
-capped at the sweep's episodes. The sweep's own answer is the contract's "kept" on its fixed-n paired interval
-(`fasa eval`'s: lower 95 % bound >= -margin), with no correction for its many comparisons.
+capped at the sweep's episodes. Each candidate is priced at the share of alpha that tune's own candidate set
+(every N in 1..K-1 and its default adaptive candidate) gives it, not at the larger share the sweep's few N
+would get, so the replay spends what tune would spend on those N.
+
+The sweep's cost it is held against (:func:`covered_episodes`): the episodes of the sweep's modes that tune's
+candidates cover, i.e. the baseline, its static N < K and any of tune's default adaptive candidates it ran.
+Modes tune does not test (fasa, fasa-plus without the probe, static-match, ...) were run for other questions
+and are not counted; ``sweep_episodes_all_modes`` gives all of them for reference. The sweep's own answer is
+the contract's "kept" on its fixed-n paired interval (`fasa eval`'s: lower 95 % bound >= -margin), with no
+correction for its many comparisons.
 
 ``python -m fasa.tuning.replay --out results/tune/replay.json`` regenerates the committed file.
 """
@@ -17,7 +25,14 @@ import argparse
 import json
 from pathlib import Path
 
-DEFAULT_ROOTS = ("results/knee", "results/eval", "results/metaworld/eval", "results/lerobot/eval")
+DEFAULT_ROOTS = (
+    "results/knee",
+    "legacy/results/knee",
+    "results/eval",
+    "results/metaworld/eval",
+    "results/lerobot/eval",
+)
+"""Where committed sweeps are; legacy/ holds those of the first-recipe PickCube and PushCube U-Nets."""
 
 
 def sweep_folders(roots: tuple[str, ...] = DEFAULT_ROOTS) -> list[Path]:
@@ -51,12 +66,51 @@ def sweep_answer(summary: dict, margin: float = 0.05, statics_only: bool = True)
     return min(modes, key=lambda m: summary["modes"][m]["mean_steps"], default="baseline")
 
 
-def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int = 10, max_episodes: int = 3000):
-    """The search's answer on one sweep, beside the sweep's own."""
-    from fasa.results_io import load_run
+def tune_adaptive(run: dict) -> tuple[str, ...]:
+    """The adaptive candidates `fasa tune` would add by default for the policy a run folder measured (the shipped
+    checkpoints carry the MotionIndex statistics fasa-plus needs; a foreign format gets none)."""
+    from fasa.eval.tune_args import default_adaptive
+
+    return default_adaptive(run["base_steps"], run["sampler"], {"recorded": True}, run.get("policy_format", "fasa"))
+
+
+def covered_modes(summary: dict, run: dict) -> list[str]:
+    """The sweep's modes that tune's default candidates cover: the baseline, static N < K, tune's adaptive ones."""
+    k = summary["base_steps"]
+    tune_modes = {"baseline", *(f"static-{n}" for n in range(1, k)), *tune_adaptive(run)}
+    return [m for m in summary["modes"] if m in tune_modes]
+
+
+def covered_episodes(folder: Path, summary: dict | None = None, lines: list[dict] | None = None) -> dict:
+    """A sweep's episodes in the modes tune's candidates cover (the cost tune is held against) and in all modes."""
+    from fasa.results_io import RUN_FILE, load_run
+
+    if summary is None or lines is None:
+        summary, lines = load_run(folder)
+    run = json.loads((Path(folder) / RUN_FILE).read_text())
+    covered = set(covered_modes(summary, run))
+    return {
+        "covered_modes": sorted(covered, key=lambda m: (m != "baseline", len(m), m)),
+        "covered": sum(1 for line in lines if line["mode"] in covered),
+        "all_modes": len(lines),
+    }
+
+
+def replay(
+    folder: Path,
+    margin: float = 0.05,
+    max_pairs: int = 400,
+    block: int = 10,
+    max_episodes: int = 3000,
+    priced_as_tune: bool = True,
+):
+    """The search's answer on one sweep, beside the sweep's own. ``priced_as_tune``: each candidate at the share of
+    alpha tune's full candidate set gives it (False: the split over the sweep's own N, as the replay did before)."""
+    from fasa.results_io import RUN_FILE, load_run
     from fasa.tuning.sequential import Plan, run_search
 
     summary, lines = load_run(folder)
+    run = json.loads((Path(folder) / RUN_FILE).read_text())
     k = summary["base_steps"]
     wins: dict[str, dict[int, tuple[bool, float, int]]] = {}
     for line in lines:
@@ -68,7 +122,16 @@ def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int 
     statics = sorted(int(m[7:]) for m in summary["modes"] if m.startswith("static-") and m[7:].isdigit())
     statics = [n for n in statics if n < k]
     pairs = min(len(wins["baseline"]), max_pairs)
-    plan = Plan(k, tuple(statics), (), margin=margin, block=block, max_pairs=pairs, max_episodes=max_episodes)
+    plan = Plan(
+        k,
+        tuple(statics),
+        (),
+        margin=margin,
+        block=block,
+        max_pairs=pairs,
+        max_episodes=max_episodes,
+        split_over=(tuple(range(1, k)), tune_adaptive(run)) if priced_as_tune else None,
+    )
     search = run_search(plan, lambda mode, i: wins[mode][i])
     answer = search.answer()
 
@@ -80,47 +143,85 @@ def replay(folder: Path, margin: float = 0.05, max_pairs: int = 400, block: int 
     tune_calls = float(k) if answer == "baseline" else calls(answer)
     sweep_calls = float(k) if sweep_static == "baseline" else calls(sweep_static)
     agreement = "same" if answer == sweep_static else "slower (safer)" if tune_calls > sweep_calls else "faster"
-    same_modes = {"baseline", *(f"static-{n}" for n in statics)}
+    cost = covered_episodes(folder, summary, lines)
     return {
         "folder": str(folder),
         "task": summary["task"],
         "policy": summary["policy"],
         "sampler": summary["sampler"],
         "base_steps": k,
+        "pairs": pairs,
         "candidates": [f"static-{n}" for n in statics],
         "tune_answer": answer,
         "tune_calls": tune_calls,
         "tune_episodes": search.episodes,
         "tune_candidates": {
-            name: {"status": c.note, "pairs": len(c.d)} for name, c in search.candidates.items() if c.status
+            name: {"status": c.note, "pairs": len(c.d), "alpha": c.alpha}
+            for name, c in search.candidates.items()
+            if c.status
         },
         "sweep_static_answer": sweep_static,
         "sweep_any_answer": sweep_any,
         "agreement": agreement,
-        "sweep_episodes_same_candidates": sum(len(wins[m]) for m in same_modes if m in wins),
-        "sweep_episodes_all_modes": len(lines),
+        "sweep_covered_modes": cost["covered_modes"],
+        "sweep_episodes_covered": cost["covered"],
+        "sweep_episodes_all_modes": cost["all_modes"],
+        "episodes_ratio": search.episodes / cost["covered"],
+    }
+
+
+def ratios(rows: list[dict]) -> dict:
+    """Episodes against the sweeps': in all, on average per sweep, and per size of sweep (pairs per mode)."""
+    spent = sum(r["tune_episodes"] for r in rows)
+    covered = sum(r["sweep_episodes_covered"] for r in rows)
+    by_pairs = {}
+    for n in sorted({r["pairs"] for r in rows}, reverse=True):
+        group = [r for r in rows if r["pairs"] == n]
+        by_pairs[str(n)] = {
+            "sweeps": len(group),
+            "mean_episodes_ratio": sum(r["episodes_ratio"] for r in group) / len(group),
+            "agreement": {k: sum(r["agreement"] == k for r in group) for k in ("same", "slower (safer)", "faster")},
+        }
+    return {
+        "episodes": spent,
+        "sweep_episodes_covered": covered,
+        "episodes_ratio": spent / covered if covered else None,
+        "mean_episodes_ratio": sum(r["episodes_ratio"] for r in rows) / len(rows) if rows else None,
+        "by_pairs_per_mode": by_pairs,
     }
 
 
 def main(argv: list[str] | None = None) -> None:
+    from fasa.tuning.sequential import PROCEDURE_VERSION
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("results/tune/replay.json"))
     parser.add_argument("--margin", type=float, default=5.0, help="points")
     args = parser.parse_args(argv)
-    rows = [replay(folder, margin=args.margin / 100) for folder in sweep_folders()]
-    spent = sum(r["tune_episodes"] for r in rows)
-    same = sum(r["sweep_episodes_same_candidates"] for r in rows)
+    folders = sweep_folders()
+    rows = [replay(folder, margin=args.margin / 100) for folder in folders]
+    summary = ratios(rows)
+    own = [replay(folder, margin=args.margin / 100, priced_as_tune=False) for folder in folders]
     result = {
         "command": f"python -m fasa.tuning.replay --out {args.out}"
         + (f" --margin {args.margin:g}" * (args.margin != 5)),
+        "procedure_version": PROCEDURE_VERSION,
         "margin_points": args.margin,
-        "note": "the search of fasa tune answered from committed sweeps (the sweep's static N as candidates, pairs "
-        "capped at its episodes); the sweep's answer is its fastest static N whose fixed-n paired 95 % interval's "
-        "lower end is >= -margin",
+        "note": "the search of fasa tune answered from committed sweeps (the sweep's static N as candidates, each "
+        "at the share of alpha tune's full candidate set gives it, pairs capped at the sweep's episodes); the "
+        "sweep's cost is its episodes in the modes tune's candidates cover (baseline, static N < K, tune's "
+        "default adaptive candidate); the sweep's answer is its fastest static N whose fixed-n paired 95 % "
+        "interval's lower end is >= -margin",
         "sweeps": len(rows),
         "agreement": {k: sum(r["agreement"] == k for r in rows) for k in ("same", "slower (safer)", "faster")},
-        "episodes_ratio": spent / same if same else None,
-        "mean_episodes_ratio": sum(r["tune_episodes"] / r["sweep_episodes_same_candidates"] for r in rows) / len(rows),
+        **summary,
+        "at_the_sweeps_own_shares": {
+            "what": "the same replay with alpha split over the sweep's own N only (fewer candidates, larger shares), "
+            "as replay.json was measured before the split over left-antichains",
+            "agreement": {k: sum(r["agreement"] == k for r in own) for k in ("same", "slower (safer)", "faster")},
+            **{key: value for key, value in ratios(own).items() if key != "by_pairs_per_mode"},
+            "answers": {r["folder"]: [r["tune_answer"], r["tune_episodes"]] for r in own},
+        },
         "rows": rows,
     }
     from fasa.io import write_json_atomic
@@ -130,9 +231,14 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         print(
             f"{r['folder']:<58} tune {r['tune_answer']:<10} ({r['tune_episodes']:>5} ep)  sweep "
-            f"{r['sweep_static_answer']:<10} ({r['sweep_episodes_same_candidates']:>5} ep)  {r['agreement']}"
+            f"{r['sweep_static_answer']:<10} ({r['sweep_episodes_covered']:>5} ep)  {r['episodes_ratio']:.2f}  "
+            f"{r['agreement']}"
         )
-    print(f"agreement {result['agreement']}; episodes {spent} against {same} ({100 * result['episodes_ratio']:.0f} %)")
+    print(
+        f"agreement {result['agreement']}; episodes {summary['episodes']} against {summary['sweep_episodes_covered']} "
+        f"({100 * summary['episodes_ratio']:.0f} %); mean ratio {summary['mean_episodes_ratio']:.2f}; "
+        + ", ".join(f"{n} pairs: {g['mean_episodes_ratio']:.2f}" for n, g in summary["by_pairs_per_mode"].items())
+    )
 
 
 if __name__ == "__main__":
