@@ -31,7 +31,7 @@ from fasa.serve.protocol import (  # noqa: E402
 )
 from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "PickCube-v1"
 TIMEOUT = 60
 GOOD = {"state": np.zeros((2, 42), np.float32), "reset": True, "seed": 1}
