@@ -85,4 +85,4 @@ $(LEROBOT_SIM_STAMP): $(LEROBOT_STAMP)
 # HF_HUB_OFFLINE: the tests build every policy from its config class and download nothing. The sim stamp: the
 # export and `fasa eval --policy-format lerobot` tests need h5py and fasa's CLI (tyro), which lerobot-sim brings.
 test-lerobot: $(LEROBOT_SIM_STAMP)
-	HF_HUB_OFFLINE=1 $(LEROBOT_BIN)/python -m pytest -q tests/test_adapter_lerobot.py
+	HF_HUB_OFFLINE=1 $(LEROBOT_BIN)/python -m pytest -q tests/lerobot_venv

@@ -15,7 +15,7 @@ pytest.importorskip("torch")
 from fasa.errors import UsageError  # noqa: E402
 from fasa.eval.sweep import load_experiment, plan  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "PickCube-v1"
 RECORDING = ROOT / "results" / "serve" / "episodes" / "PickCube-v1.npz"
 

@@ -22,7 +22,7 @@ from fasa.serve.loadtest import load_episodes  # noqa: E402
 from fasa.serve.protocol import packb, unpackb  # noqa: E402
 from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "PickCube-v1"
 RECORDING = ROOT / "results" / "serve" / "episodes" / "PickCube-v1.npz"
 TIMEOUT = 60

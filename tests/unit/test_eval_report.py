@@ -17,7 +17,7 @@ from fasa.reporting.pages import BEGIN, END, markers
 from fasa.reporting.paper import PAPER_ROWS_FILE, load_paper_rows, paper_rows
 from fasa.reporting.tables import ablation_table, main_table, paper_table, static_table, static_verdicts
 
-FIXTURE = Path(__file__).parent / "fixtures" / "eval_small"
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "eval_small"
 
 
 def test_tables_carry_the_summary_numbers():

@@ -16,7 +16,7 @@ from fasa.probe import probe_range, probe_steps, sample_probed
 from fasa.runtime import FASARuntime
 from fasa.sampling import FlowMatchingSampler, initial_noise
 
-POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+POLICY = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
 
 
 def test_rule_is_probeflows():

@@ -23,7 +23,7 @@ from fasa.eval.calibrate import (
     safe_end,
 )
 
-POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+POLICY = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
 TASK = "PickCube-v1"
 FILE = "motionplanning.state.pd_ee_delta_pos.physx_cpu.h5"
 

@@ -16,7 +16,7 @@ from fasa.paths import find_policy
 from fasa.policies.loading import resolve
 from fasa.serve.commands import ServeArgs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PICK = find_policy("PickCube-v1")
 README_POLICY = "tests/fixtures/readme_policy.py:make_policy"
 pytestmark = pytest.mark.skipif(PICK is None, reason="needs the shipped PickCube policy")

@@ -79,7 +79,7 @@ def _imports_torch(code: str) -> bool:
 def test_the_light_commands_load_no_torch(tmp_path):
     from pathlib import Path
 
-    fixture = Path(__file__).parent / "fixtures" / "eval_small"
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "eval_small"
     assert not _imports_torch("import fasa.cli")
     assert not _imports_torch("from fasa.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
     assert not _imports_torch("from fasa.cli import main\nmain(['bench', '--synthetic'])")
@@ -141,7 +141,7 @@ def test_bench_adds_the_sweeps_fastest_kept_schedules(tmp_path, monkeypatch):
 def test_a_policy_for_another_task_is_refused_before_anything_runs(tmp_path, capsys):
     from pathlib import Path
 
-    policy = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+    policy = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:
         main(["eval", "--task", "PushCube-v1", "--policy", str(policy), "--episodes", "1", "--out", str(out)])
@@ -162,7 +162,7 @@ def test_a_mode_the_policy_cannot_run_leaves_no_run_folder(mode, message, tmp_pa
 def test_report_refuses_an_unknown_mode_and_a_document_without_markers(tmp_path, capsys):
     from pathlib import Path
 
-    fixture = Path(__file__).parent / "fixtures" / "eval_small"
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "eval_small"
     with pytest.raises(SystemExit):
         main(["report", str(fixture), "--out", str(tmp_path), "--mode", "turbo"])
     assert "unknown mode 'turbo'" in capsys.readouterr().err
@@ -251,7 +251,7 @@ def test_eval_refuses_a_sampler_the_policys_objective_lacks(
 ):
     from pathlib import Path
 
-    folder = class_checkpoints.get(policy, Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1")
+    folder = class_checkpoints.get(policy, Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1")
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as exit_info:
         main(["eval", "--policy", str(folder), "--sampler", sampler, "--episodes", "1", "--out", str(out)])

@@ -17,7 +17,7 @@ torch = pytest.importorskip("torch")
 
 from fasa.cli import main  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = "tests/fixtures/readme_policy.py"
 POLICY = f"{FIXTURE}:make_policy"
 SAME = ("seed", "success", "env_steps", "steps", "s_min", "s_max", "motion_index", "delta_vision", "delta_force")

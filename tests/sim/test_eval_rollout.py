@@ -15,7 +15,7 @@ from fasa.eval.results import EPISODES_FILE, RUN_FILE, SUMMARY_FILE
 from fasa.eval.rollout import ROLLOUT_VERSION
 
 pytestmark = pytest.mark.sim
-POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+POLICY = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
 SEEDS = (1000, 1001, 1002)
 
 

@@ -113,7 +113,7 @@ def test_a_run_records_its_weights_and_refuses_to_resume_with_others(tmp_path):
     assert weights_digest(tmp_path / "run") is None  # no weights files: nothing to name
 
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PART_WAY_TUNE = ROOT / "results/tune/StackCube-v1-ddim-16"
 """A committed tune run stopped part-way, kept so that `fasa sweep experiments/tune.toml` resumes it; its run.json
 names the engine under the old key, "unet"."""

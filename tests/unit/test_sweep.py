@@ -13,7 +13,7 @@ from fasa.errors import UsageError
 from fasa.eval.sweep import SweepArgs, load_experiment, parse_overrides, plan, sweep
 from fasa.modes import parse_mode
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = sorted((ROOT / "experiments").glob("*.toml"))
 
 

@@ -15,7 +15,7 @@ from fasa.eval.results import EPISODES_FILE, RUN_FILE, SUMMARY_FILE
 
 ray = pytest.importorskip("ray")
 pytestmark = pytest.mark.sim
-POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+POLICY = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
 TIMING = ("latency_ms", "controller_us", "encode_ms")
 COMMON = dict(task="PickCube-v1", modes=("baseline", "fasa"), episodes=2, sampler="ddim", base_steps=4, policy=POLICY)
 

@@ -210,7 +210,7 @@ def test_summary_does_not_depend_on_the_order_of_the_lines():
     assert summarize(shuffled(BASELINE + FASA + STATIC), RUN) == summarize(BASELINE + FASA + STATIC, RUN)
 
 
-# fasa.stats edge cases that tests/test_stats.py does not cover
+# fasa.stats edge cases that tests/unit/test_stats.py does not cover
 
 
 def test_wilson_interval_of_no_trials_is_everything():

@@ -15,7 +15,7 @@ from fasa.errors import UsageError  # noqa: E402
 from fasa.eval.evaluate import EvalArgs, evaluate  # noqa: E402
 from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "checkpoints" / "PickCube-v1"
 # openpi-shaped clients hold their connection outside a with-block, which websockets 17 deprecates
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")

@@ -15,7 +15,7 @@ from fasa.eval.results import EPISODES_FILE, RUN_FILE, SUMMARY_FILE, load_run
 from fasa.eval.summary import summarize
 from fasa.io import weights_digest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LEGACY = ROOT / "legacy"
 """Retired checkpoints and the results that measured them, under the paths they had (legacy/README.md)."""
 RESULT_ROOTS = (ROOT / "results", LEGACY / "results")

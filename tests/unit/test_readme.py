@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BLOCKS = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
 LANES = {
-    "lerobot": "needs LeRobot's venv (tests/test_adapter_lerobot.py runs the adapter)",
-    "openpi_client": "needs a running fasa serve (tests/test_serve_*.py run it)",
+    "lerobot": "needs LeRobot's venv (tests/lerobot_venv/test_adapter_lerobot.py runs the adapter)",
+    "openpi_client": "needs a running fasa serve (tests/unit/test_serve_*.py run it)",
 }
 
 

@@ -23,7 +23,7 @@ from fasa.serve.batching import (
     kernel_for,
 )
 
-POLICY = Path(__file__).resolve().parents[1] / "checkpoints" / "PickCube-v1"
+POLICY = Path(__file__).resolve().parents[2] / "checkpoints" / "PickCube-v1"
 SHAPE = (16, 4)
 COND = 12
 MIXED = [16, 1, 3, 16, 7, 10, 2, 5]

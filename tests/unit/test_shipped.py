@@ -13,16 +13,16 @@ from fasa import FASAConfig, FASARuntime
 from fasa.io import weights_digest
 from fasa.policies.diffusion_policy import DiffusionPolicy
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-RETIRED_CHECKPOINTS = Path(__file__).resolve().parents[1] / "legacy" / "checkpoints"
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
+RETIRED_CHECKPOINTS = Path(__file__).resolve().parents[2] / "legacy" / "checkpoints"
 RETIRED_PREFIX = "legacy/"
 """A retired checkpoint's name in the fixture: legacy/NAME for legacy/checkpoints/NAME."""
 SHIPPED = sorted(p.name for p in CHECKPOINTS.iterdir() if (p / "model.safetensors").exists())
 RETIRED = sorted(RETIRED_PREFIX + p.name for p in RETIRED_CHECKPOINTS.iterdir() if (p / "model.safetensors").exists())
-GOLDEN = Path(__file__).parent / "fixtures" / "shipped_actions.npz"
+GOLDEN = Path(__file__).resolve().parents[1] / "fixtures" / "shipped_actions.npz"
 """Each policy's encoding of a fixed observation and its actions from it, with the weights' hash and the numerics
 environment each was recorded with (JSON maps by name, ``weights`` and ``environment``). ``python
-tests/test_shipped.py --write-golden`` records the shipped checkpoints whose weights it lacks and keeps every other
+tests/unit/test_shipped.py --write-golden`` records the shipped checkpoints whose weights it lacks and keeps every other
 entry; ``--write-golden NAME ...`` rewrites the named ones (only for a change meant to alter the numbers). A retired
 checkpoint's entries are never rewritten by default: they are what those weights gave, and still must."""
 SAMPLERS = (("ddpm", 100), ("ddim", 16), ("ddim", 4))

@@ -5,7 +5,7 @@ from pathlib import Path
 
 from fasa.paths import checkpoint_roots, default_policy_dir, find_policy
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _fake_policy(root: Path, name: str) -> Path:
