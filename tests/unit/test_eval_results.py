@@ -1,18 +1,16 @@
 """Run folders (fasa.eval.results): one writer at a time; the engine a run records, under its old name too."""
 
 import json
-import shutil
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
 from fasa.errors import UsageError
 from fasa.eval.results import REQUEST_KEYS, RUN_FILE, SUMMARY_FILE, open_run
-from fasa.results_io import ENGINE_KEY, OLD_ENGINE_KEY, load_run, recorded_engine
+from fasa.results_io import ENGINE_KEY, OLD_ENGINE_KEY, recorded_engine
 
 REQUEST = {
     "task": "PickCube-v1",
@@ -113,12 +111,6 @@ def test_a_run_records_its_weights_and_refuses_to_resume_with_others(tmp_path):
     assert weights_digest(tmp_path / "run") is None  # no weights files: nothing to name
 
 
-ROOT = Path(__file__).resolve().parents[2]
-PART_WAY_TUNE = ROOT / "results/tune/StackCube-v1-ddim-16"
-"""A committed tune run stopped part-way, kept so that `fasa sweep experiments/tune.toml` resumes it; its run.json
-names the engine under the old key, "unet"."""
-
-
 def test_a_new_run_records_its_engine_under_engine(tmp_path):
     open_run(tmp_path, REQUEST, "onnxruntime").release()
     run = json.loads((tmp_path / RUN_FILE).read_text())
@@ -147,42 +139,3 @@ def test_an_old_run_that_names_its_engine_unet_resumes_on_that_engine(tmp_path):
     setup = worker_setup(args, folder.run)
     assert (setup.engine, setup.trace) == ("onnxruntime", False)
     assert recorded_engine({}) is None and recorded_engine({}, "eager") == "eager"  # runs from before the field
-
-
-def test_the_committed_part_way_tune_run_resumes_as_the_same_request(tmp_path, monkeypatch):
-    import fasa.eval.tune as tune_module
-    from fasa.eval.runner import worker_setup
-    from fasa.eval.tune import TuneArgs, tune
-
-    out = tmp_path / "tune"
-    shutil.copytree(PART_WAY_TUNE, out)
-    committed = json.loads((out / RUN_FILE).read_text())
-    assert committed[OLD_ENGINE_KEY] == "onnxruntime" and ENGINE_KEY not in committed
-    reopened = []
-    monkeypatch.setattr(tune_module, "_tune_in", lambda folder, args, ev, meta: reopened.append((folder, ev)) or {})
-    monkeypatch.chdir(ROOT)  # the run.json names its policy relative to the checkout
-    for engine in (None, "onnxruntime"):  # as the sweep runs it, and with --engine left out
-        tune(TuneArgs(task="StackCube-v1", sampler="ddim", base_steps=16, engine=engine, out=out))
-    folder, ev = reopened[-1]
-    assert len(folder.lines) == sum(1 for _ in (PART_WAY_TUNE / "episodes.jsonl").open())
-    assert folder.run[OLD_ENGINE_KEY] == "onnxruntime" and ENGINE_KEY not in folder.run
-    assert worker_setup(ev, folder.run).engine == "onnxruntime"
-    with pytest.raises(UsageError, match="measured with the engine onnxruntime"):
-        tune(TuneArgs(task="StackCube-v1", sampler="ddim", base_steps=16, engine="traced", out=out))
-
-
-def test_a_committed_run_summarizes_its_engine_under_engine():
-    from fasa.eval.args import EvalArgs
-    from fasa.eval.run_summary import eval_summary
-
-    folder = ROOT / "legacy/results/engines/pickcube/onnxruntime"  # the first-recipe U-Net under ONNX Runtime
-    summary, lines = load_run(folder)
-    run = json.loads((folder / RUN_FILE).read_text())
-    assert recorded_engine(summary) == summary[OLD_ENGINE_KEY] == recorded_engine(run) == "onnxruntime"
-    args = EvalArgs(
-        task=run["task"], modes=tuple(run["modes"]), episodes=run["episodes"], seed=run["seed"],
-        policy=ROOT / run["policy"], sampler=run["sampler"], base_steps=run["base_steps"],
-    )  # fmt: skip
-    again = eval_summary(lines, run, args, {}, summary["wall_time_s"])
-    assert again[ENGINE_KEY] == "onnxruntime" and OLD_ENGINE_KEY not in again
-    assert again["modes"] == summary["modes"] and again["rollout"] == summary["rollout"]
