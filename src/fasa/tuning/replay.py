@@ -16,6 +16,9 @@ and are not counted; ``sweep_episodes_all_modes`` gives all of them for referenc
 the contract's "kept" on its fixed-n paired interval (`fasa eval`'s: lower 95 % bound >= -margin), with no
 correction for its many comparisons.
 
+The committed `fasa tune` runs are replayed too (:func:`replay_tune_run`): their own episodes through the present
+search, where they hold every episode it asks for.
+
 ``python -m fasa.tuning.replay --out results/tune/replay.json`` regenerates the committed file.
 """
 
@@ -170,6 +173,53 @@ def replay(
     }
 
 
+TUNE_ROOTS = ("results/tune", "legacy/results/tune")
+"""Committed `fasa tune` runs, replayed through the present search on their own episodes (:func:`replay_tune_run`)."""
+
+
+def replay_tune_run(folder: Path) -> dict:
+    """A committed tune run's episodes fed to the present search with the run's own plan (candidates, margin, block,
+    pair cap, episode budget), in the search's order: the answer and the episodes it would have spent, where every
+    episode it asks for is in the run (``complete``); else the first it lacks (an earlier search stopped testing
+    that candidate sooner), what it had spent until then and the fastest candidate it had kept by then."""
+    from fasa.io import read_json_lines
+    from fasa.modes import parse_mode
+    from fasa.results_io import EPISODES_FILE, RUN_FILE
+    from fasa.tuning.schedule import SCHEDULE_FILE
+    from fasa.tuning.sequential import Plan, Search, resume
+
+    folder = Path(folder)
+    run = json.loads((folder / RUN_FILE).read_text())
+    lines, _ = read_json_lines(folder / EPISODES_FILE)
+    known = {(x["mode"], x["episode"]): (bool(x["success"]), float(sum(x["steps"])), len(x["steps"])) for x in lines}
+    names = run["candidates"]
+    plan = Plan(
+        run["base_steps"],
+        tuple(sorted(parse_mode(m).steps for m in names if parse_mode(m).kind == "static")),
+        tuple(m for m in names if parse_mode(m).kind != "static"),
+        margin=run["margin"] / 100,
+        block=run["block"],
+        max_pairs=run["max_pairs"],
+        max_episodes=run["max_episodes"],
+    )
+    search = Search(plan)
+    step = resume(search, known)
+    schedule_path = folder / SCHEDULE_FILE
+    recorded = json.loads(schedule_path.read_text()) if schedule_path.is_file() else None
+    return {
+        "folder": str(folder),
+        "recorded_answer": recorded["mode"] if recorded else None,
+        "recorded_episodes": len(lines),
+        "recorded_procedure_version": recorded["search"].get("procedure_version", 1) if recorded else None,
+        "complete": step is None,
+        "answer": search.answer() if step is None else None,
+        "kept_so_far": search.answer(),
+        "episodes": search.episodes,
+        "lacks": None if step is None else f"{step.candidate} pairs {step.start}-{step.stop - 1}",
+        "candidates": {n: {"status": c.note, "pairs": len(c.d)} for n, c in search.candidates.items() if c.status},
+    }
+
+
 def ratios(rows: list[dict]) -> dict:
     """Episodes against the sweeps': in all, on average per sweep, and per size of sweep (pairs per mode)."""
     spent = sum(r["tune_episodes"] for r in rows)
@@ -223,6 +273,12 @@ def main(argv: list[str] | None = None) -> None:
             "answers": {r["folder"]: [r["tune_answer"], r["tune_episodes"]] for r in own},
         },
         "rows": rows,
+        "tune_runs": [
+            replay_tune_run(path.parent)
+            for root in TUNE_ROOTS
+            for path in sorted(Path(root).glob("*/run.json"))
+            if json.loads(path.read_text()).get("command") == "tune"
+        ],
     }
     from fasa.io import write_json_atomic
 
@@ -234,6 +290,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{r['sweep_static_answer']:<10} ({r['sweep_episodes_covered']:>5} ep)  {r['episodes_ratio']:.2f}  "
             f"{r['agreement']}"
         )
+    for t in result["tune_runs"]:
+        now = f"{t['answer']} in {t['episodes']}" if t["complete"] else f"lacks {t['lacks']} (at {t['episodes']})"
+        print(f"{t['folder']:<58} ran {t['recorded_answer']} in {t['recorded_episodes']}; now {now}")
     print(
         f"agreement {result['agreement']}; episodes {summary['episodes']} against {summary['sweep_episodes_covered']} "
         f"({100 * summary['episodes_ratio']:.0f} %); mean ratio {summary['mean_episodes_ratio']:.2f}; "
