@@ -310,7 +310,9 @@ def table() -> str:
     return "\n".join(lines) + "\n"
 
 
-RETRAIN = RESULTS / "retrain"
+RETRAINS = {"retrain": 100, "retrain-300": 300}
+"""Each retraining's folder under results/recipe (and checkpoints/ while staged) and its demonstrations per task:
+experiments/retrain.toml, then StackCube's on three times as many (experiments/retrain-stack300.toml)."""
 RETRAIN_TARGETS = {"PickCube-v1": 0.90, "PushCube-v1": 0.90, "StackCube-v1": 0.80}
 """#23's targets at each policy's own sampler (the U-Net's DDPM K = 100), seeds 1000-1099."""
 
@@ -322,33 +324,40 @@ def _success(summary: Path) -> str:
 
 
 def first_recipe(relative: str) -> Path:
-    """A first-recipe U-Net's result: under legacy/ where its checkpoint was retired (PickCube, PushCube), else
-    where it still is (StackCube's, still shipped)."""
+    """A first-recipe U-Net's result: under legacy/ where its checkpoint was retired, else where it still is."""
     retired = Path("legacy") / relative
     return retired if retired.exists() else Path(relative)
 
 
-def retrain_manifest(task: str) -> Path:
-    """The retrained checkpoint's manifest: staged in checkpoints/retrain/TASK, or promoted to checkpoints/TASK."""
-    staged = Path("checkpoints/retrain") / task / "manifest.json"
+def retrain_manifest(variant: str, task: str) -> Path:
+    """The retrained checkpoint's manifest: staged in checkpoints/VARIANT/TASK, or promoted to checkpoints/TASK."""
+    staged = Path("checkpoints") / variant / task / "manifest.json"
     return staged if staged.exists() else Path("checkpoints") / task / "manifest.json"
+
+
+def retrainings() -> list[tuple[str, int, str, float, Path]]:
+    """(variant, demonstrations, task, target, results folder) of every retraining measured so far."""
+    return [
+        (variant, demos, task, target, RESULTS / variant)
+        for variant, demos in RETRAINS.items()
+        for task, target in RETRAIN_TARGETS.items()
+        if (RESULTS / variant / f"{task}-ddpm-100" / "summary.json").exists()
+    ]
 
 
 def retrain_table() -> list[str]:
     """The U-Nets retrained with `fasa train`'s default recipe (`fasa sweep experiments/retrain.toml`), each beside
     its target and the first-recipe checkpoint of the same task."""
     rows = []
-    for task, target in RETRAIN_TARGETS.items():
-        own, ddim = RETRAIN / f"{task}-ddpm-100" / "summary.json", RETRAIN / f"{task}-ddim-16" / "summary.json"
-        manifest = retrain_manifest(task)
-        if not own.exists():
-            continue
+    for variant, demos, task, target, folder in retrainings():
+        own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
+        manifest = retrain_manifest(variant, task)
         base = json.loads(own.read_text())["modes"]["baseline"]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
         first = first_recipe(f"results/baseline/{task}-ddpm-100/summary.json")
         knee = first_recipe(f"results/knee/{task}-ddim-16/episodes.jsonl")
         versus = (
-            paired_difference(RETRAIN / f"{task}-ddim-16" / "episodes.jsonl", knee)
+            paired_difference(folder / f"{task}-ddim-16" / "episodes.jsonl", knee)
             if ddim.exists() and knee.exists()
             else "-"
         )
@@ -357,9 +366,13 @@ def retrain_table() -> list[str]:
         minutes = (
             quoted.get("train_wall_time_min", "-") if quoted.get("baseline", {}).get("results") == str(own) else "-"
         )
-        where = "checkpoints/" + task if manifest.parent.parent.name == "checkpoints" else "staged"
+        promoted = manifest.parent.parent.name == "checkpoints" and quoted.get("baseline", {}).get("results") == str(
+            own
+        )
+        where = "checkpoints/" + task if promoted else "staged" if manifest.parent.parent.name == variant else "no"
         rows.append(
-            f"| {task} | {_success(own)} | {target:.0%}: {met} | {_success(first) if first.exists() else '-'} | "
+            f"| {task} | {demos} | {_success(own)} | {target:.0%}: {met} | "
+            f"{_success(first) if first.exists() else '-'} | "
             f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {minutes} | {where if quoted else '-'} |"
         )
     if not rows:
@@ -376,9 +389,10 @@ def retrain_table() -> list[str]:
         "paired with the new ones; at DDIM K = 16 the difference is paired by seed with the first-recipe U-Net's "
         "knee baseline (rollout 2), in points with a 95 % interval.",
         "",
-        "| task | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) | retrained, DDIM 16 "
-        "| retrained - first recipe, DDIM 16 (paired) | train wall min (manifest; the CPU was shared) | shipped as |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | demonstrations | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) "
+        "| retrained, DDIM 16 | retrained - first recipe, DDIM 16 (paired) "
+        "| train wall min (manifest; the CPU was shared) | shipped as |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
@@ -390,25 +404,23 @@ README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
 def retrain_brief() -> list[str]:
     """The README's lines on the retrained U-Nets: each one's baselines against its target, and where it ships."""
     rows = []
-    for task, target in RETRAIN_TARGETS.items():
-        own, ddim = RETRAIN / f"{task}-ddpm-100" / "summary.json", RETRAIN / f"{task}-ddim-16" / "summary.json"
-        if not own.exists():
-            continue
-        manifest = retrain_manifest(task)
+    for variant, demos, task, target, folder in retrainings():
+        own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
+        manifest = retrain_manifest(variant, task)
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         promoted = manifest.parent.parent.name == "checkpoints" and quoted.get("baseline", {}).get("results") == str(
             own
         )
         rows.append(
-            f"| {task} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
+            f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
             f"{f'`checkpoints/{task}`' if promoted else 'not yet (staged)'} |"
         )
     return [
-        "| task | retrained U-Net, DDPM 100 | target | DDIM 16 | shipped as |",
-        "|---|---|---|---|---|",
+        "| task | demonstrations | retrained U-Net, DDPM 100 | target | DDIM 16 | shipped as |",
+        "|---|---|---|---|---|---|",
         *rows,
         "",
-        f"Success [95 % CI] (episodes) on seeds from {SEED}, from `results/recipe/retrain/*/summary.json` "
+        f"Success [95 % CI] (episodes) on seeds from {SEED}, from `results/recipe/retrain*/*/summary.json` "
         "(`python scripts/recipe_factors.py --table --readme README.md`); the factors and the first recipe beside "
         "them: [recipe factors](docs/recipe.md).",
     ]

@@ -17,6 +17,9 @@ from pathlib import Path
 from fasa.errors import UsageError
 from fasa.io import read_json_object, write_json_atomic
 
+DEFAULT_DEMOS = "data/demos"
+"""fasa data's --root and fasa train's --demos default: a manifest names another only where it was used."""
+
 WEIGHTS_FILE, CONFIG_FILE, MANIFEST_FILE = "model.safetensors", "config.json", "manifest.json"
 
 MAX_CHECKPOINT_BYTES = 10 * 1024 * 1024
@@ -218,6 +221,10 @@ def ship(args: ShipArgs) -> Path:
     else:
         num_demos = planning.get("request", {}).get("num_demos", 100)
         data_command = f"fasa data --tasks {args.task} --num-demos {num_demos}{mode_flags}"
+    demos = str(train_args.get("demos", DEFAULT_DEMOS))
+    demos_flag = f" --demos {demos}" if demos != DEFAULT_DEMOS else ""  # a set made elsewhere than fasa data's default
+    if demos_flag:
+        data_command += f" --root {demos}"
 
     def measured(result: dict, folder: Path) -> dict:
         return {
@@ -249,7 +256,7 @@ def ship(args: ShipArgs) -> Path:
             "data": data_command,
             "train": (
                 f"fasa train --task {args.task}{mode_flags}{class_flag} --iterations {train_args['iterations']} "
-                f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}"
+                f"--batch-size {train_args['batch_size']} --threads {train_args.get('threads') or 'None'}{demos_flag}"
                 + train_flags(train_args, rgb)
             ),
             "ship": (
