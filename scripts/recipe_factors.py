@@ -413,7 +413,7 @@ def retrain_brief() -> list[str]:
         )
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
-            f"{f'`checkpoints/{task}`' if promoted else 'not yet (staged)'} |"
+            f"{f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
         )
     return [
         "| task | demonstrations | retrained U-Net, DDPM 100 | target | DDIM 16 | shipped as |",
