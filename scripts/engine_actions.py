@@ -2,9 +2,9 @@
 
     .venv/bin/python scripts/engine_actions.py            # writes results/engines/actions.json
 
-The same observation, samplers, step counts and seed as the golden actions of tests/test_shipped.py, on
+The same observation, samplers, step counts and seed as the golden actions of tests/unit/test_shipped.py, on
 one thread; the ONNX graphs come from (or go into) the user's cache, as `--engine onnxruntime` uses it.
-tests/test_engines.py asserts the 1e-5 bound this file records.
+tests/unit/test_engines.py asserts the 1e-5 bound this file records.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "unit"))
 
 from test_shipped import CHECKPOINTS, SAMPLERS, SHIPPED, golden_observation  # noqa: E402
 
@@ -61,7 +61,7 @@ def main() -> None:
     result = {
         "command": "python scripts/engine_actions.py",
         "machine": f"{machine()}, {cpu_model()}",
-        "reference": "eager (the torch module), same observation, step counts and seed as tests/test_shipped.py",
+        "reference": "eager (the torch module), same observation, step counts and seed as tests/unit/test_shipped.py",
         "versions": exporter_versions(),
         "worst": worst,
         "checkpoints": rows,

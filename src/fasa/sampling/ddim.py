@@ -7,7 +7,7 @@ that combine with the sample as diffusers' do, so the result is diffusers' bit f
 with one timestep and one step count per lane (the server's continuous batcher, where a request
 at 3 steps shares the denoiser call of one at 16), each lane's coefficients broadcast over its
 own sample: elementwise the same operations on the same values, so each lane gets bit for bit
-what diffusers gives it alone (tests/test_sampling.py checks both against diffusers).
+what diffusers gives it alone (tests/unit/test_sampling.py checks both against diffusers).
 
 The schedule itself is diffusers' (``DDIMScheduler.set_timesteps``, every ``timestep_spacing``),
 checked by :func:`fasa.sampling.schedule.set_timesteps`. Dynamic thresholding is not here: a

@@ -66,7 +66,7 @@ def dynamic_threshold(sample: torch.Tensor, ratio: float, bound: float) -> torch
     Where ``bound`` <= 1 the clamp fixes the divisor at ``bound`` for every finite or infinite
     quantile, and a sample without an infinity needs no order statistic at all: only a NaN, which
     makes the quantile NaN, still decides, and turns the whole sample NaN as in diffusers. Same
-    values bit for bit (tests/test_sampling.py checks it against diffusers, NaN and inf included).
+    values bit for bit (tests/unit/test_sampling.py checks it against diffusers, NaN and inf included).
     """
     dtype = sample.dtype
     batch, channels, *rest = sample.shape

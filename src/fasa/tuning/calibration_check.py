@@ -24,11 +24,11 @@ import sys
 from pathlib import Path
 
 LEGACY = "legacy/"
-"""Where the first-recipe PickCube and PushCube U-Nets and everything that measured them went (legacy/README.md)."""
+"""Where the first-recipe state U-Nets and everything that measured them went (legacy/README.md)."""
 CASES = [
     # (the calibration folder, the sweep with the static curve, policy, sampler, K). The DDIM U-Net ones are
-    # `fasa sweep experiments/calibrate.toml` runs (candidates up to 8); PickCube's and PushCube's measured the
-    # first-recipe U-Nets, which they keep as cases under legacy/ (weights, calibrations and sweeps together).
+    # `fasa sweep experiments/calibrate.toml` runs (candidates up to 8); the three tasks' measured the first-recipe
+    # U-Nets, which they keep as cases under legacy/ (weights, calibrations and sweeps together).
     (
         f"{LEGACY}results/calibrate/PickCube-v1-ddim-16",
         f"{LEGACY}results/knee/PickCube-v1-ddim-16",
@@ -44,9 +44,9 @@ CASES = [
         16,
     ),
     (
-        "results/calibrate/StackCube-v1-ddim-16",
-        "results/knee/StackCube-v1-ddim-16",
-        "checkpoints/StackCube-v1",
+        f"{LEGACY}results/calibrate/StackCube-v1-ddim-16",
+        f"{LEGACY}results/knee/StackCube-v1-ddim-16",
+        f"{LEGACY}checkpoints/StackCube-v1",
         "ddim",
         16,
     ),
@@ -118,6 +118,13 @@ CASES = [
         "results/calibrate/PushCube-v1-ddim-16",
         "results/knee/PushCube-v1-ddim-16",
         "checkpoints/PushCube-v1",
+        "ddim",
+        16,
+    ),
+    (
+        "results/calibrate/StackCube-v1-ddim-16",
+        "results/knee/StackCube-v1-ddim-16",
+        "checkpoints/StackCube-v1",
         "ddim",
         16,
     ),
