@@ -7,7 +7,12 @@ and (b) by the first two evaluations of the policy's own DDIM run at the probe's
 uses); and how far the chunk at N steps ends from the K = 16 one (mean |a_N - a_16|), same noise. A useful
 signal is large where few steps deviate most: its Spearman correlation with the deviation should be positive.
 
-    .venv/bin/python scripts/probe_signal.py [--floor 4] [--out results/knee/probe_signal.json]
+    .venv/bin/python scripts/probe_signal.py [--floor 4] [--checkpoints legacy/checkpoints]
+        [--out legacy/results/knee/probe_signal.json]
+
+The defaults remake the committed file, which measured the first-recipe U-Nets (retired to legacy/, see
+legacy/README.md). A measurement of the shipped ones names them: `--checkpoints checkpoints --out
+results/knee/probe_signal.json`.
 """
 
 from __future__ import annotations
@@ -30,10 +35,10 @@ TASKS = ("PickCube-v1", "PushCube-v1", "StackCube-v1")
 DEVIATION_STEPS = (3, 4, 6)
 
 
-def measure(task: str, floor: int) -> dict:
+def measure(task: str, floor: int, checkpoints: Path) -> dict:
     from diffusers import DDIMScheduler
 
-    policy = DiffusionPolicy.load(Path("checkpoints") / task)
+    policy = DiffusionPolicy.load(checkpoints / task)
     policy.use_sampler("ddim", 16)
     policy.trace_for_inference()
     denoiser = policy._traced or policy.denoiser
@@ -70,14 +75,17 @@ def measure(task: str, floor: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--floor", type=int, default=4)
-    parser.add_argument("--out", type=Path, default=Path("results/knee/probe_signal.json"))
+    parser.add_argument(
+        "--checkpoints", type=Path, default=Path("legacy/checkpoints"), help="folder with one checkpoint per task"
+    )
+    parser.add_argument("--out", type=Path, default=Path("legacy/results/knee/probe_signal.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     result = {
         "floor": args.floor,
         "sampler": "ddim",
         "base_steps": 16,
-        "tasks": {t: measure(t, args.floor) for t in TASKS},
+        "tasks": {t: measure(t, args.floor, args.checkpoints) for t in TASKS},
     }
     write_json_atomic(args.out, result)
     for task, row in result["tasks"].items():
