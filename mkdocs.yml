@@ -20,6 +20,7 @@ nav:
   - Results:
       - What the measurements say: findings.md
       - Reproduction (ManiSkill3, U-Net): reproduction.md
+      - The first-recipe policies (retired): history.md
       - Policy classes: classes.md
       - Meta-World: metaworld.md
       - Training recipe factors: recipe.md
