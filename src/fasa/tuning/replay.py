@@ -174,7 +174,8 @@ def replay(
 
 
 TUNE_ROOTS = ("results/tune", "legacy/results/tune")
-"""Committed `fasa tune` runs, replayed through the present search on their own episodes (:func:`replay_tune_run`)."""
+"""Where the finished `fasa tune` runs are (a schedule.json each), replayed through the present search on their own
+episodes (:func:`replay_tune_run`)."""
 
 
 def replay_tune_run(folder: Path) -> dict:
@@ -273,11 +274,8 @@ def main(argv: list[str] | None = None) -> None:
             "answers": {r["folder"]: [r["tune_answer"], r["tune_episodes"]] for r in own},
         },
         "rows": rows,
-        "tune_runs": [
-            replay_tune_run(path.parent)
-            for root in TUNE_ROOTS
-            for path in sorted(Path(root).glob("*/run.json"))
-            if json.loads(path.read_text()).get("command") == "tune"
+        "tune_runs": [  # the finished ones: a run still going would be read part-way
+            replay_tune_run(path.parent) for root in TUNE_ROOTS for path in sorted(Path(root).glob("*/schedule.json"))
         ],
     }
     from fasa.io import write_json_atomic
