@@ -12,7 +12,7 @@ from fasa.eval.results import RUN_FILE
 from fasa.results_io import ENGINE_KEY, OLD_ENGINE_KEY, load_run, recorded_engine
 
 ROOT = Path(__file__).resolve().parents[2]
-PART_WAY_TUNE = ROOT / "results/tune/StackCube-v1-ddim-16"
+PART_WAY_TUNE = ROOT / "legacy/results/tune/StackCube-v1-ddim-16"
 """A committed tune run stopped part-way, kept so that `fasa sweep experiments/tune.toml` resumes it; its run.json
 names the engine under the old key, "unet"."""
 
