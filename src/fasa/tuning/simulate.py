@@ -7,7 +7,7 @@ A candidate's true paired difference is its rate minus the baseline's, exactly. 
 controls: answering with a schedule whose true loss exceeds the margin.
 
 ``python -m fasa.tuning.simulate --out results/tune/simulation.json`` measures it on every problem
-(tests/test_tune_sequential.py asserts the same on fewer runs).
+(tests/unit/test_tune_sequential.py asserts the same on fewer runs).
 """
 
 from __future__ import annotations

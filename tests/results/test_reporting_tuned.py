@@ -10,7 +10,7 @@ import pytest
 from fasa.reporting.tuned import BLOCK, brief, measure, table
 from fasa.tuning.replay import sweep_answer
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from fasa.reporting.tune_checks import REPLAY_BLOCK, SIMULATION_BLOCK, replay_ta
 from fasa.tuning.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
 from fasa.tuning.sequential import ALPHA, alpha_split
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 LEGACY_PICK = Path("legacy/results/knee/PickCube-v1-ddim-16")
 """The first-recipe PickCube U-Net's knee sweep: statics 1-6 and 8, 300 pairs, beside four adaptive modes."""
 
