@@ -70,7 +70,9 @@ def test_a_suite_policy_ships_with_a_baseline_on_each_task(metaworld, tmp_path, 
     ship = ["ship", "--task", "MT10", "--run", str(run), "--dest", str(dest), "--results", str(results)]
     main([*ship, "--episodes", "1", "--max-episode-steps", "40"])
     manifest = read_json_object(dest / "MT10" / "manifest.json")
-    assert manifest["commands"]["data"] == "fasa data --suite MT10 --num-demos 1"
+    # the demonstrations came from another root than fasa data's default: both commands name it
+    assert manifest["commands"]["data"] == f"fasa data --suite MT10 --num-demos 1 --root {demos}"
+    assert f"--demos {demos}" in manifest["commands"]["train"]
     assert manifest["commands"]["train"].startswith("fasa train --task MT10 --iterations 2 --batch-size 4")
     per_task = manifest["baseline"]["per_task"]
     assert list(per_task) == list(MT10) and manifest["baseline"]["steps"] == 2
