@@ -26,9 +26,9 @@ bench: setup
 test: setup lint
 	$(BIN)/python -m pytest -q
 
-# Everyday work: the tests that need no simulator (no ManiSkill3, no MuJoCo).
+# Everyday work: tests/unit without the simulator (no ManiSkill3, no MuJoCo) and without the tests marked slow.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not sim" -x
+	$(BIN)/python -m pytest -q -m "not sim and not slow" -x tests/unit
 
 # The docs site (MkDocs, Material, the API pages from the docstrings); --strict turns every warning into a failure.
 docs: $(STAMP)

@@ -1,6 +1,18 @@
 import os
+from pathlib import Path
 
 import pytest
+
+SIM = Path(__file__).parent / "sim"
+"""tests/sim: every test there runs a simulator, so it is marked sim whatever its file says (`make test-fast` runs
+`-m "not sim"`); a simulator test elsewhere carries @pytest.mark.sim itself."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest's own -m selection, which reads the marks
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.is_relative_to(SIM):
+            item.add_marker(pytest.mark.sim)
 
 
 @pytest.fixture(scope="session")

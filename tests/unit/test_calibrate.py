@@ -113,12 +113,14 @@ def test_requests_stack_observations_as_the_rollout_does():
     assert [s[:, 0].tolist() for s in request_observations(obs, 3, 8)][:2] == [[0, 0, 0], [6, 7, 8]]
 
 
+@pytest.mark.slow
 def test_the_recorded_episodes_keep_their_seeds(recorded):
     episodes, meta = load_recorded(recorded)
     assert [e.seed for e in episodes] == [3, 7, 1000]
     assert meta["env_id"] == TASK and episodes[0].observations.shape == (21, 42)
 
 
+@pytest.mark.slow
 def test_calibrate_on_recorded_observations(recorded, tmp_path):
     out = tmp_path / "out"
     args = CalibrateArgs(
@@ -137,6 +139,7 @@ def test_calibrate_on_recorded_observations(recorded, tmp_path):
     assert result["recommended"]["kind"] in ("static", "adaptive")
 
 
+@pytest.mark.slow
 def test_recorded_episodes_of_another_task_are_refused(tmp_path):
     folder = write_recorded(tmp_path / "push", [(0, policy_like_observations(9, 0))], env_id="PushCube-v1")
     with pytest.raises(UsageError, match="trained on PickCube-v1"):
@@ -161,6 +164,7 @@ def test_recorded_episodes_of_another_task_are_refused(tmp_path):
         ({"policy": Path("/nonexistent/policy")}, "no policy checkpoint"),
     ],
 )
+@pytest.mark.slow
 def test_bad_arguments_are_usage_errors(recorded, options, message):
     with pytest.raises(UsageError, match=re.escape(message)):
         CalibrateArgs(**{"policy": POLICY, "demos": recorded, **options})
@@ -248,6 +252,7 @@ def test_calibrate_on_real_demonstrations(demos, tmp_path):
     assert result["requests"] == sum(len(range(0, len(o) - 1, 8)) for o in observations)
 
 
+@pytest.mark.slow
 def test_a_flow_policy_calibrates_with_euler_at_its_own_k(recorded, tmp_path):
     import torch
 

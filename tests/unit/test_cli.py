@@ -76,6 +76,7 @@ def _imports_torch(code: str) -> bool:
     return result.stdout.strip().splitlines()[-1] == "True"
 
 
+@pytest.mark.slow
 def test_the_light_commands_load_no_torch(tmp_path):
     from pathlib import Path
 

@@ -14,6 +14,7 @@ def _fasa(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fasa", *argv], capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv", [["nosuch"], ["nosuch", "--help"], ["nosuch", "-h"], ["--help", "nosuch"]])
 def test_an_unknown_subcommand_exits_2_with_one_line_even_before_help(argv):
     result = _fasa(*argv)
@@ -22,6 +23,7 @@ def test_an_unknown_subcommand_exits_2_with_one_line_even_before_help(argv):
     assert len(result.stderr.strip().splitlines()) == 1 and "timing-costs" in result.stderr
 
 
+@pytest.mark.slow
 def test_no_subcommand_is_one_line_and_the_help_still_works():
     result = _fasa()
     assert result.returncode == 2 and result.stderr.startswith("fasa: error: a subcommand is needed: one of bench")

@@ -266,6 +266,7 @@ def configs(draw):
     )
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(configs(), st.lists(feedbacks, min_size=1, max_size=12))
 def test_bounds_and_steps_stay_in_range(cfg, trace):
@@ -293,6 +294,7 @@ bad_feedbacks = st.sampled_from(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None)
 @given(configs(), st.lists(feedbacks, min_size=1, max_size=10), st.data())
 def test_a_fallback_leaves_the_state_untouched(cfg, trace, data):

@@ -53,6 +53,7 @@ def test_generates_chunks_at_any_step_count(sampler):
     np.testing.assert_array_equal(again, chunks[3])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
 def test_traced_unet_samples_the_same_actions(sampler):
     policy = small_policy()
@@ -215,6 +216,7 @@ def class_policy(name, seed=0):
     return policy.eval()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CLASSES))
 def test_a_class_checkpoint_rebuilds_its_network_and_samples_bit_identical_actions(name, tmp_path):
     from fasa.policies.diffusion_policy.dit import DiT

@@ -70,6 +70,7 @@ def sampled(policy: DiffusionPolicy) -> dict[str, np.ndarray]:
     return actions
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("task", SHIPPED)
 def test_every_shipped_checkpoint_samples_its_golden_actions_under_the_engine(task, engine, capsys):
@@ -86,6 +87,7 @@ def test_every_shipped_checkpoint_samples_its_golden_actions_under_the_engine(ta
             assert np.abs(actions - golden[f"{task}/traced/{key}"]).max() <= ACTION_TOLERANCE, (task, engine, key)
 
 
+@pytest.mark.slow
 def test_the_export_is_cached_by_weights_and_exporter(engine_cache, monkeypatch):
     policy = DiffusionPolicy.load(CHECKPOINTS / "PickCube-v1-dit")
     signature = signature_of(policy)
@@ -107,6 +109,7 @@ def test_the_export_is_cached_by_weights_and_exporter(engine_cache, monkeypatch)
     assert weights_key(policy.denoiser, signature) != key
 
 
+@pytest.mark.slow
 def test_a_damaged_cached_graph_is_exported_again(engine_cache, capsys):
     policy = DiffusionPolicy.load(CHECKPOINTS / "PickCube-v1-flow")
     signature = signature_of(policy)
@@ -182,6 +185,7 @@ def test_a_graph_reading_tensors_from_other_files_is_refused_wherever_the_tensor
         check_graph(path)
 
 
+@pytest.mark.slow
 def test_a_missing_cuda_provider_leaves_the_cached_graph_alone(engine_cache, monkeypatch):
     """Asking for ONNX Runtime on a GPU it cannot drive is a fallback, not a reason to export the graph again."""
     import onnxruntime
@@ -218,6 +222,7 @@ class NotExportable(torch.nn.Module):
         return soft_clip(sample) * self.scale
 
 
+@pytest.mark.slow
 def test_an_export_that_fails_falls_back_to_torch_with_one_line(capsys):
     signature = DenoiserSignature((4, 2), 3, torch.long)
     engine = build_engine("onnxruntime", NotExportable(), signature)
@@ -236,6 +241,7 @@ def test_a_missing_engine_package_falls_back_with_one_line(monkeypatch, capsys):
     assert len(err.splitlines()) == 1 and "pip install 'fasa[engines]'" in err
 
 
+@pytest.mark.slow
 def test_auto_picks_per_batch_bucket_and_samples_the_same_actions():
     policy = DiffusionPolicy.load(CHECKPOINTS / "PickCube-v1", engine="auto")
     auto = policy._engine
@@ -258,6 +264,7 @@ def test_auto_picks_per_batch_bucket_and_samples_the_same_actions():
     assert np.abs(actions[0] - actions[1]).max() <= ACTION_TOLERANCE
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ENGINES)
 def test_the_engine_takes_every_timestep_form_the_samplers_hand_out(engine):
     for task in ("PickCube-v1", "PickCube-v1-flow"):
@@ -365,6 +372,7 @@ def test_an_auto_run_records_which_engine_each_batch_size_ran_on(maniskill, tmp_
     assert line["engine_choices"]["1"] in ("traced", "onnxruntime", "openvino")
 
 
+@pytest.mark.slow
 def test_fasa_timing_measures_each_engine_against_traced_at_a_tiny_budget():
     from fasa.bench.timing import engine_timing, format_engines
 

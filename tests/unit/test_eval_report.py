@@ -67,6 +67,7 @@ def test_static_verdict_compares_fasa_with_its_equal_budget_schedule():
         assert "does not beat the static schedule" in text
 
 
+@pytest.mark.slow
 def test_report_fills_the_readme_and_doc_blocks_and_keeps_the_rest(tmp_path):
     readme = tmp_path / "README.md"
     doc = tmp_path / "docs" / "reproduction.md"
@@ -96,6 +97,7 @@ def test_report_fills_the_readme_and_doc_blocks_and_keeps_the_rest(tmp_path):
         report(ReportArgs(dirs=(FIXTURE,), out=tmp_path / "r", readme=readme))
 
 
+@pytest.mark.slow
 def test_a_named_block_is_filled_and_the_main_block_left_alone(tmp_path):
     readme = tmp_path / "README.md"
     begin, end = markers("metaworld")
@@ -110,6 +112,7 @@ def test_a_named_block_is_filled_and_the_main_block_left_alone(tmp_path):
         ReportArgs(dirs=(FIXTURE,), block="a b")
 
 
+@pytest.mark.slow
 def test_two_runs_of_one_task_and_sampler_keep_their_plots_apart(tmp_path):
     # a second run of the same task, sampler and K (as the force-free run is), without a `fasa` mode
     variant = tmp_path / "eval_small-force-free"

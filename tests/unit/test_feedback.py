@@ -63,6 +63,7 @@ def plain_cosine(a, b):
     return float(np.dot(a, b)) / (max(np.sqrt(np.dot(a, a)), 1e-8) * max(np.sqrt(np.dot(b, b)), 1e-8))
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(pairs)
 def test_cosine_is_finite_and_bounded_for_any_finite_input(pair):
@@ -140,6 +141,7 @@ def exact_distance(a, b):
         return math.inf
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(st.integers(1, 6).flatmap(lambda n: st.tuples(vectors(n), vectors(n), vectors(n))))
 def test_motion_index_is_the_true_norm_sum(triple):

@@ -118,6 +118,7 @@ def _observation(policy):
     return (policy.normalizer.mean.numpy() + rng.normal(size=(c.obs_horizon, c.obs_dim)) * 0.1).astype(np.float32)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler,extra", [("ddim", 2), ("dpm", 1)])
 def test_diffusion_probe_counts_its_calls_and_samples_what_generate_samples(policy, sampler, extra):
     policy.use_sampler(sampler, 16)

@@ -25,6 +25,7 @@ def test_the_readme_has_python_blocks():
     assert BLOCKS and any(lane(b) is None for b in BLOCKS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", range(len(BLOCKS)))
 def test_a_readme_block_runs_as_written(index, tmp_path):
     block = BLOCKS[index]

@@ -130,6 +130,7 @@ def served():
     assert "one request at a time (the policy has no batching())" in output
 
 
+@pytest.mark.slow
 def test_openpis_client_gets_the_in_process_actions_from_fasa_serve(served):
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
@@ -195,6 +196,7 @@ def test_a_policy_with_batching_is_batched_and_each_connection_gets_its_own_acti
 # -- fasa calibrate --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fasa_calibrate_replays_recorded_episodes_through_it(tmp_path, capsys):
     from test_calibrate import write_recorded
 

@@ -156,6 +156,7 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
     return torch.equal(a.isnan(), b.isnan()) and torch.equal(torch.nan_to_num(a), torch.nan_to_num(b))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bound", [1.0, 0.5, 1.5, 3.0])
 @pytest.mark.parametrize("ratio", [0.995, 0.9, 0.5])
 def test_thresholding_without_quantile_equals_diffusers_bit_for_bit(bound, ratio):

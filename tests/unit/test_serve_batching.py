@@ -349,6 +349,7 @@ def policy():
     return policy.trace_for_inference()
 
 
+@pytest.mark.slow
 def test_the_shipped_policy_batched_at_mixed_steps_matches_generate_alone(policy):
 
     c = policy.config
@@ -377,6 +378,7 @@ def test_the_shipped_policy_batched_at_mixed_steps_matches_generate_alone(policy
     assert (policy.chunk_actions(sample) == reference[2]).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ["onnxruntime", "auto"])
 def test_the_batcher_runs_the_engine_and_samples_what_generate_does(policy, engine, tmp_path, monkeypatch):
     """use_engine points the batch at the engine; mixed step counts batched agree with torch's generate alone."""

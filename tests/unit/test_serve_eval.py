@@ -147,6 +147,7 @@ def test_a_worker_stops_with_one_line_when_the_server_stalls(server):
     client.close()
 
 
+@pytest.mark.slow
 def test_eval_without_a_server_there_says_so(tmp_path):
     import socket
 

@@ -91,6 +91,7 @@ def test_connections_above_the_limit_get_503_logged_once(service, caplog):
             ws.close()
 
 
+@pytest.mark.slow
 def test_fasas_client_waits_for_a_free_slot_within_its_connect_timeout(service):
     """A full server answers 503 (try again later): fasa's client (`fasa eval --server`'s) retries until its
     connect_timeout, so a robot started while every slot is taken is served once one comes free."""
@@ -181,6 +182,7 @@ async def _hold_fragments(url: str, chunks: int, chunk_bytes: int, hold: asyncio
     return {"code": code, "after_s": after, "sent": progress["sent"]}
 
 
+@pytest.mark.slow
 def test_an_unfinished_fragmented_message_is_closed_after_the_assembly_timeout(service):
     with ServerThread(PolicyServer(service, assembly_timeout=1.0)) as thread:
         bystander = _open(thread.url)
@@ -199,6 +201,7 @@ def test_an_unfinished_fragmented_message_is_closed_after_the_assembly_timeout(s
         bystander.close()
 
 
+@pytest.mark.slow
 def test_a_frame_trickled_in_is_closed_after_the_assembly_timeout(service):
     """One frame announced at 100 kB of which only 1 kB arrives: it waits in websockets' reader, counted."""
     with ServerThread(PolicyServer(service, assembly_timeout=1.0)) as thread:
@@ -300,6 +303,7 @@ def start_serve(*options: str) -> tuple[subprocess.Popen, str, Path]:
     raise AssertionError(f"fasa serve did not start: {log.read_text()[-2000:]}")
 
 
+@pytest.mark.slow
 def test_the_fragmented_message_attack_leaves_memory_bounded():
     """200 clients each send 960 KiB of a fragmented message they never finish, answering pings: at the
     default limits (64 connections, 32 MiB buffered) the server's RSS grows by no more than the buffer
@@ -354,6 +358,7 @@ def test_the_fragmented_message_attack_leaves_memory_bounded():
         process.wait(TIMEOUT)
 
 
+@pytest.mark.slow
 def test_idle_connections_are_closed_so_they_cannot_hold_every_slot(service, caplog):
     """Silent sockets without an API key once held every slot for ever (503 to each robot after them): now each
     closes with 1008 after --idle-timeout, in one log line, while a robot that keeps asking stays connected."""
@@ -379,6 +384,7 @@ def test_idle_connections_are_closed_so_they_cannot_hold_every_slot(service, cap
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
+@pytest.mark.slow
 def test_a_handshake_flood_holds_a_bounded_number_of_sockets_and_a_robot_gets_in(service, caplog):
     """TCP connections that never send their HTTP request once lived websockets' 10 s open timeout each, beyond
     any limit (a flood ran the process out of file handles): at most --max-connections of them wait now, the
@@ -413,6 +419,7 @@ def test_a_handshake_flood_holds_a_bounded_number_of_sockets_and_a_robot_gets_in
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
+@pytest.mark.slow
 def test_out_of_file_handles_is_one_log_line_not_a_traceback_a_second():
     """A process out of file handles once had asyncio log an ERROR with a traceback at every accept retry (each
     second): now one line names it, with a count, and the failures go on being counted."""

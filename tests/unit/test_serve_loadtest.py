@@ -31,6 +31,7 @@ def fasa(argv: list[str], capsys) -> tuple[int, str, str]:
     return code, captured.out, captured.err
 
 
+@pytest.mark.slow
 def test_serve_runs_the_shipped_policy_writes_each_count_and_resumes(tmp_path, capsys):
     out = tmp_path / "static-2-batch32"
     argv = ["loadtest", "--serve", "--policy", str(POLICY), "--sampler", "ddim", "--base-steps", "16",
@@ -64,6 +65,7 @@ def test_serve_runs_the_shipped_policy_writes_each_count_and_resumes(tmp_path, c
     assert "| static-2-batch32 | 2.0 |" in printed
 
 
+@pytest.mark.slow
 def test_a_server_that_cannot_start_is_one_line_ending_in_its_log(tmp_path, capsys):
     out = tmp_path / "missing"
     code, _, err = fasa(["loadtest", "--serve", "--policy", str(tmp_path / "no-such-policy"), "--clients", "1",

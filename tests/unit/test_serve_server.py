@@ -76,6 +76,7 @@ def _in_process(service, episode, count: int) -> list:
     return results
 
 
+@pytest.mark.slow
 def test_the_metadata_names_the_policy_and_its_shapes(served):
     server, _ = served
     meta = _openpi(server).get_server_metadata()
@@ -85,6 +86,7 @@ def test_the_metadata_names_the_policy_and_its_shapes(served):
     assert (meta["base_steps"], meta["mode"], meta["sampler"]) == (16, "fasa", "ddim")
 
 
+@pytest.mark.slow
 def test_openpis_client_gets_bit_for_bit_the_in_process_actions(served, episodes):
     """openpi's own WebsocketClientPolicy, unchanged; a seeded request equals FASARuntime.act exactly."""
     server, _ = served
@@ -123,6 +125,7 @@ def test_a_request_without_seed_names_the_seed_it_drew(served, episodes):
     assert np.array_equal(reply["actions"], seeded["actions"])
 
 
+@pytest.mark.slow
 def test_connections_at_different_step_counts_are_batched_and_each_gets_its_own_actions(served, episodes):
     """Four robots at once, each in its own episode (so at its own step counts): every reply equals
     the in-process one within 1e-5, and replies show they were denoised in shared batches."""
@@ -196,6 +199,7 @@ GOOD = {"state": np.zeros((2, 42), np.float32), "reset": True, "seed": 1}
         ("a text frame", "expected a binary msgpack message"),
     ],
 )
+@pytest.mark.slow
 def test_bad_input_gets_a_one_line_error_and_the_connection_keeps_serving(served, payload, expected):
     server, _ = served
     ws, _ = _raw(server)
@@ -284,6 +288,7 @@ def test_a_client_that_disconnects_mid_request_frees_its_controller(served, epis
     assert np.array_equal(reply["actions"], _in_process(service, episodes[0], 1)[0].actions)
 
 
+@pytest.mark.slow
 def test_non_finite_actions_are_sampled_again_at_max_steps(episodes):
     """As FASARuntime.act: once more at max_steps from the same noise; twice bad is an error reply."""
     service = load_service(str(POLICY), sampler="ddim", base_steps=16, mode="fasa", max_batch=1, warm_up=False)
@@ -393,6 +398,7 @@ def test_a_camera_policy_needs_its_frames():
         service.close()
 
 
+@pytest.mark.slow
 def test_loadtest_drives_robots_and_writes_its_report(served, tmp_path):
     from fasa.cli import main
 

@@ -76,6 +76,7 @@ def test_pickcube_is_shipped():
     assert "PickCube-v1" in SHIPPED
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED + RETIRED)
 def test_checkpoint_is_small_and_has_a_manifest(name):
     folder = checkpoint_folder(name)
@@ -105,6 +106,7 @@ def test_every_shipped_and_retired_checkpoint_has_recorded_actions():
     assert set(weights) == set(environments) == set(SHIPPED + RETIRED)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", SHIPPED + RETIRED)
 def test_shipped_policies_sample_the_recorded_actions(task):
     # single-threaded, as conftest sets it: a reduction split over threads rounds differently

@@ -28,6 +28,7 @@ def option(argv: tuple[str, ...], flag: str) -> list[str]:
     return list(argv[start:end])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
 def test_every_planned_command_is_one_its_fasa_command_parses(path, monkeypatch):
     """A misspelt option or a mode the CLI does not know fails here, not an hour into a sweep."""
@@ -125,6 +126,7 @@ def test_only_selects_steps_by_name_and_an_unknown_one_is_refused(tmp_path):
         plan(load_experiment(path), only=("c",))
 
 
+@pytest.mark.slow
 def test_a_sweep_runs_its_real_commands_in_order_and_stops_at_a_failure(tmp_path):
     path = write(
         tmp_path,

@@ -118,6 +118,7 @@ def saved_tensors(run: Path) -> dict:
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", [{}, RGB, {"policy_class": "flow", **SMALL_DIT}], ids=["state", "rgb", "flow"])
 @pytest.mark.parametrize("stop", ["killed", "shorter run"])
 def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(demos, tmp_path, variant, stop):
@@ -137,6 +138,7 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(demos, tmp_
     assert not differ, f"{len(differ)} of {len(expected)} tensors differ, e.g. {differ[:3]}"
 
 
+@pytest.mark.slow
 def test_every_variant_trains_and_exports(demos, tmp_path):
     state = DiffusionPolicy.load(train(tiny(demos, tmp_path / "state", iterations=2)))
     assert state.extra["training"]["obs_mode"] == "state" and state.config.obs_dim == 29
@@ -288,6 +290,7 @@ def test_without_ema_the_export_is_the_last_steps_weights(demos, tmp_path):
         torch.testing.assert_close(value.float(), state[f"model.{key}"].half().float())
 
 
+@pytest.mark.slow
 def test_gradient_clipping_changes_the_weights_and_a_default_run_is_unchanged_by_the_new_switches(demos, tmp_path):
     plain = saved_tensors(train(tiny(demos, tmp_path / "plain", iterations=3, recipe="first")).parent)
     explicit = saved_tensors(
