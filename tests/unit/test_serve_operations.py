@@ -28,6 +28,7 @@ from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "grace"), [("SIGTERM", "20"), ("SIGINT", "20"), ("SIGTERM", "0")])
 def test_a_signal_finishes_the_requests_in_flight_closes_with_1001_and_exits_0(name, grace):
     """What `docker stop` and Kubernetes do: SIGTERM (or Ctrl-C, the same path) while three robots wait

@@ -49,6 +49,7 @@ from fasa.tuning.simulate import (
         ("non-monotone", non_monotone(), {}, 400, 3),
     ],
 )
+@pytest.mark.slow
 def test_error_rate_at_most_five_percent(name, statics, adaptive, runs, seed):
     answers, wrong, _, _ = simulate(statics, adaptive, runs, seed=seed)
     message = state(runs, wrong, name)
