@@ -14,11 +14,9 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from fasa.data.store import DEFAULT_ROOT
 from fasa.errors import UsageError
 from fasa.io import read_json_object, write_json_atomic
-
-DEFAULT_DEMOS = "data/demos"
-"""fasa data's --root and fasa train's --demos default: a manifest names another only where it was used."""
 
 WEIGHTS_FILE, CONFIG_FILE, MANIFEST_FILE = "model.safetensors", "config.json", "manifest.json"
 
@@ -221,8 +219,8 @@ def ship(args: ShipArgs) -> Path:
     else:
         num_demos = planning.get("request", {}).get("num_demos", 100)
         data_command = f"fasa data --tasks {args.task} --num-demos {num_demos}{mode_flags}"
-    demos = str(train_args.get("demos", DEFAULT_DEMOS))
-    demos_flag = f" --demos {demos}" if demos != DEFAULT_DEMOS else ""  # a set made elsewhere than fasa data's default
+    demos = Path(train_args.get("demos", DEFAULT_ROOT))
+    demos_flag = f" --demos {demos}" if demos != DEFAULT_ROOT else ""  # a set made elsewhere than fasa data's default
     if demos_flag:
         data_command += f" --root {demos}"
 

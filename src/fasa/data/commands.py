@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from fasa.data.store import DEFAULT_ROOT
 from fasa.errors import UsageError
 
 
@@ -21,7 +22,7 @@ class DataArgs:
     """A suite whose tasks to make instead of --tasks (MT10: Meta-World's ten)."""
     num_demos: int = 100
     """Successful demonstrations per task (ManiSkill3's DP baseline uses 100)."""
-    root: Path = Path("data/demos")
+    root: Path = DEFAULT_ROOT
     """Where demonstrations go (ROOT/TASK); finished sets are reused."""
     start_seed: int = 0
     """First environment seed of the planner (evaluation seeds start at 1000)."""

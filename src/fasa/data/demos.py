@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fasa.data.store import META_FILE, demo_dir, fresh_work_dir, load_demos, publish, read_group, reusable
+from fasa.data.store import DEFAULT_ROOT, META_FILE, demo_dir, fresh_work_dir, load_demos, publish, read_group, reusable
 from fasa.envs.maniskill import CONTROL_MODE, render_kwargs, split_rgb_obs, task_spec
 from fasa.envs.vulkan import configure_vulkan
 from fasa.errors import UsageError
@@ -107,7 +107,7 @@ def _convert(work: Path, obs_mode: str) -> dict:
 
 
 def generate_demos(
-    env_id: str, num_demos: int = 100, root: Path = Path("data/demos"), start_seed: int = 0, obs_mode: str = "state"
+    env_id: str, num_demos: int = 100, root: Path = DEFAULT_ROOT, start_seed: int = 0, obs_mode: str = "state"
 ) -> Path:
     """Make (or reuse) ``num_demos`` demonstrations of ``env_id``; returns their folder.
 
@@ -152,7 +152,7 @@ def rgb_demo_dir(root: Path, env_id: str, image_size: int) -> Path:
     return demo_dir(root, env_id) / f"rgb{image_size}"
 
 
-def generate_rgb_demos(env_id: str, root: Path = Path("data/demos"), image_size: int = 64) -> Path:
+def generate_rgb_demos(env_id: str, root: Path = DEFAULT_ROOT, image_size: int = 64) -> Path:
     """Convert a finished state set's motion plans again, to ``rgb`` observations.
 
     The same raw plans go through the same replay tool (``-o rgb``), with the camera

@@ -16,6 +16,9 @@ import numpy as np
 
 from fasa.errors import UsageError
 
+DEFAULT_ROOT = Path("data/demos")
+"""Where `fasa data` writes demonstrations (ROOT/TASK) and `fasa train`, `fasa calibrate` read them by default."""
+
 META_FILE = "meta.json"
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fasa.data.store import DEFAULT_ROOT
 from fasa.errors import UsageError
 from fasa.eval.calibrate.measure import RecordedEpisode, executed_actions, load_recorded, measure
 from fasa.eval.calibrate.recommend import SAFE_TOLERANCE, _keep_k, _quantiles, candidate_table, recommend, safe_end
@@ -21,7 +22,7 @@ from fasa.policies.loading import resolve
 from fasa.runtime import policy_option
 
 DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
-DEFAULT_DEMOS_ROOT = Path("data/demos")
+DEFAULT_DEMOS_ROOT = DEFAULT_ROOT  # the name calibrate exported before the store held it
 CALIBRATION_FILE = "calibration.json"
 PLOT_FILE = "calibration.png"
 EVAL_SEEDS_START = 1000

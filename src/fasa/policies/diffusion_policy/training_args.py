@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from fasa.data.demos import demo_dir, rgb_demo_dir
+from fasa.data.store import DEFAULT_ROOT
 from fasa.errors import UsageError
 
 STATE_FILE = "state.safetensors"
@@ -76,7 +77,7 @@ class TrainArgs:
 
     task: str = "PickCube-v1"
     """The task whose demonstrations to train on (a ManiSkill3 env id or a Meta-World task), or a suite (MT10)."""
-    demos: Path = Path("data/demos")
+    demos: Path = DEFAULT_ROOT
     """Root folder of `fasa data` (demonstrations are read from DEMOS/TASK, a suite's from each DEMOS/TASK)."""
     out: Path | None = None
     """Run folder; default runs/train/TASK."""
