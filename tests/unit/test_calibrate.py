@@ -265,3 +265,28 @@ def test_a_flow_policy_calibrates_with_euler_at_its_own_k(recorded, tmp_path):
     assert CalibrateArgs(policy=tmp_path / "flow", demos=recorded, sampler="euler").base_steps == 10
     with pytest.raises(UsageError, match="--sampler ddim: .* is a flow policy, which samples with euler"):
         CalibrateArgs(policy=tmp_path / "flow", demos=recorded)
+
+
+@pytest.mark.slow
+def test_a_probe_candidate_counts_the_calls_the_probe_makes(recorded):
+    """The probe's replay is the runtime's: its chunk and its calls for each request's noise, in [min, K]."""
+    import torch
+
+    from fasa.eval.calibrate.measure import load_recorded, measure
+    from fasa.eval.rollout import request_seed
+    from fasa.modes import mode_config
+    from fasa.policies.formats import policy_format
+
+    policy = policy_format("fasa").load(str(POLICY), "ddim", 8)
+    episodes = load_recorded(recorded)[0][:1]
+    config = mode_config("probe[min=3]", 8, None)
+    trace = measure(policy, episodes, {"probe[min=3]": config}, progress=False).traces["probe[min=3]"]
+    stacks = list(request_observations(episodes[0].observations, 2, 8))
+    expected = []
+    for request, stack in enumerate(stacks):
+        generator = torch.Generator().manual_seed(request_seed(episodes[0].seed, request))
+        _, outcome = policy.generate_probed(policy.encode(stack), config.probe_tau, 3, 8, generator)
+        expected.append(outcome.calls)
+    assert trace.steps == expected and len(expected) == 3
+    assert expected != [8] * 3  # the probe chose, not the fixed K
+    assert all(3 <= calls <= 8 + 2 for calls in expected)

@@ -122,7 +122,7 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
     from fasa.controller import FASAController
     from fasa.eval.rollout import request_seed
     from fasa.feedback import Feedback
-    from fasa.probe import probe_range
+    from fasa.probe import probed_sampling
 
     obs_horizon, act_horizon = policy_option(policy, "obs_horizon"), executed_actions(policy, episodes)
     k = policy.base_steps
@@ -154,12 +154,12 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
                     trace.fallbacks += int(decision.fallback)
                 else:
                     steps = config.max_steps
-                if config.probe_tau is not None and not decision.fallback:
-                    # as FASARuntime does: the probe picks in the decided range, its calls are the cost
-                    lo, hi = probe_range(config, decision)
-                    probed = torch.Generator().manual_seed(seed)
-                    actions, outcome = policy.generate_probed(encoding, config.probe_tau, lo, hi, probed)
-                    steps = outcome.calls
+                # as FASARuntime does: the probe picks in the decided range, its calls are the cost
+                probed = None
+                if name in adaptive:
+                    probed = probed_sampling(policy, config, encoding, decision, torch.Generator().manual_seed(seed))
+                if probed is not None:
+                    actions, steps = probed[0], probed[1].calls
                 else:
                     actions = chunk(steps)
                 if not np.isfinite(actions).all():
