@@ -43,19 +43,26 @@ over N, with alpha split over the candidates that could be the search's first wr
 Decisions are taken every ``block`` pairs; the test is valid at any look, so the block only
 trades episodes (late stopping) against bookkeeping.
 
-This module is the search (the alpha split, the bisection, the state machine a resumed run replays);
-the tests and their bounds are :mod:`fasa.tuning.betting`'s.
+This module is the search (the bisection, the state machine a resumed run replays); the alpha split over
+the bisection tree is :mod:`fasa.tuning.alpha_split`'s, the tests and their bounds :mod:`fasa.tuning.betting`'s,
+the check of monotonicity on the episodes :mod:`fasa.tuning.monotonicity`'s.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
-
+from fasa.tuning.alpha_split import (
+    alpha_split,
+    antichain_weights,
+    bisection_depths,
+    bisection_tree,
+    heaviest_left_antichain,
+    tree_root,
+)
 from fasa.tuning.betting import ALPHA, BET_CAP, MU_TOP, PRIOR_PAIRS, Bounds, Wealth, bounds, decide
+from fasa.tuning.monotonicity import monotonicity
 
 FUTILITY_AFTER = 20
 """Pairs before the futility rule (:meth:`Wealth.reachable`) may stop testing a candidate."""
@@ -65,96 +72,6 @@ PROCEDURE_VERSION = 2
 """schedule.json's ``search.procedure_version``: 1 split alpha over every node of the bisection tree (weight
 2^-depth) and gave up on a candidate after 100 pairs at three times its growth rate; 2 splits it over the
 left-antichains and gives up from 20 pairs (:data:`FUTILITY_Z`)."""
-
-
-def bisection_depths(steps: Sequence[int], base_steps: int) -> dict[int, int]:
-    """Each static N's depth in the bisection tree over (0, K): the midpoint of an interval is tested
-    before the midpoints of its halves. Steps the tree never reaches (not in ``steps``) take the next depth."""
-    wanted = set(steps)
-    depths: dict[int, int] = {}
-    level = [(0, base_steps)]
-    depth = 0
-    while level and len(depths) < len(wanted):
-        following = []
-        for lo, hi in level:
-            if hi - lo < 2:
-                continue
-            options = [n for n in sorted(wanted) if lo < n < hi and n not in depths]
-            if not options:
-                continue
-            mid = min(options, key=lambda n: (abs(n - (lo + hi) / 2), n))
-            depths[mid] = depth
-            following += [(lo, mid), (mid, hi)]
-        level, depth = following, depth + 1
-    return depths
-
-
-def bisection_tree(steps: Sequence[int], base_steps: int) -> dict[int, tuple[int | None, int | None]]:
-    """Each static N's (left child, right child) in the bisection tree over (0, K), built by the rule the search
-    follows: in an interval, the N nearest its midpoint (the smaller on a tie), then the two halves."""
-    wanted = sorted(set(steps))
-    tree: dict[int, tuple[int | None, int | None]] = {}
-
-    def build(lo: int, hi: int) -> int | None:
-        options = [n for n in wanted if lo < n < hi]
-        if not options:
-            return None
-        mid = min(options, key=lambda n: (abs(n - (lo + hi) / 2), n))
-        tree[mid] = (build(lo, mid), build(mid, hi))
-        return mid
-
-    build(0, base_steps)
-    return tree
-
-
-def tree_root(tree: Mapping[int, tuple[int | None, int | None]]) -> int | None:
-    children = {c for pair in tree.values() for c in pair if c is not None}
-    return next((n for n in tree if n not in children), None)
-
-
-def heaviest_left_antichain(tree: Mapping[int, tuple[int | None, int | None]], weights: Mapping[int, float]) -> float:
-    """The largest total weight of a left-antichain (nodes none of which lies in another's left subtree): a node
-    and the best of its right subtree, or the best of its left subtree and of its right one."""
-
-    def best(node: int | None) -> float:
-        if node is None:
-            return 0.0
-        left, right = tree[node]
-        return best(right) + max(weights[node], best(left))
-
-    return best(tree_root(tree))
-
-
-def antichain_weights(steps: Sequence[int], base_steps: int) -> dict[int, float]:
-    """Weights for the static candidates with which every left-antichain of the bisection tree sums to at most 1
-    (exactly 1 at the heaviest): a node weighs as much as the heaviest left-antichain of its left subtree (1 where
-    it has none), so that keeping it or any set below its left costs the same share; then all are scaled."""
-    tree = bisection_tree(steps, base_steps)
-    raw: dict[int, float] = {}
-
-    def best(node: int | None) -> float:
-        if node is None:
-            return 0.0
-        left, right = tree[node]
-        below = best(left)
-        raw[node] = below if left is not None else 1.0
-        return best(right) + max(raw[node], below)
-
-    total = best(tree_root(tree))
-    return {n: w / total for n, w in raw.items()}
-
-
-def alpha_split(statics: Sequence[int], adaptive: Sequence[str], base_steps: int, alpha: float = ALPHA) -> dict:
-    """Each candidate's share of ``alpha``, fixed before any episode: static N by :func:`antichain_weights`, each
-    adaptive one as much as the root; normalized so that the statics' heaviest left-antichain and the adaptive
-    candidates together sum to ``alpha`` (the union bound of the module's docstring)."""
-    weights = {f"static-{n}": w for n, w in antichain_weights(statics, base_steps).items()}
-    tree = bisection_tree(statics, base_steps)
-    root = tree_root(tree)
-    adaptive_weight = weights[f"static-{root}"] if root is not None else 1.0
-    weights.update({name: adaptive_weight for name in adaptive})
-    total = (1.0 if statics else 0.0) + adaptive_weight * len(adaptive)
-    return {name: alpha * w / total for name, w in weights.items()}
 
 
 @dataclass
@@ -393,27 +310,6 @@ def run_search(plan: Plan, outcome: Callable[[str, int], tuple[bool, float, int]
         for mode, episode in step.jobs():
             search.observe(mode, episode, *outcome(mode, episode))
     return search
-
-
-def monotonicity(outcomes: dict[str, dict[int, bool]], z: float = 1.959963984540054) -> dict:
-    """Checks the search's assumption on the episodes: for every two static schedules run, N1 < N2, the
-    paired difference N1 - N2 on the episodes both ran; a violation is one whose plain 95 % interval lies
-    above 0 (the faster schedule significantly more successful)."""
-    statics = sorted(
-        (int(m.removeprefix("static-")), wins) for m, wins in outcomes.items() if m.startswith("static-") and wins
-    )
-    checked, violations = 0, []
-    for i, (n1, a) in enumerate(statics):
-        for n2, b in statics[i + 1 :]:
-            common = sorted(set(a) & set(b))
-            if len(common) < 2:
-                continue
-            d = np.array([float(a[k]) - float(b[k]) for k in common])
-            half = z * d.std(ddof=1) / math.sqrt(len(d))
-            checked += 1
-            if d.mean() - half > 0:
-                violations.append({"faster": n1, "slower": n2, "pairs": len(d), "diff": float(d.mean())})
-    return {"pairs_checked": checked, "violations": violations, "monotone": not violations}
 
 
 __all__ = [

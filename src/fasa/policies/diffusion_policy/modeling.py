@@ -40,6 +40,7 @@ from fasa.policies.checkpoint import (
     save_module,
 )
 from fasa.policies.completion import StateCompletion
+from fasa.policies.diffusion_policy.completing import completing_policy
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
 from fasa.policies.diffusion_policy.registry import build_denoiser, build_objective
 from fasa.policies.diffusion_policy.vision import PlainConvEncoder
@@ -370,54 +371,11 @@ class DiffusionPolicy(nn.Module):
         return parts
 
     @classmethod
-    def completing(
-        cls,
-        state_policy: DiffusionPolicy,
-        state_completion: list[int],
-        image_size: int,
-        vision_feature_dim: int,
-        obs_mean: np.ndarray,
-        obs_std: np.ndarray,
-        encoder_keypoints: int = 0,
-        derived_map: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> DiffusionPolicy:
-        """A visuomotor policy on ``state_policy``'s denoiser: its encoder and head (untrained)
-        fill the state dims that ``state_completion`` marks -1 from the camera.
-
-        The denoiser's weights and the completed state's normalization are the state policy's and
-        stay frozen; ``obs_mean``/``obs_std`` normalize the rgb state (``len(obs_mean)`` dims).
-        ``derived_map``: the -2 dims' affine map in raw units, ``(A, k)`` as
-        :func:`fasa.policies.completion.find_derived_dims` returns it.
-        """
-        source = state_policy.config
-        if source.uses_images:
-            raise ValueError("completing() builds on a state policy, got a visuomotor one")
-        if len(state_completion) != source.obs_dim:
-            raise ValueError(
-                f"state_completion has {len(state_completion)} entries, the state policy's obs_dim is {source.obs_dim}"
-            )
-        settings = {k: v for k, v in source.to_dict().items() if k not in ("obs_dim", "extra")}
-        config = DiffusionPolicyConfig(
-            **settings
-            | {
-                "obs_dim": len(obs_mean),
-                "image_size": image_size,
-                "vision_feature_dim": vision_feature_dim,
-                "encoder_keypoints": encoder_keypoints,
-                "state_completion": tuple(state_completion),
-            }
-        )
-        policy = cls(config, obs_mean=obs_mean, obs_std=obs_std)
-        policy.denoiser.load_state_dict(state_policy.denoiser.state_dict())
-        policy.denoiser.requires_grad_(False)
-        policy.completion.target.load_state_dict(state_policy.normalizer.state_dict())
-        if state_policy.action_normalizer is not None:
-            policy.action_normalizer.load_state_dict(state_policy.action_normalizer.state_dict())
-        if config.derived_dims:
-            if derived_map is None:
-                raise ValueError(f"state_completion derives {config.derived_dims} dims: pass their derived_map")
-            policy.completion.set_derived_map(*derived_map, inputs=policy.normalizer)
-        return policy
+    def completing(cls, state_policy: DiffusionPolicy, *args, **kwargs) -> DiffusionPolicy:
+        """A visuomotor policy on ``state_policy``'s frozen denoiser, its camera filling the state dims the state
+        policy has and the camera's observation lacks: :func:`~fasa.policies.diffusion_policy.completing.
+        completing_policy` (same arguments)."""
+        return completing_policy(cls, state_policy, *args, **kwargs)
 
     def estimation_targets(self, full_states: np.ndarray) -> np.ndarray:
         """A state-completing policy's head targets from flat simulator states (N, len(state_completion))."""
