@@ -58,7 +58,7 @@ def _read(root: Path, path: str) -> dict:
 
 
 def _success(summary: dict) -> str:
-    """The baseline's success with its Wilson interval and episodes: "40 % (100 episodes, CI 31-50 %)"."""
+    """The baseline's success with its Wilson interval and episodes: "S % (N episodes, CI LO-HI %)"."""
     row = summary["modes"]["baseline"]
     lo, hi = row["success_ci95"]
     return f"{100 * row['success_rate']:.0f} % ({row['episodes']} episodes, CI {100 * lo:.0f}-{100 * hi:.0f} %)"
