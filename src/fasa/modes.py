@@ -214,7 +214,7 @@ def mode_config(name: str, base_steps: int, stats: dict | None, matched_steps: i
 
 def schedule_config(path: str, base_steps: int) -> FASAConfig:
     """The resolved configuration in a schedule file, refused (one line naming both) for another K."""
-    from fasa.tuning.schedule import read_schedule
+    from fasa.schedule_file import read_schedule
 
     schedule = read_schedule(path)
     if schedule.base_steps != base_steps:
@@ -288,7 +288,7 @@ def check_schedule_modes(
 ) -> None:
     """Every ``schedule:PATH`` mode among ``modes`` is readable, tuned on this sampler and K, and (unless
     ``force``) for the weights in the checkpoint folder ``policy``; else a one-line UsageError."""
-    from fasa.tuning.schedule import check_sampling, check_weights, folder_sha256, read_schedule
+    from fasa.schedule_file import check_sampling, check_weights, folder_sha256, read_schedule
 
     paths = [parse_mode(m).schedule for m in modes if parse_mode(m).kind == "schedule"]
     digest = folder_sha256(policy) if paths and not force else None

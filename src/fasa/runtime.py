@@ -48,7 +48,7 @@ def _weights_identity(policy: Any, weights: Any, schedule: Any) -> tuple[str, st
     """(sha256, label) of the weights a schedule is checked against: ``weights`` (a checkpoint folder) where given,
     else the policy's ``state_dict`` (a torch module); a one-line UsageError for a policy that gives neither."""
     from fasa.errors import UsageError
-    from fasa.tuning.schedule import folder_sha256, module_sha256
+    from fasa.schedule_file import folder_sha256, module_sha256
 
     if weights is not None:
         return folder_sha256(weights), str(weights)
@@ -97,7 +97,7 @@ class FASARuntime:
         weights, and another sampler's steps go another way. So, unless ``force``, each is refused with a one-line
         :class:`~fasa.errors.UsageError` naming both values:
 
-        - other weights (:func:`~fasa.tuning.schedule.check_weights`): the policy's are identified from ``weights``
+        - other weights (:func:`~fasa.schedule_file.check_weights`): the policy's are identified from ``weights``
           (its checkpoint folder) where given, else from ``policy.state_dict()`` (a torch module); a policy that is
           neither cannot be checked and is refused too;
         - another sampler: a policy with ``use_sampler`` (fasa's DiffusionPolicy) is switched to the schedule's
@@ -107,7 +107,7 @@ class FASARuntime:
         The schedule's K must be the policy's even with ``force``: the runtime scales FASA's range from it.
         """
         from fasa.errors import UsageError
-        from fasa.tuning.schedule import check_weights, read_schedule
+        from fasa.schedule_file import check_weights, read_schedule
 
         schedule = read_schedule(path)
         name = type(policy).__name__

@@ -12,7 +12,7 @@ import pytest
 from fasa.cli import main
 from fasa.modes import static_config
 from fasa.paths import find_policy
-from fasa.tuning.schedule import folder_sha256, read_schedule
+from fasa.schedule_file import folder_sha256, read_schedule
 
 pytestmark = pytest.mark.sim
 PICK = find_policy("PickCube-v1")

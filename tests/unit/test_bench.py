@@ -14,7 +14,7 @@ import pytest
 from fasa.cli import BenchArgs, bench_plan, main, tuned_schedule_file
 from fasa.errors import UsageError
 from fasa.paths import find_policy
-from fasa.tuning.schedule import folder_sha256, read_schedule
+from fasa.schedule_file import folder_sha256, read_schedule
 
 PICK = find_policy("PickCube-v1")
 COMMITTED = tuned_schedule_file("PickCube-v1")

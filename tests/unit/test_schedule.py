@@ -15,7 +15,7 @@ import pytest
 from fasa.errors import UsageError
 from fasa.modes import mode_config, parse_mode, static_config
 from fasa.paths import find_policy
-from fasa.tuning.schedule import folder_sha256, module_sha256, read_schedule, tensors_sha256
+from fasa.schedule_file import folder_sha256, module_sha256, read_schedule, tensors_sha256
 
 PICK = find_policy("PickCube-v1")
 PUSH = find_policy("PushCube-v1")

@@ -371,7 +371,7 @@ def wrap(
     from its ``state_dict``, or from ``weights`` (its pretrained_model folder) where given.
     """
     if schedule is not None:
-        from fasa.tuning.schedule import check_weights, folder_sha256, module_sha256, read_schedule
+        from fasa.schedule_file import check_weights, folder_sha256, module_sha256, read_schedule
 
         if config is not None:
             raise ValueError("wrap: give config or schedule, not both")

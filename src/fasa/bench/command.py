@@ -12,7 +12,7 @@ from fasa.errors import UsageError
 from fasa.modes import check_modes, mode_config, parse_mode
 
 if TYPE_CHECKING:
-    from fasa.tuning.schedule import Schedule
+    from fasa.schedule_file import Schedule
 
 
 SYNTHETIC_MODES = ("fasa", "range-only", "step-only", "baseline")
@@ -143,7 +143,7 @@ def bench_plan(args: BenchArgs, policy: Path, committed: Path | None = None) -> 
     by `fasa eval` (a one-line refusal), never replaced."""
     from fasa.modes import SCHEDULE_PREFIX
     from fasa.policies.loading import resolve
-    from fasa.tuning.schedule import folder_sha256, read_schedule
+    from fasa.schedule_file import folder_sha256, read_schedule
 
     path = args.schedule
     if path is None:

@@ -124,7 +124,7 @@ class EvalArgs:
         object.__setattr__(self, "_modes_given", not isinstance(self.modes, _DefaultModes))
 
         object.__setattr__(self, "task", check_task(self.task))
-        from fasa.tuning.schedule import read_schedule
+        from fasa.schedule_file import read_schedule
 
         if self.schedule is not None:  # the tuned schedule is one more mode, on its own sampler and K by default
             from fasa.modes import SCHEDULE_PREFIX

@@ -99,7 +99,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
     from fasa.modes import mode_config, parse_mode
-    from fasa.tuning.schedule import SCHEDULE_FILE
+    from fasa.schedule_file import SCHEDULE_FILE
     from fasa.tuning.sequential import Search, resume
 
     if folder.finished:
@@ -153,7 +153,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
 
 
 def _write(folder, schedule: dict, summary: dict) -> None:
-    from fasa.tuning.schedule import SCHEDULE_FILE, write_schedule
+    from fasa.schedule_file import SCHEDULE_FILE, write_schedule
 
     write_schedule(folder.path / SCHEDULE_FILE, schedule)
     plot(schedule, summary, folder.path / SCHEDULE_PLOT)

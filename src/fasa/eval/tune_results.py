@@ -24,7 +24,7 @@ PROCEDURE = (
 def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) -> tuple[dict, dict]:
     """schedule.json's and summary.json's contents from a finished search (pure: the tests rebuild them)."""
     from fasa.eval.summary import summarize
-    from fasa.tuning.schedule import FORMAT_VERSION, SCHEDULE_FILE, folder_sha256
+    from fasa.schedule_file import FORMAT_VERSION, SCHEDULE_FILE, folder_sha256
     from fasa.tuning.sequential import monotonicity
 
     ran = [m for m in ("baseline", *args.candidates) if any(x["mode"] == m for x in lines)]

@@ -102,7 +102,7 @@ class ServeArgs:
             raise UsageError(f"--no-trace and --engine {self.engine} disagree: give one of them")
         from fasa.modes import check_schedule_modes, parse_mode
         from fasa.policies.loading import resolve
-        from fasa.tuning.schedule import read_schedule
+        from fasa.schedule_file import read_schedule
 
         if self.schedule is not None:  # the tuned schedule's mode, sampler and K (checked below)
             read_schedule(self.schedule)

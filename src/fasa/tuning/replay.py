@@ -72,7 +72,7 @@ def sweep_answer(summary: dict, margin: float = 0.05, statics_only: bool = True)
 def tune_adaptive(run: dict) -> tuple[str, ...]:
     """The adaptive candidates `fasa tune` would add by default for the policy a run folder measured (the shipped
     checkpoints carry the MotionIndex statistics fasa-plus needs; a foreign format gets none)."""
-    from fasa.eval.tune_args import default_adaptive
+    from fasa.tuning.candidates import default_adaptive
 
     return default_adaptive(run["base_steps"], run["sampler"], {"recorded": True}, run.get("policy_format", "fasa"))
 
@@ -186,7 +186,7 @@ def replay_tune_run(folder: Path) -> dict:
     from fasa.io import read_json_lines
     from fasa.modes import parse_mode
     from fasa.results_io import EPISODES_FILE, RUN_FILE
-    from fasa.tuning.schedule import SCHEDULE_FILE
+    from fasa.schedule_file import SCHEDULE_FILE
     from fasa.tuning.sequential import Plan, Search, resume
 
     folder = Path(folder)
