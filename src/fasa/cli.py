@@ -41,6 +41,7 @@ def _commands() -> dict:
     from fasa.reporting.args import ReportArgs
     from fasa.reporting.build import report
     from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
+    from fasa.serve.loadtest.record_command import LoadtestRecordArgs, loadtest_record
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
 
@@ -59,6 +60,7 @@ def _commands() -> dict:
         "report": (report, ReportArgs),
         "serve": (serve, ServeArgs),
         "loadtest": (loadtest, LoadtestArgs),
+        "loadtest-record": (loadtest_record, LoadtestRecordArgs),
         "ship": (ship, ShipArgs),
         "sweep": (sweep, SweepArgs),
         "timing": (timing, TimingArgs),

@@ -32,7 +32,7 @@ def test_no_subcommand_is_one_line_and_the_help_still_works():
         result = _fasa(*argv)
         assert result.returncode == 0 and result.stdout.startswith("usage: fasa"), (argv, result.stderr)
     assert "{bench,calibrate," in _fasa("--help").stdout
-    assert "{train-speed,render,reset}" in _fasa("timing-costs", "--help").stdout
+    assert "{train-speed,render,reset,denoiser-latency,ray-scaling}" in _fasa("timing-costs", "--help").stdout
 
 
 @pytest.mark.parametrize(

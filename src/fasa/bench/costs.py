@@ -4,7 +4,9 @@ process so that a shared machine's drift hits both sides alike.
 - ``train-speed``: training iterations per second of each policy class (to size a training run:
   iterations = seconds x it/s);
 - ``render``: a ManiSkill3 env step with the camera rendered on the CPU against a state-only step;
-- ``reset``: ManiSkill3's reset with the scene rebuilt (rollout 2) against a plain reset.
+- ``reset``: ManiSkill3's reset with the scene rebuilt (rollout 2) against a plain reset;
+- ``denoiser-latency``: a denoiser call of the shipped U-Net against the DiTs' (:mod:`fasa.bench.denoiser_latency`);
+- ``ray-scaling``: `fasa eval --backend ray` on 1 and on 2 CPUs (:mod:`fasa.bench.ray_scaling`).
 
 Each writes one JSON file that records the machine and the command that made it.
 """
@@ -21,6 +23,8 @@ from typing import Annotated
 
 import tyro
 
+from fasa.bench.denoiser_latency import DenoiserLatencyArgs, denoiser_latency
+from fasa.bench.ray_scaling import RayScalingArgs, ray_scaling
 from fasa.errors import UsageError
 
 
@@ -88,13 +92,15 @@ class ResetCostArgs:
 
 @dataclass(frozen=True)
 class TimingCostsArgs:
-    """Measure what the experiments pay outside the denoiser: training speed per policy class, a camera
-    frame's render cost, a rebuilt scene's reset cost."""
+    """Measure what the experiments pay: training speed per policy class, a camera frame's render cost, a rebuilt
+    scene's reset cost, a denoiser call of each class, the Ray backend's scaling from 1 to 2 CPUs."""
 
     measure: tyro.conf.OmitSubcommandPrefixes[
         Annotated[TrainSpeedArgs, tyro.conf.subcommand("train-speed")]
         | Annotated[RenderCostArgs, tyro.conf.subcommand("render")]
         | Annotated[ResetCostArgs, tyro.conf.subcommand("reset")]
+        | Annotated[DenoiserLatencyArgs, tyro.conf.subcommand("denoiser-latency")]
+        | Annotated[RayScalingArgs, tyro.conf.subcommand("ray-scaling")]
     ]
 
 
@@ -230,12 +236,14 @@ def timing_costs(args: TimingCostsArgs) -> dict:
     from fasa.io import write_json_atomic
 
     measure = args.measure
-    if isinstance(measure, TrainSpeedArgs):
-        result = train_speed(measure)
-    elif isinstance(measure, RenderCostArgs):
-        result = render_cost(measure)
-    else:
-        result = reset_cost(measure)
+    run = {
+        TrainSpeedArgs: train_speed,
+        RenderCostArgs: render_cost,
+        ResetCostArgs: reset_cost,
+        DenoiserLatencyArgs: denoiser_latency,
+        RayScalingArgs: ray_scaling,
+    }[type(measure)]
+    result = run(measure)
     if measure.out is not None:
         measure.out.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(measure.out, result)

@@ -1,6 +1,7 @@
 """`fasa loadtest`: N simulated robots replaying recorded episodes against a policy server.
 
 * :mod:`~fasa.serve.loadtest.recording`: the episodes replayed, recorded in the simulator and saved as one npz;
+* :mod:`~fasa.serve.loadtest.record_command`: `fasa loadtest-record`, the command that records them;
 * :mod:`~fasa.serve.loadtest.robots`: the robots that drive a server, and the report of one run;
 * :mod:`~fasa.serve.loadtest.launch`: one configuration's `fasa serve` as a child process (``--serve``);
 * :mod:`~fasa.serve.loadtest.summary`: a sweep's reports tabled (``--summarize``).

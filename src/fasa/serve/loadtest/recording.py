@@ -59,7 +59,7 @@ def load_episodes(path: Path) -> tuple[list[Episode], dict]:
     """The episodes of a recording and its metadata; a missing or foreign file is a UsageError."""
     path = Path(path)
     if not path.is_file():
-        raise UsageError(f"{path}: no recording (make one with scripts/record_serve_episodes.py)")
+        raise UsageError(f"{path}: no recording (make one with fasa loadtest-record)")
     try:
         data = np.load(path, allow_pickle=False)  # never unpickle
         if int(data["format"]) != RECORDING_FORMAT:
