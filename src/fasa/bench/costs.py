@@ -23,16 +23,9 @@ from typing import Annotated
 
 import tyro
 
+from fasa.bench.checks import at_least_one, machine_line
 from fasa.bench.denoiser_latency import DenoiserLatencyArgs, denoiser_latency
 from fasa.bench.ray_scaling import RayScalingArgs, ray_scaling
-from fasa.errors import UsageError
-
-
-def _at_least_one(**values: int) -> None:
-    bad = {name: value for name, value in values.items() if value < 1}
-    if bad:
-        flags = ", ".join(f"--{name.replace('_', '-')}" for name in bad)
-        raise UsageError(f"{flags} must be >= 1, got {', '.join(map(str, bad.values()))}")
 
 
 @dataclass(frozen=True)
@@ -52,7 +45,7 @@ class TrainSpeedArgs:
     """Also write the JSON here (results/classes/train_speed.json holds the committed one)."""
 
     def __post_init__(self) -> None:
-        _at_least_one(batch_size=self.batch_size, steps=self.steps, rounds=self.rounds)
+        at_least_one(batch_size=self.batch_size, steps=self.steps, rounds=self.rounds)
 
 
 @dataclass(frozen=True)
@@ -71,7 +64,7 @@ class RenderCostArgs:
         from fasa.envs.maniskill import task_spec
 
         task_spec(self.task)
-        _at_least_one(image_size=self.image_size, steps=self.steps)
+        at_least_one(image_size=self.image_size, steps=self.steps)
 
 
 @dataclass(frozen=True)
@@ -87,7 +80,7 @@ class ResetCostArgs:
         from fasa.envs.maniskill import task_spec
 
         task_spec(self.task)
-        _at_least_one(repeats=self.repeats)
+        at_least_one(repeats=self.repeats)
 
 
 @dataclass(frozen=True)
@@ -102,12 +95,6 @@ class TimingCostsArgs:
         | Annotated[DenoiserLatencyArgs, tyro.conf.subcommand("denoiser-latency")]
         | Annotated[RayScalingArgs, tyro.conf.subcommand("ray-scaling")]
     ]
-
-
-def _machine() -> str:
-    from fasa.provenance import cpu_model, machine
-
-    return f"{machine()}, {cpu_model()}"
 
 
 def train_speed(args: TrainSpeedArgs) -> dict:
@@ -150,7 +137,7 @@ def train_speed(args: TrainSpeedArgs) -> dict:
             seconds[name].append((time.perf_counter() - start) / args.steps)
     unet = statistics.median(seconds["unet"])
     return {
-        "machine": _machine(),
+        "machine": machine_line(),
         # the machine is shared: its load says how much the figures may be slowed
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "task": args.task,
@@ -199,7 +186,7 @@ def render_cost(args: RenderCostArgs) -> dict:
         "rgb_step_ms": round(rgb, 2),
         "state_step_ms": round(state, 2),
         "ratio": round(rgb / state, 1),
-        "machine": _machine(),
+        "machine": machine_line(),
         "command": f"fasa timing-costs render --task {args.task} --image-size {args.image_size} --steps {args.steps}",
     }
 
@@ -226,7 +213,7 @@ def reset_cost(args: ResetCostArgs) -> dict:
         "plain_reset_s": statistics.median(plain),
         "reconfigure_reset_s": statistics.median(rebuilt),
         "ratio": statistics.median(rebuilt) / statistics.median(plain),
-        "machine": _machine(),
+        "machine": machine_line(),
         "command": f"fasa timing-costs reset --task {args.task} --repeats {args.repeats}",
     }
 

@@ -36,10 +36,10 @@ class DenoiserLatencyArgs:
     """Where the JSON goes (the committed one: legacy/results/classes/denoiser_latency.json)."""
 
     def __post_init__(self) -> None:
-        from fasa.bench.costs import _at_least_one
+        from fasa.bench.checks import at_least_one
         from fasa.paths import require_policy
 
-        _at_least_one(calls=self.calls, rounds=self.rounds)
+        at_least_one(calls=self.calls, rounds=self.rounds)
         require_policy(self.policy)
 
 
@@ -48,7 +48,7 @@ def denoiser_latency(args: DenoiserLatencyArgs) -> dict:
     U-Net's."""
     import torch
 
-    from fasa.bench.costs import _machine
+    from fasa.bench.checks import machine_line
     from fasa.policies.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
     torch.set_num_threads(1)
@@ -81,7 +81,7 @@ def denoiser_latency(args: DenoiserLatencyArgs) -> dict:
                 times[name].append((time.perf_counter() - start) / args.calls * 1e3)
     reference = statistics.median(times["unet (shipped)"])
     return {
-        "machine": _machine(),
+        "machine": machine_line(),
         # the machine is shared: its load says how much the figures may be slowed
         "load_average": [round(x, 2) for x in os.getloadavg()],
         "policy": str(args.policy),

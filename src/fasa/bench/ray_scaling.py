@@ -38,12 +38,12 @@ class RayScalingArgs:
     """Where the JSON goes (the committed one, on the first-recipe U-Net: legacy/results/ray/scaling.json)."""
 
     def __post_init__(self) -> None:
-        from fasa.bench.costs import _at_least_one
+        from fasa.bench.checks import at_least_one
         from fasa.envs.registry import check_task
         from fasa.paths import default_policy_dir
 
         object.__setattr__(self, "task", check_task(self.task))
-        _at_least_one(episodes=self.episodes)
+        at_least_one(episodes=self.episodes)
         object.__setattr__(self, "policy", self.policy or default_policy_dir(self.task))
         self.eval_args(WORKERS[-1])  # fasa eval's own checks (the policy, the sampler on it), before any run
 
@@ -104,7 +104,7 @@ def _run_eval(argv: list[str]) -> float:
 
 def ray_scaling(args: RayScalingArgs) -> dict:
     """The wall seconds of the runs on 1 and 2 CPUs, the first over the second, and the load average after."""
-    from fasa.bench.costs import _machine
+    from fasa.bench.checks import machine_line
 
     rows: dict = {}
     with tempfile.TemporaryDirectory(prefix="fasa-ray-scaling-") as folder:
@@ -113,7 +113,7 @@ def ray_scaling(args: RayScalingArgs) -> dict:
             rows[f"{workers}_cpu"] = {"wall_s": round(seconds, 1)}
     rows["ratio_1_over_2"] = round(rows["1_cpu"]["wall_s"] / rows["2_cpu"]["wall_s"], 2)
     rows["load_average_after"] = list(os.getloadavg())
-    rows["machine"] = _machine()
+    rows["machine"] = machine_line()
     rows["command"] = (
         f"fasa timing-costs ray-scaling --task {args.task} --policy {args.policy} --episodes {args.episodes}"
     )
