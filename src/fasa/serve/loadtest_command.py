@@ -47,7 +47,7 @@ class LoadtestArgs:
     """Requests per second per robot (a robot asks for a chunk every act_horizon control steps:
     20 Hz control / 8 = 2.5); 0 sends the next request as soon as the reply comes."""
     episodes: Path | None = None
-    """A recording (scripts/record_serve_episodes.py); default results/serve/episodes/PickCube-v1.npz."""
+    """A recording (`fasa loadtest-record`); default results/serve/episodes/PickCube-v1.npz."""
     api_key: str | None = None
     """Sent as `Authorization: Api-Key KEY`; default $FASA_API_KEY when set. With --serve the server asks for it
     (passed in its environment, not its command line)."""
