@@ -78,7 +78,8 @@ def simulate(
 
 
 def knee() -> dict[int, float]:
-    """Success rising with N to the baseline's, the shipped U-Net's shape (losses of 50, 30, 15, 4.5 points...)."""
+    """Success rising with N to the baseline's, the retired first-recipe U-Net's shape (losses of 50, 30, 15, 4.5
+    points...)."""
     return {1: 0.01, 2: 0.02, 3: 0.21, 4: 0.37, 5: 0.475, 6: 0.495, 7: 0.505} | {n: BASE for n in range(8, K)}
 
 
