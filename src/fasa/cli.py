@@ -32,6 +32,13 @@ from fasa.data.commands import DataArgs, data
 from fasa.errors import UsageError
 
 
+def _nested() -> dict[str, tuple[str, ...]]:
+    """The commands with subcommands of their own, and those names."""
+    from fasa.bench.costs import SUBCOMMANDS
+
+    return {"timing-costs": SUBCOMMANDS}
+
+
 def _commands() -> dict:
     from fasa.bench.costs import TimingCostsArgs, timing_costs
     from fasa.eval.calibrate import CalibrateArgs, calibrate
@@ -69,21 +76,30 @@ def _commands() -> dict:
     }
 
 
-def check_subcommand(argv: list[str], names: list[str]) -> None:
+def check_subcommand(argv: list[str], names: list[str], nested: dict[str, tuple[str, ...]] | None = None) -> None:
     """The first argument that is not an option must name a subcommand, whatever follows it: tyro would print
-    the top-level help and exit 0 for `fasa nosuch --help`, and a boxed message for `fasa nosuch`."""
-    given = next((a for a in argv if not a.startswith("-")), None)
+    the top-level help and exit 0 for `fasa nosuch --help`, and a boxed message for `fasa nosuch`. The same for
+    the next one after a command of ``nested`` (command -> its subcommands: `fasa timing-costs nosuch`)."""
+    words = [a for a in argv if not a.startswith("-")]
+    given = words[0] if words else None
     if given is None:
         if not any(a in ("-h", "--help") for a in argv):
             raise UsageError(f"a subcommand is needed: one of {', '.join(names)} (fasa --help lists them)")
     elif given not in names:
         raise UsageError(f"unknown subcommand {given!r}; the subcommands are {', '.join(names)}")
+    elif nested and given in nested:
+        inner = nested[given]
+        if len(words) < 2:
+            if not any(a in ("-h", "--help") for a in argv):
+                raise UsageError(f"fasa {given} needs one of {', '.join(inner)} (fasa {given} --help lists them)")
+        elif words[1] not in inner:
+            raise UsageError(f"fasa {given}: unknown subcommand {words[1]!r}; its subcommands are {', '.join(inner)}")
 
 
 def main(argv: list[str] | None = None) -> None:
     commands = _commands()
     try:
-        check_subcommand(sys.argv[1:] if argv is None else list(argv), list(commands))
+        check_subcommand(sys.argv[1:] if argv is None else list(argv), list(commands), _nested())
         args = tyro.extras.subcommand_cli_from_dict(
             {name: cls for name, (_, cls) in commands.items()}, args=argv, prog="fasa", description=__doc__
         )

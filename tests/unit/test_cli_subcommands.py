@@ -7,6 +7,7 @@ import sys
 
 import pytest
 
+from fasa.bench.costs import SUBCOMMANDS
 from fasa.cli import main
 
 
@@ -33,6 +34,26 @@ def test_no_subcommand_is_one_line_and_the_help_still_works():
         assert result.returncode == 0 and result.stdout.startswith("usage: fasa"), (argv, result.stderr)
     assert "{bench,calibrate," in _fasa("--help").stdout
     assert "{train-speed,render,reset,denoiser-latency,ray-scaling}" in _fasa("timing-costs", "--help").stdout
+    # the names the CLI checks before tyro are the ones tyro offers
+    assert "{" + ",".join(SUBCOMMANDS) + "}" in _fasa("timing-costs", "--help").stdout
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["timing-costs", "nosuch"], "fasa timing-costs: unknown subcommand 'nosuch'; its subcommands are train"),
+        (["timing-costs", "nosuch", "--help"], "fasa timing-costs: unknown subcommand 'nosuch'"),
+        (["timing-costs", "-h", "nosuch"], "fasa timing-costs: unknown subcommand 'nosuch'"),
+        (["timing-costs"], "fasa timing-costs needs one of train-speed, render, reset, denoiser-latency, ray-scaling"),
+    ],
+)
+def test_an_unknown_measurement_of_timing_costs_is_one_line_even_before_help(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith(f"fasa: error: {message}")
+    assert len(captured.err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize(

@@ -83,6 +83,10 @@ class ResetCostArgs:
         at_least_one(repeats=self.repeats)
 
 
+SUBCOMMANDS = ("train-speed", "render", "reset", "denoiser-latency", "ray-scaling")
+"""`fasa timing-costs`'s measurements, as TimingCostsArgs names them (the CLI checks a name before tyro sees it)."""
+
+
 @dataclass(frozen=True)
 class TimingCostsArgs:
     """Measure what the experiments pay: training speed per policy class, a camera frame's render cost, a rebuilt
