@@ -290,3 +290,15 @@ def test_a_probe_candidate_counts_the_calls_the_probe_makes(recorded):
     assert trace.steps == expected and len(expected) == 3
     assert expected != [8] * 3  # the probe chose, not the fixed K
     assert all(3 <= calls <= 8 + 2 for calls in expected)
+
+
+def test_the_default_candidates_are_every_static_n_below_k_and_fasa_plus(recorded):
+    from fasa.eval.calibrate import default_candidates
+
+    args = CalibrateArgs(policy=POLICY, demos=recorded, base_steps=16)
+    assert args.candidates == default_candidates(16)
+    assert [c for c in args.candidates if c.startswith("static-")] == [f"static-{n}" for n in range(1, 16)]
+    assert args.candidates[15:] == ("fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
+    assert default_candidates(4) == ("static-1", "static-2", "static-3", "fasa-plus", "fasa-plus[min=3]")
+    given = CalibrateArgs(policy=POLICY, demos=recorded, base_steps=16, candidates=("static-2",))
+    assert given.candidates == ("static-2",)

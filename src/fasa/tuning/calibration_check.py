@@ -27,8 +27,8 @@ LEGACY = "legacy/"
 """Where the first-recipe state U-Nets and everything that measured them went (legacy/README.md)."""
 CASES = [
     # (the calibration folder, the sweep with the static curve, policy, sampler, K). The DDIM U-Net ones are
-    # `fasa sweep experiments/calibrate.toml` runs (candidates up to 8); the three tasks' measured the first-recipe
-    # U-Nets, which they keep as cases under legacy/ (weights, calibrations and sweeps together).
+    # `fasa sweep experiments/calibrate.toml` runs; the first-recipe U-Nets' (candidates up to 8, calibrate's default
+    # then; now every N below K) are kept as cases under legacy/ (weights, calibrations and sweeps together).
     (
         f"{LEGACY}results/calibrate/PickCube-v1-ddim-16",
         f"{LEGACY}results/knee/PickCube-v1-ddim-16",

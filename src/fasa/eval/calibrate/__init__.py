@@ -38,11 +38,12 @@ from __future__ import annotations
 # a name aliased to itself is outside __all__ but was the single module's, and code still reaches it here
 from fasa.eval.calibrate.command import (
     CALIBRATION_FILE,
-    DEFAULT_CANDIDATES,
+    DEFAULT_ADAPTIVE,
     PLOT_FILE,
     CalibrateArgs,
     calibrate,
     check_candidates,
+    default_candidates,
 )
 from fasa.eval.calibrate.command import DEFAULT_DEMOS_ROOT as DEFAULT_DEMOS_ROOT
 from fasa.eval.calibrate.command import DEVIATION_NOTE as DEVIATION_NOTE
@@ -60,7 +61,7 @@ from fasa.eval.calibrate.report import format_table, plot_calibration
 
 __all__ = [
     "CALIBRATION_FILE",
-    "DEFAULT_CANDIDATES",
+    "DEFAULT_ADAPTIVE",
     "PLOT_FILE",
     "CalibrateArgs",
     "Measurement",
@@ -68,6 +69,7 @@ __all__ = [
     "calibrate",
     "candidate_table",
     "check_candidates",
+    "default_candidates",
     "format_table",
     "load_recorded",
     "measure",

@@ -21,7 +21,17 @@ from fasa.policies.formats import policy_format
 from fasa.policies.loading import resolve
 from fasa.runtime import policy_option
 
-DEFAULT_CANDIDATES = (*(f"static-{n}" for n in range(1, 9)), "fasa-plus", "fasa-plus[min=3]", "fasa-plus[min=4]")
+DEFAULT_ADAPTIVE = {"fasa-plus": 1, "fasa-plus[min=3]": 3, "fasa-plus[min=4]": 4}
+"""The adaptive candidates measured by default, with their floors (one is left out where its floor is not below K)."""
+
+
+def default_candidates(base_steps: int) -> tuple[str, ...]:
+    """Every static N below K (a strong policy's fastest kept N can lie anywhere up to K - 1, so a fixed grid could
+    leave the safe end out of reach), and fasa-plus with the floors below K."""
+    statics = tuple(f"static-{n}" for n in range(1, base_steps))
+    return statics + tuple(name for name, floor in DEFAULT_ADAPTIVE.items() if floor < base_steps)
+
+
 DEFAULT_DEMOS_ROOT = DEFAULT_ROOT  # the name calibrate exported before the store held it
 CALIBRATION_FILE = "calibration.json"
 PLOT_FILE = "calibration.png"
@@ -74,9 +84,10 @@ class CalibrateArgs:
     base_steps: int | None = None
     """K, the reference's steps; default as `fasa eval` (fasa.policies.loading's one rule): the policy's own K
     with its own sampler, else 100 for ddpm and 16 for the others."""
-    candidates: tuple[str, ...] = DEFAULT_CANDIDATES
+    candidates: tuple[str, ...] | None = None
     """Schedules to measure, named as `fasa eval --modes`: static-N, or an adaptive mode (fasa,
-    fasa-plus, fasa-plus[min=3], ...)."""
+    fasa-plus, fasa-plus[min=3], ...). Default every static N below K, and fasa-plus (plain and with floors 3 and 4,
+    where below K)."""
     episodes: int = 20
     """Recorded episodes to replay (the first ones; fewer when the folder holds fewer)."""
     tolerance: float = 0.5
@@ -124,6 +135,8 @@ class CalibrateArgs:
         from fasa.sampling.options import check_options
 
         check_options(self.engine, self.device)
+        if self.candidates is None:
+            object.__setattr__(self, "candidates", default_candidates(self.base_steps))
         check_candidates(self.candidates)
         # The files are checked here, so that a wrong path fails before torch and the policy load.
         folder = self.demos_dir
