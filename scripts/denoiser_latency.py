@@ -1,5 +1,6 @@
 """Moved to `fasa timing-costs denoiser-latency` (fasa.bench.denoiser_latency); this wrapper forwards its options
-there, so the command that made the committed results still runs.
+there, so the command that made the committed results still runs. Unlike the old script, it writes its JSON
+by default (results/classes/denoiser_latency.json; --out to put it elsewhere).
 
     .venv/bin/python scripts/denoiser_latency.py [OPTIONS]  ==  fasa timing-costs denoiser-latency [OPTIONS]
 """

@@ -1,2 +1,3 @@
 #!/usr/bin/env bash
-cd "$(dirname "$0")/.." && exec "${FASA:-.venv/bin/fasa}" timing-costs ray-scaling "$@"  # moved to fasa.bench.ray_scaling
+# moved to `fasa timing-costs ray-scaling` (fasa.bench.ray_scaling); OUT (the old results folder) still sets the file
+cd "$(dirname "$0")/.." && exec "${FASA:-.venv/bin/fasa}" timing-costs ray-scaling ${OUT:+--out "$OUT/scaling.json"} "$@"

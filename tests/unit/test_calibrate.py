@@ -269,7 +269,8 @@ def test_a_flow_policy_calibrates_with_euler_at_its_own_k(recorded, tmp_path):
 
 @pytest.mark.slow
 def test_a_probe_candidate_counts_the_calls_the_probe_makes(recorded):
-    """The probe's replay is the runtime's: its chunk and its calls for each request's noise, in [min, K]."""
+    """The probe's replay is the runtime's: its chunk and its calls for each request's noise (the probe's two
+    evaluations beside a count in [min, K])."""
     import torch
 
     from fasa.eval.calibrate.measure import load_recorded, measure
@@ -302,3 +303,8 @@ def test_the_default_candidates_are_every_static_n_below_k_and_fasa_plus(recorde
     assert default_candidates(4) == ("static-1", "static-2", "static-3", "fasa-plus", "fasa-plus[min=3]")
     given = CalibrateArgs(policy=POLICY, demos=recorded, base_steps=16, candidates=("static-2",))
     assert given.candidates == ("static-2",)
+    # above 32 steps, every N to 32 and then the eighths of K: a DDPM K = 100 replay stays affordable
+    ddpm = [int(c.removeprefix("static-")) for c in default_candidates(100) if c.startswith("static-")]
+    assert ddpm == [*range(1, 33), 38, 50, 62, 75, 88]
+    with pytest.raises(UsageError, match="K = 1 leaves no fewer steps"):
+        CalibrateArgs(policy=POLICY, demos=recorded, base_steps=1)

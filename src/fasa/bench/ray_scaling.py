@@ -87,7 +87,8 @@ class RayScalingArgs:
 
 
 def _run_eval(argv: list[str]) -> float:
-    """Seconds ``python -m fasa ARGV`` took; a run that fails is a one-line UsageError ending in its stderr."""
+    """Seconds ``python -m fasa ARGV`` took; a run that fails is one line ending in its stderr (a UsageError where
+    the child refused its arguments, a RuntimeError where it failed while running)."""
     env = dict(os.environ)
     # a cluster named by $RAY_ADDRESS would have its own CPUs: the figure is this machine's local instance
     env.pop("RAY_ADDRESS", None)
@@ -98,7 +99,9 @@ def _run_eval(argv: list[str]) -> float:
     seconds = time.perf_counter() - start
     if result.returncode != 0:
         last = next((line for line in reversed(result.stderr.splitlines()) if line.strip()), "no output")
-        raise UsageError(f"`fasa {' '.join(argv)}` exited {result.returncode}: {last.strip()}")
+        # exit 2 is the child's own one-line usage error; anything else failed while it ran
+        error = UsageError if result.returncode == 2 else RuntimeError
+        raise error(f"`fasa {' '.join(argv)}` exited {result.returncode}: {last.strip()}")
     return seconds
 
 

@@ -220,12 +220,13 @@ def table(result: dict) -> str:
             if c["pairs"]
         )
         check = "monotone" if r["monotone"] else "**not monotone**"
+        unseen = ""
         if r.get("validation"):
-            check += f". On unseen seeds {r['validation']['seeds'][0]}-{r['validation']['seeds'][1]}: {_checked(r)}"
+            unseen = f" On unseen seeds {r['validation']['seeds'][0]}-{r['validation']['seeds'][1]}: {_checked(r)}."
         lines.append(
             f"- **{_label(r)}, {r['sampler']}-{r['base_steps']}**, seeds {r['seeds'][0]}-{r['seeds'][1]}, "
-            f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of statics. "
-            f"`{r['command']}`"
+            f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of "
+            f"statics.{unseen} `{r['command']}`"
         )
     ratio, all_modes = result["mean_episodes_ratio"], result["mean_episodes_ratio_all_modes"]
     agreement = ", ".join(f"{n} {k}" for k, n in result["agreement"].items() if n)

@@ -25,11 +25,19 @@ DEFAULT_ADAPTIVE = {"fasa-plus": 1, "fasa-plus[min=3]": 3, "fasa-plus[min=4]": 4
 """The adaptive candidates measured by default, with their floors (one is left out where its floor is not below K)."""
 
 
+EVERY_N_UP_TO = 32
+"""The default candidates hold every static N up to this (and below K); above it, the eighths of K."""
+
+
 def default_candidates(base_steps: int) -> tuple[str, ...]:
-    """Every static N below K (a strong policy's fastest kept N can lie anywhere up to K - 1, so a fixed grid could
-    leave the safe end out of reach), and fasa-plus with the floors below K."""
-    statics = tuple(f"static-{n}" for n in range(1, base_steps))
-    return statics + tuple(name for name, floor in DEFAULT_ADAPTIVE.items() if floor < base_steps)
+    """Every static N below K up to EVERY_N_UP_TO (a strong policy's fastest kept N can lie anywhere up to K - 1, so
+    a fixed grid could leave the safe end out of reach), above it N = K/8, 2K/8, ..., 7K/8 (the replay's cost grows
+    with the sum of the candidates' N: a DDPM K = 100 stays a few times K = 16's), and fasa-plus with the floors
+    below K."""
+    statics = set(range(1, min(base_steps, EVERY_N_UP_TO + 1)))
+    statics |= {round(base_steps * i / 8) for i in range(1, 8) if base_steps > EVERY_N_UP_TO}
+    names = tuple(f"static-{n}" for n in sorted(statics) if 0 < n < base_steps)
+    return names + tuple(name for name, floor in DEFAULT_ADAPTIVE.items() if floor < base_steps)
 
 
 DEFAULT_DEMOS_ROOT = DEFAULT_ROOT  # the name calibrate exported before the store held it
@@ -86,8 +94,8 @@ class CalibrateArgs:
     with its own sampler, else 100 for ddpm and 16 for the others."""
     candidates: tuple[str, ...] | None = None
     """Schedules to measure, named as `fasa eval --modes`: static-N, or an adaptive mode (fasa,
-    fasa-plus, fasa-plus[min=3], ...). Default every static N below K, and fasa-plus (plain and with floors 3 and 4,
-    where below K)."""
+    fasa-plus, fasa-plus[min=3], ...). Default every static N below K (above 32: the eighths of K), and fasa-plus
+    (plain and with floors 3 and 4, where below K)."""
     episodes: int = 20
     """Recorded episodes to replay (the first ones; fewer when the folder holds fewer)."""
     tolerance: float = 0.5
@@ -136,6 +144,8 @@ class CalibrateArgs:
 
         check_options(self.engine, self.device)
         if self.candidates is None:
+            if self.base_steps < 2:
+                raise UsageError(f"--base-steps {self.base_steps}: K = 1 leaves no fewer steps to calibrate")
             object.__setattr__(self, "candidates", default_candidates(self.base_steps))
         check_candidates(self.candidates)
         # The files are checked here, so that a wrong path fails before torch and the policy load.
