@@ -320,6 +320,27 @@ def test_the_knee_table_names_the_fastest_schedules_that_keep_success(tmp_path):
     plot_knee(summary, tmp_path / "zero.png")
 
 
+def test_each_adaptive_mode_also_meets_the_static_schedule_just_above_its_budget(tmp_path):
+    from fasa.eval.summary import summarize
+    from fasa.reporting.tables import knee_table
+
+    summary, lines = _knee_run(tmp_path)
+    # no static above fasa-plus[min=3]'s 4.5 steps yet: the columns say so
+    row = next(r for r in knee_table(summary, lines).splitlines() if r.startswith("| fasa-plus[min=3] |"))
+    assert row.endswith("| - | - | - | - |")
+    extra = []
+    for x in (x for x in lines if x["mode"] == "baseline"):
+        i = x["episode"]
+        success = x["success"] and i % 5 != 0  # fails 6 of the adaptive mode's 30 successes
+        extra.append({**x, "mode": "static-6", "success": success, "steps": [6, 6], "static_steps": 6})
+    run = {**{k: summary[k] for k in ("task", "policy", "sampler", "base_steps", "episodes", "seed")}}
+    run["modes"] = [*summary["modes"], "static-6"]
+    summary = summarize(lines + extra, run)
+    row = next(r for r in knee_table(summary, lines + extra).splitlines() if r.startswith("| fasa-plus[min=3] |"))
+    # paired against static-6, which spends more: +15 points (6 of 40 episodes)
+    assert "| static-6 | 60.0 | +15.0 (" in row and row.endswith("| beats it |")
+
+
 def test_no_schedule_that_keeps_success_is_said(tmp_path):
     from fasa.reporting.knee import fastest_kept
     from fasa.reporting.tables import knee_table

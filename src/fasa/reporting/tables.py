@@ -243,20 +243,34 @@ def knee_table(summary: dict, lines: list[dict], folder: str | None = None) -> s
         lo, hi = d["ci95"]
         verdict = {"beats": "beats it", "loses": "loses to it", "ties": "no resolvable difference"}[outcome(d)]
         curve = static_curve_at(summary, statics, steps)
+        above = [s for s in statics if schedule_steps(summary, s) >= steps]
+        if above:
+            # the fewest-steps static that spends at least as much: this comparison leans the static's way
+            upper = min(above, key=lambda s: schedule_steps(summary, s))
+            u = paired_between(lines, mode, upper)
+            verdict_up = {"beats": "beats it", "loses": "loses to it", "ties": "no resolvable difference"}[outcome(u)]
+            upward = (
+                f"{upper} | {pct(summary['modes'][upper]['success_rate'])} | {100 * u['mean']:+.1f} "
+                f"({100 * u['ci95'][0]:+.1f}, {100 * u['ci95'][1]:+.1f}) | {verdict_up} |"
+            )
+        else:
+            upward = "- | - | - | - |"
         rows.append(
             f"| {mode} | {steps:.2f} | {pct(summary['modes'][mode]['success_rate'])} | {static} | "
             f"{pct(summary['modes'][static]['success_rate'])} | {100 * d['mean']:+.1f} ({100 * lo:+.1f}, "
-            f"{100 * hi:+.1f}) | {verdict} | {'-' if curve is None else pct(curve)} |"
+            f"{100 * hi:+.1f}) | {verdict} | {'-' if curve is None else pct(curve)} | {upward}"
         )
     if rows:
         out += [
             "",
             "Each adaptive mode against the static schedule with the most steps that is still no more than its mean "
-            "(the adaptive mode spends at least as much, so this comparison leans its way), and the static curve "
-            "interpolated linearly to the adaptive mode's own mean steps (a reference, not a paired figure):\n",
-            "| adaptive mode | mean steps | success % | static | success % | paired Δ (95 % CI) | verdict "
-            "| static curve at its mean steps, % |",
-            "|---|---|---|---|---|---|---|---|",
+            "(the adaptive mode spends at least as much, so this comparison leans its way), the static curve "
+            "interpolated linearly to the adaptive mode's own mean steps (a reference, not a paired figure), and the "
+            "static schedule with the fewest steps that is at least its mean (the static spends at least as much: "
+            "a win there is a win at no more denoiser calls):\n",
+            "| adaptive mode | mean steps | success % | static below | success % | paired Δ (95 % CI) | verdict "
+            "| static curve at its mean steps, % | static above | success % | paired Δ (95 % CI) | verdict |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
             *rows,
         ]
     return "\n".join(out) + "\n"
