@@ -11,10 +11,11 @@ from fasa.eval.calibrate.measure import Measurement
 from fasa.modes import is_adaptive
 
 BOOTSTRAP_RESAMPLES = 2000
-SAFE_TOLERANCE = 0.2
+SAFE_TOLERANCE = 0.1
 """The safe end's tolerance on the upper 95 % end of mean deviation / noise_spread: the largest whose
 answer was never faster than the simulator's fastest kept N on the fit split of
-results/calibrate/validation.json."""
+results/calibrate/validation.json (``mean_upper95``'s ``tolerance_chosen_on_fit``; a results test holds the two
+together, so a new fit case that tightens it fails until this follows)."""
 
 
 def _quantiles(values: np.ndarray) -> dict[str, float]:
