@@ -307,6 +307,7 @@ def table() -> str:
             ]
             lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
     lines += retrain_table()
+    lines += class_retrain_table()
     return "\n".join(lines) + "\n"
 
 
@@ -393,6 +394,58 @@ def retrain_table() -> list[str]:
         "| retrained, DDIM 16 | retrained - first recipe, DDIM 16 (paired) "
         "| train wall min (manifest; the CPU was shared) | shipped as |",
         "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+
+
+CLASS_RETRAINS = {
+    ("PickCube-v1", "dit"): "dpm-5",
+    ("PushCube-v1", "dit"): "dpm-5",
+    ("StackCube-v1", "dit"): "dpm-5",
+    ("PickCube-v1", "flow"): "euler-10",
+    ("PushCube-v1", "flow"): "euler-10",
+}
+"""The DiT and flow policies #23 retrains (experiments/retrain-classes.toml), each at its class's own sampler and K."""
+
+
+def class_retrain_table() -> list[str]:
+    """The DiT and flow policies retrained with the default recipe, staged in checkpoints/retrain/TASK-CLASS, each
+    beside its target and the shipped first-recipe policy of the same task and class on the same seeds (paired)."""
+    rows = []
+    for (task, policy_class), setting in CLASS_RETRAINS.items():
+        name = f"{task}-{policy_class}"
+        own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
+        if not own.exists():
+            continue
+        base = json.loads(own.read_text())["modes"]["baseline"]
+        target = RETRAIN_TARGETS[task]
+        met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
+        shipped = Path("results/baseline") / f"{name}-{setting}"
+        versus = (
+            paired_difference(own.parent / "episodes.jsonl", shipped / "episodes.jsonl")
+            if (shipped / "episodes.jsonl").exists()
+            else "-"
+        )
+        manifest = Path("checkpoints/retrain") / name / "manifest.json"
+        minutes = json.loads(manifest.read_text()).get("train_wall_time_min", "-") if manifest.exists() else "-"
+        rows.append(
+            f"| {task} | {policy_class} | {setting} | {_success(own)} | {target:.0%}: {met} | "
+            f"{_success(shipped / 'summary.json') if shipped.exists() else '-'} | {versus} | {minutes} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        "## The DiT and flow policies retrained with the default recipe",
+        "",
+        "`fasa sweep experiments/retrain-classes.toml`: `fasa train --policy-class dit|flow` (the default recipe) on "
+        "the same 100 demonstrations per task, staged by `fasa ship` in `checkpoints/retrain/TASK-CLASS` and measured "
+        f"at the class's own sampler and K on seeds from {SEED}, paired by seed with the shipped first-recipe policy's "
+        "baseline on the same seeds (points, 95 % interval).",
+        "",
+        "| task | class | sampler-K | retrained | target | shipped (first recipe) | retrained - shipped (paired) "
+        "| train wall min (manifest; the CPU was shared) |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
