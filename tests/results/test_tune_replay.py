@@ -12,7 +12,14 @@ from pathlib import Path
 import pytest
 
 from fasa.reporting.pages import markers
-from fasa.reporting.tune_checks import REPLAY_BLOCK, SIMULATION_BLOCK, replay_table, simulation_table
+from fasa.reporting.tune_checks import (
+    REPLAY_BLOCK,
+    SIMULATION_BLOCK,
+    VALIDATION_BLOCK,
+    replay_table,
+    simulation_table,
+    validation_table,
+)
 from fasa.tuning.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
 from fasa.tuning.sequential import ALPHA, alpha_split
 
@@ -63,12 +70,16 @@ def test_a_committed_tune_run_replays_through_the_present_search_on_its_own_epis
 
 @pytest.mark.parametrize(
     ("name", "block", "make"),
-    [("simulation.json", SIMULATION_BLOCK, simulation_table), ("replay.json", REPLAY_BLOCK, replay_table)],
+    [
+        ("tune/simulation.json", SIMULATION_BLOCK, simulation_table),
+        ("tune/replay.json", REPLAY_BLOCK, replay_table),
+        ("calibrate/validation.json", VALIDATION_BLOCK, validation_table),
+    ],
 )
 def test_the_results_readme_blocks_are_generated_from_the_committed_files(name, block, make):
     begin, end = markers(block)
     readme = (ROOT / "results/tune/README.md").read_text()
-    data = json.loads((ROOT / "results/tune" / name).read_text())
+    data = json.loads((ROOT / "results" / name).read_text())
     assert readme.split(begin)[1].split(end)[0].strip() == make(data).strip()
 
 

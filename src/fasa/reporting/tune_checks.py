@@ -1,6 +1,7 @@
 """The tables that check `fasa tune`'s search, for results/tune/README.md: its error rate and cost on simulated
-problems with a known answer (results/tune/simulation.json) and the committed sweeps and tune runs replayed
-through it (results/tune/replay.json). Each fills its own generated block of the page.
+problems with a known answer (results/tune/simulation.json), the committed sweeps and tune runs replayed
+through it (results/tune/replay.json), and `fasa calibrate` held against the committed static curves
+(results/calibrate/validation.json). Each fills its own generated block of the page.
 
     python -m fasa.reporting.tune_checks --readme results/tune/README.md
 """
@@ -13,8 +14,12 @@ from pathlib import Path
 
 SIMULATION = Path("results/tune/simulation.json")
 REPLAY = Path("results/tune/replay.json")
+VALIDATION = Path("results/calibrate/validation.json")
 SIMULATION_BLOCK = "tune-simulation"
 REPLAY_BLOCK = "tune-replay"
+VALIDATION_BLOCK = "calibrate-validation"
+SAFE_END_STATISTIC = "mean_upper95"
+"""The statistic calibrate's safe end uses (fasa.eval.calibrate.safe_end), whose rows the table shows."""
 
 
 def simulation_table(sim: dict) -> str:
@@ -85,18 +90,64 @@ def replay_table(replay: dict) -> str:
     return "\n".join(lines)
 
 
+def _case(row: dict) -> str:
+    """ "PickCube-v1 U-Net ddim-16 (retrained)" from a validation row."""
+    task, rest = row["case"].split("-v1-", 1)
+    parts = rest.split("-")
+    kind = {"dit": "DiT", "flow": "flow"}.get(parts[0], "U-Net")
+    setting = "-".join(parts[1:] if kind != "U-Net" else parts)
+    retired = " (first recipe)" if row["policy"].startswith("legacy/") else ""
+    return f"{task}-v1 {kind} {setting}{retired}"
+
+
+def validation_table(validation: dict) -> str:
+    """Calibrate's safe end beside the simulator's fastest kept N on every case, then each statistic's totals."""
+    stat = validation["statistics"][SAFE_END_STATISTIC]
+    lines = [
+        f"The safe end's statistic, {stat['what']}, at the tolerance chosen on the fit split: "
+        f"{stat['tolerance_chosen_on_fit']:g} x noise_spread (calibrate's `SAFE_TOLERANCE`).",
+        "",
+        "| case | split | simulator's N | calibrate's safe end | safe | within 2x |",
+        "|---|---|---|---|---|---|",
+    ]
+    yes = {True: "yes", False: "**no**", None: "-"}
+    for row in stat["rows"]:
+        kept = row["simulator_fastest_kept_N"]
+        simulator = str(kept) if kept is not None else f"> {row['simulator_largest_tested_N']}"
+        lines.append(
+            f"| {_case(row)} | {row['split']} | {simulator} | {row['calibrate_N']} | {yes[row['safe']]} "
+            f"| {yes[row['within_2x']]} |"
+        )
+    lines += ["", "| statistic | tolerance (fit) | fit safe | held-out safe | held-out within 2x |"]
+    lines.append("|---|---|---|---|---|")
+    for name, s in validation["statistics"].items():
+        lines.append(
+            f"| {name} | {s['tolerance_chosen_on_fit']:g} | {s['fit_safe']}/{s['fit_cases']} | "
+            f"{s['held_out_safe']}/{s['held_out_cases']} | {s['held_out_within_2x']}/{s['held_out_judged_for_2x']} |"
+        )
+    fast = validation["fast_end_mean_0.5"]
+    lines += [
+        "",
+        f"Calibrate's old answer, {fast['what']}, is safe on {fast['safe']} of {fast['cases']} cases. "
+        f"Target met: {'yes' if validation['target_met'] else 'no'}. {validation['conclusion']}. "
+        f"`{validation['command']}`",
+    ]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--readme", type=Path, default=Path("results/tune/README.md"))
     args = parser.parse_args(argv)
     from fasa.reporting.pages import check_block, write_block
 
-    for block in (SIMULATION_BLOCK, REPLAY_BLOCK):
+    for block in (SIMULATION_BLOCK, REPLAY_BLOCK, VALIDATION_BLOCK):
         check_block(args.readme, block)
-    sim, replay = (json.loads(p.read_text()) for p in (SIMULATION, REPLAY))
+    sim, replay, validation = (json.loads(p.read_text()) for p in (SIMULATION, REPLAY, VALIDATION))
     write_block(args.readme, simulation_table(sim), args.readme.parent, block=SIMULATION_BLOCK)
     write_block(args.readme, replay_table(replay), args.readme.parent, block=REPLAY_BLOCK)
-    print(simulation_table(sim) + "\n\n" + replay_table(replay))
+    write_block(args.readme, validation_table(validation), args.readme.parent, block=VALIDATION_BLOCK)
+    print(simulation_table(sim) + "\n\n" + replay_table(replay) + "\n\n" + validation_table(validation))
 
 
 if __name__ == "__main__":
