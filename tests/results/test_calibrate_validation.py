@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_the_safe_tolerance_is_the_one_the_validation_chose_on_the_fit_split():
     validation = json.loads((ROOT / "results" / "calibrate" / "validation.json").read_text())
     chosen = validation["statistics"]["mean_upper95"]["tolerance_chosen_on_fit"]
-    assert SAFE_TOLERANCE == chosen, (
+    assert chosen == SAFE_TOLERANCE, (
         f"SAFE_TOLERANCE is {SAFE_TOLERANCE}, the validation chose {chosen}: "
         "set fasa.eval.calibrate.recommend.SAFE_TOLERANCE to it and re-run the calibrations"
     )
