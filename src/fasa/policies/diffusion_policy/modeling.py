@@ -370,31 +370,8 @@ class DiffusionPolicy(nn.Module):
         parts["loss"] = parts.get("denoise", 0.0) + privileged_weight * auxiliary
         return parts
 
-    @classmethod
-    def completing(
-        cls,
-        state_policy: DiffusionPolicy,
-        state_completion: list[int],
-        image_size: int,
-        vision_feature_dim: int,
-        obs_mean: np.ndarray,
-        obs_std: np.ndarray,
-        encoder_keypoints: int = 0,
-        derived_map: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> DiffusionPolicy:
-        """A visuomotor policy on ``state_policy``'s frozen denoiser, its camera filling the state dims the camera's
-        observation lacks: see :func:`fasa.policies.diffusion_policy.completing.completing_policy`."""
-        return completing_policy(
-            cls,
-            state_policy,
-            state_completion,
-            image_size,
-            vision_feature_dim,
-            obs_mean,
-            obs_std,
-            encoder_keypoints=encoder_keypoints,
-            derived_map=derived_map,
-        )
+    # a visuomotor policy on a state policy's frozen denoiser (its first argument is the class, as here)
+    completing = classmethod(completing_policy)
 
     def estimation_targets(self, full_states: np.ndarray) -> np.ndarray:
         """A state-completing policy's head targets from flat simulator states (N, len(state_completion))."""
