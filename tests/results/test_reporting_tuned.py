@@ -89,3 +89,14 @@ def test_every_row_names_the_engine_its_run_json_records_under_either_name(resul
         assert r["engine"] == run.get("engine", run.get("unet"))
         named.append(r["engine"])
     assert all(named)  # every committed tune run names its engine (the older ones as "unet")
+
+
+def test_the_ratio_is_also_given_per_sweep_length_and_the_groups_cover_every_compared_run(result):
+    """A 50-pair sweep cannot confirm a 5-point margin, so the ratio against it is reported apart from the rest."""
+    groups = result["by_sweep_pairs"]
+    compared = [r for r in result["rows"] if r.get("sweep_pairs")]
+    assert sorted(groups, key=int) == sorted({str(r["sweep_pairs"]) for r in compared}, key=int)
+    for n, mean in groups.items():
+        ratios = [r["episodes_ratio"] for r in compared if r["sweep_pairs"] == int(n)]
+        assert mean == pytest.approx(sum(ratios) / len(ratios))
+    assert "pairs per mode" in table(result)
