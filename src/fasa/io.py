@@ -9,15 +9,20 @@ from pathlib import Path
 from fasa.errors import UsageError
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write to a temporary file first, so a kill never leaves a half-written file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w") as file:
-        file.write(json.dumps(data, indent=2) + "\n")
+        file.write(text)
         file.flush()
         os.fsync(file.fileno())
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_json_object(path: Path) -> dict:

@@ -212,6 +212,7 @@ def ship(args: ShipArgs) -> Path:
         f"--sampler {sampler} --base-steps {steps}{cap} --policy {target} --out {eval_out}"
     ) + (f"  (TASK: each of {', '.join(tasks)})" if tasks else "")
     train_args = read_json_object(run / "args.json")
+    loss_log = _keep_training_log(run, Path(args.results) / f"{name}-train")
     demo_meta = training.get("demo_meta", {})
     planning = demo_meta.get("planning", demo_meta)  # an rgb set keeps its state set's planning record
     if tasks:
@@ -277,6 +278,7 @@ def ship(args: ShipArgs) -> Path:
         "train_wall_time_min": round(training.get("train_seconds", 0) / 60, 1),
         "train_machine": "2-core x86-64 CPU, no GPU",
         "weights_bytes": size,
+        "training_log": loss_log,
         "baseline": baseline,
     }
     write_json_atomic(target / MANIFEST_FILE, manifest)
@@ -284,6 +286,21 @@ def ship(args: ShipArgs) -> Path:
     rate = 100 * baseline["success_once"]
     print(f"shipped {target}: baseline success {rate:.1f}% over {args.episodes} episodes{scope}")
     return target
+
+
+TRAINING_FILES = ("args.json", "train_log.jsonl")
+"""What a run folder keeps of its training (the rest, optimizer state and exports, stays in runs/)."""
+
+
+def _keep_training_log(run: Path, folder: Path) -> str | None:
+    """Copy the run's arguments and loss log beside the baseline's results, so the loss curve ships too."""
+    if not (run / "train_log.jsonl").is_file():
+        return None  # a run made before fasa train wrote one
+    folder.mkdir(parents=True, exist_ok=True)
+    for file in TRAINING_FILES:
+        if (run / file).is_file():
+            shutil.copyfile(run / file, folder / file)
+    return str(folder / "train_log.jsonl")
 
 
 def _suite_demos_per_task(demo_meta: dict) -> int:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,6 +137,11 @@ def test_ship_writes_manifest_with_baseline_success(tiny_policy, tmp_path):
     assert manifest["iterations"] == 4 and manifest["demonstrations"] == 2
     assert "fasa train --task PickCube-v1" in manifest["commands"]["train"]
     assert DiffusionPolicy.load(target).config.obs_dim == 42
+    # the loss curve ships beside the baseline: the run's own log, line for line
+    log = Path(manifest["training_log"])
+    assert log.parent == tmp_path / "results" / f"{target.name}-train"
+    assert log.read_text() == (tiny_policy.parent / "train_log.jsonl").read_text()  # (4 iterations log no line)
+    assert json.loads((log.parent / "args.json").read_text())["iterations"] == 4
 
 
 # -- visuomotor: the camera rendered on the CPU (lavapipe), an RGB policy in the loop -----------

@@ -138,6 +138,35 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(demos, tmp_
     assert not differ, f"{len(differ)} of {len(expected)} tensors differ, e.g. {differ[:3]}"
 
 
+def test_a_run_killed_between_state_saves_logs_each_step_once(demos, tmp_path, monkeypatch):
+    """Steps logged after the last state save are trained again on resume; the log keeps one line per step."""
+    from fasa.policies.diffusion_policy import training
+
+    monkeypatch.setattr(training, "LOG_EVERY", 1)
+    run = tmp_path / "run"
+    settings = {"checkpoint_every": 4}
+    assert train(tiny(demos, run, **settings), stop_after=5) is None  # state saved at 4 and at the stop (5)
+    log = run / "train_log.jsonl"
+    # as a kill after step 6's line but before a save: the log ran ahead of the state
+    log.write_text(log.read_text() + json.dumps({"step": 6, "loss": 9.0}) + "\n")
+    train(tiny(demos, run, **settings))
+    steps = [json.loads(line)["step"] for line in log.read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    assert json.loads(log.read_text().splitlines()[-1])["loss"] != 9.0  # step 6 as trained, not the stale line
+
+
+def test_keep_log_until_drops_only_the_lines_after_the_step(tmp_path):
+    from fasa.policies.diffusion_policy.training import keep_log_until
+
+    log = tmp_path / "train_log.jsonl"
+    log.write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (50, 100, 150, 200)))
+    keep_log_until(log, 100)
+    assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [50, 100]
+    keep_log_until(log, 0)  # a fresh start: nothing survives
+    assert log.read_text() == ""
+    keep_log_until(tmp_path / "absent.jsonl", 0)  # no log yet: nothing to do
+
+
 @pytest.mark.slow
 def test_every_variant_trains_and_exports(demos, tmp_path):
     state = DiffusionPolicy.load(train(tiny(demos, tmp_path / "state", iterations=2)))

@@ -19,6 +19,7 @@ import torch
 from fasa.data.demos import demo_dir, load_demos, load_privileged_states, load_rgb_demos
 from fasa.data.windows import WindowBatches
 from fasa.errors import UsageError
+from fasa.io import write_text_atomic
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.completion import find_derived_dims, match_state_dims
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
@@ -261,6 +262,17 @@ def load_training_state(
     return int(metadata["step"]), json.loads(metadata.get("meta", "{}"))
 
 
+def keep_log_until(log: Path, step: int) -> None:
+    """Drop the loss log's lines after ``step``: a run killed between two state saves logged steps it will train
+    again (from its last state, or from 0 when it saved none), and the log must read as one run."""
+    if not log.exists():
+        return
+    lines = log.read_text().splitlines(keepends=True)
+    kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= step]
+    if len(kept) != len(lines):
+        write_text_atomic(log, "".join(kept))
+
+
 def optimize(
     model: DiffusionPolicy, batches: WindowBatches, args: TrainArgs, state_path: Path, stop_after: int | None = None
 ) -> tuple[EMA, float]:
@@ -281,6 +293,7 @@ def optimize(
         print(f"resuming {run} at step {step}/{args.iterations}")
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, args.warmup, args.iterations, last_epoch=step - 1)
     write_json_atomic(run / "args.json", args.to_json())
+    keep_log_until(run / "train_log.jsonl", step)
     denoise = model.config.state_completion is None  # a completing policy's denoiser is frozen
     last = args.iterations if stop_after is None else min(stop_after, args.iterations)
 
