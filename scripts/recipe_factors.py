@@ -409,7 +409,8 @@ CLASS_RETRAINS = {
 
 
 def class_retrain_table() -> list[str]:
-    """The DiT and flow policies retrained with the default recipe, staged in checkpoints/retrain/TASK-CLASS, each
+    """The DiT and flow policies retrained with the default recipe (staged in checkpoints/retrain/TASK-CLASS, or
+    promoted to checkpoints/TASK-CLASS), each
     beside its target and the shipped first-recipe policy of the same task and class on the same seeds (paired)."""
     rows = []
     for (task, policy_class), setting in CLASS_RETRAINS.items():
@@ -420,17 +421,22 @@ def class_retrain_table() -> list[str]:
         base = json.loads(own.read_text())["modes"]["baseline"]
         target = RETRAIN_TARGETS[task]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
-        shipped = Path("results/baseline") / f"{name}-{setting}"
+        # the first-recipe policy's baseline: under legacy/ once the retrained one replaced it
+        first = Path("legacy/results/baseline") / f"{name}-{setting}"
+        first = first if first.exists() else Path("results/baseline") / f"{name}-{setting}"
         versus = (
-            paired_difference(own.parent / "episodes.jsonl", shipped / "episodes.jsonl")
-            if (shipped / "episodes.jsonl").exists()
+            paired_difference(own.parent / "episodes.jsonl", first / "episodes.jsonl")
+            if (first / "episodes.jsonl").exists()
             else "-"
         )
-        manifest = Path("checkpoints/retrain") / name / "manifest.json"
+        shipped = Path("checkpoints") / name / "manifest.json"
+        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
+        manifest = shipped if promoted else Path("checkpoints/retrain") / name / "manifest.json"
         minutes = json.loads(manifest.read_text()).get("train_wall_time_min", "-") if manifest.exists() else "-"
         rows.append(
             f"| {task} | {policy_class} | {setting} | {_success(own)} | {target:.0%}: {met} | "
-            f"{_success(shipped / 'summary.json') if shipped.exists() else '-'} | {versus} | {minutes} |"
+            f"{_success(first / 'summary.json') if first.exists() else '-'} | {versus} | {minutes} | "
+            f"{f'`checkpoints/{name}`' if promoted else 'staged'} |"
         )
     if not rows:
         return []
@@ -440,12 +446,13 @@ def class_retrain_table() -> list[str]:
         "",
         "`fasa sweep experiments/retrain-classes.toml`: `fasa train --policy-class dit|flow` (the default recipe) on "
         "the same 100 demonstrations per task, staged by `fasa ship` in `checkpoints/retrain/TASK-CLASS` and measured "
-        f"at the class's own sampler and K on seeds from {SEED}, paired by seed with the shipped first-recipe policy's "
-        "baseline on the same seeds (points, 95 % interval).",
+        f"at the class's own sampler and K on seeds from {SEED}, paired by seed with the first-recipe policy's "
+        "baseline on the same seeds (points, 95 % interval). A retrained one that beats it is promoted to "
+        "`checkpoints/TASK-CLASS`, and the first-recipe one with every result that measured it moves to `legacy/`.",
         "",
-        "| task | class | sampler-K | retrained | target | shipped (first recipe) | retrained - shipped (paired) "
-        "| train wall min (manifest; the CPU was shared) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| task | class | sampler-K | retrained | target | first recipe | retrained - first recipe (paired) "
+        "| train wall min (manifest; the CPU was shared) | shipped as |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 

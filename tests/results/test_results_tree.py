@@ -181,20 +181,21 @@ def test_manifest_quotes_its_baseline_summary(manifest_path):
         assert summary["task"] == task
 
 
-def _episodes(folder: str, mode: str) -> dict[int, tuple]:
+def _episodes(folder: str, mode: str, root: Path = ROOT) -> dict[int, tuple]:
     """What one mode did in each episode of a committed run: success, env steps, steps and signals per request."""
-    _, lines = load_run(ROOT / "results" / "eval" / folder)
+    _, lines = load_run(root / "results" / "eval" / folder)
     keys = ("success", "env_steps", "steps", "motion_index", "delta_vision")
     return {x["episode"]: tuple(str(x[key]) for key in keys) for x in lines if x["mode"] == mode}
 
 
 @pytest.mark.parametrize("policy", ["PickCube-v1-flow", "PushCube-v1-flow"])
 def test_eulers_n_steps_give_the_same_episodes_at_any_k(policy):
-    """Why the camera flow policy's K=32 folder runs no static curve: K=10's serves both K."""
+    """Why the camera flow policy's K=32 folder runs no static curve: K=10's serves both K (measured on the
+    first-recipe flow policies, whose runs at both K are under legacy/)."""
     at_10, at_32 = f"{policy}-euler-10", f"{policy}-euler-32"
     for n in (1, 2, 3, 4, 6):
-        assert _episodes(at_10, f"static-{n}") == _episodes(at_32, f"static-{n}"), n
-    assert _episodes(at_10, "baseline") == _episodes(at_32, "static-10")
+        assert _episodes(at_10, f"static-{n}", LEGACY) == _episodes(at_32, f"static-{n}", LEGACY), n
+    assert _episodes(at_10, "baseline", LEGACY) == _episodes(at_32, "static-10", LEGACY)
 
 
 def test_the_camera_baseline_repeats_episode_for_episode_in_a_later_run():

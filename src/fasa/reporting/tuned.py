@@ -1,17 +1,17 @@
 """Every committed `fasa tune` run beside the committed sweep of the same policy, sampler and K.
 
 For each ``results/tune/*/schedule.json`` (the shipped policies) and ``legacy/results/tune/*/schedule.json``
-(policies since replaced: the first-recipe PickCube and PushCube U-Nets): the schedule tune chose, its evidence
-(paired difference, always-valid lower bound, pairs, seeds, step and latency ratios), the episodes it spent and
-the version of the search that spent them; beside it the sweeps of the same (task, policy, sampler, K), from the
-same side (a legacy tune run beside the legacy sweeps, a shipped one beside the others; and never a sweep whose
-run.json names other weights), the one with the longest static curve: the sweep's own answer (its fastest
-static N whose fixed-n paired 95 % interval clears -margin, no correction for its many comparisons), the N it
-tested, and its cost: the episodes of its modes that tune's candidates cover
-(:func:`fasa.tuning.replay.covered_episodes`; all its modes' episodes are given beside). Other sweeps of the
-same policy, a probe sweep say, are listed but not counted. Agreement: "same", "slower (safer)" when tune's
-schedule takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran (tune
-tests every N in 1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
+(policies since replaced: the first-recipe PickCube and PushCube U-Nets, the first-recipe PickCube flow policy): the
+schedule tune chose, its evidence (paired difference, always-valid lower bound, pairs, seeds, step and latency
+ratios), the episodes it spent and the version of the search that spent them; beside it the sweeps of the same
+(task, policy, sampler, K), from the same side (a legacy tune run beside the legacy sweeps, a shipped one beside the
+others; and never a sweep whose run.json names other weights), the one with the longest static curve: the sweep's
+own answer (its fastest static N whose fixed-n paired 95 % interval clears -margin, no correction for its many
+comparisons), the N it tested, and its cost: the episodes of its modes that tune's candidates cover
+(:func:`fasa.tuning.replay.covered_episodes`; all its modes' episodes are given beside). Other sweeps of the same
+policy, a probe sweep say, are listed but not counted. Agreement: "same", "slower (safer)" when tune's schedule
+takes more calls than the sweep's, "faster" when fewer. A tune candidate the sweep never ran (tune tests every N in
+1..K-1, a sweep a grid) can make tune's answer faster than the sweep could say.
 
     python -m fasa.reporting.tuned --out results/tune/measured.json --doc docs/tuning.md --readme README.md
 """

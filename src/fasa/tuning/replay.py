@@ -32,10 +32,11 @@ DEFAULT_ROOTS = (
     "results/knee",
     "legacy/results/knee",
     "results/eval",
+    "legacy/results/eval",
     "results/metaworld/eval",
     "results/lerobot/eval",
 )
-"""Where committed sweeps are; legacy/ holds those of the first-recipe PickCube and PushCube U-Nets."""
+"""Where committed sweeps are; legacy/ holds those of the retired first-recipe U-Nets and flow policies."""
 
 
 def sweep_folders(roots: tuple[str, ...] = DEFAULT_ROOTS) -> list[Path]:
