@@ -457,6 +457,10 @@ def class_retrain_table() -> list[str]:
     ]
 
 
+PAPER_DP = {"PickCube-v1": "52.5 %", "PushCube-v1": "69.2 %", "StackCube-v1": "89.2 %"}
+"""The paper's Diffusion Policy row on ManiSkill3 (Table 2), as #23 quotes it."""
+CLASS_NAMES = {"dit": "RDT-style DiT", "flow": "flow matching (DiT)"}
+
 README_BEGIN = "<!-- scripts/recipe_factors.py retrain: begin -->"
 README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
 
@@ -473,16 +477,39 @@ def retrain_brief() -> list[str]:
         )
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
-            f"{f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
+            f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
+        )
+    classes = []
+    for (task, policy_class), setting in CLASS_RETRAINS.items():
+        name = f"{task}-{policy_class}"
+        own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
+        if not own.exists():
+            continue
+        shipped = Path("checkpoints") / name / "manifest.json"
+        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
+        classes.append(
+            f"| {task} | {CLASS_NAMES[policy_class]} | {setting} | {_success(own)} | {RETRAIN_TARGETS[task]:.0%} | "
+            f"{f'`checkpoints/{name}`' if promoted else 'staged, not shipped'} |"
         )
     return [
-        "| task | demonstrations | retrained U-Net, DDPM 100 | target | DDIM 16 | shipped as |",
-        "|---|---|---|---|---|---|",
+        "| task | demonstrations | retrained U-Net, DDPM 100 | target | DDIM 16 | paper's DP (Table 2) | shipped as |",
+        "|---|---|---|---|---|---|---|",
         *rows,
+        *(
+            [
+                "",
+                "| task | class | sampler-K | retrained | target | shipped as |",
+                "|---|---|---|---|---|---|",
+                *classes,
+            ]
+            if classes
+            else []
+        ),
         "",
         f"Success [95 % CI] (episodes) on seeds from {SEED}, from `results/recipe/retrain*/*/summary.json` "
         "(`python scripts/recipe_factors.py --table --readme README.md`); the factors and the first recipe beside "
-        "them: [recipe factors](docs/recipe.md).",
+        "them: [recipe factors](docs/recipe.md). The paper's rows are its own simulator runs, beside ours for scale, "
+        "not paired.",
     ]
 
 
