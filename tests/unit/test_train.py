@@ -165,6 +165,9 @@ def test_keep_log_until_drops_only_the_lines_after_the_step(tmp_path):
     keep_log_until(log, 0)  # a fresh start: nothing survives
     assert log.read_text() == ""
     keep_log_until(tmp_path / "absent.jsonl", 0)  # no log yet: nothing to do
+    log.write_text(json.dumps({"step": 50, "loss": 1.0}) + "\n" + '{"step": 100, "lo')  # killed mid-line
+    keep_log_until(log, 100)
+    assert log.read_text() == json.dumps({"step": 50, "loss": 1.0}) + "\n"
 
 
 @pytest.mark.slow

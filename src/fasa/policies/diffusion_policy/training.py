@@ -19,7 +19,7 @@ import torch
 from fasa.data.demos import demo_dir, load_demos, load_privileged_states, load_rgb_demos
 from fasa.data.windows import WindowBatches
 from fasa.errors import UsageError
-from fasa.io import write_text_atomic
+from fasa.io import read_json_lines, write_text_atomic
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.completion import find_derived_dims, match_state_dims
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
@@ -265,12 +265,10 @@ def load_training_state(
 def keep_log_until(log: Path, step: int) -> None:
     """Drop the loss log's lines after ``step``: a run killed between two state saves logged steps it will train
     again (from its last state, or from 0 when it saved none), and the log must read as one run."""
-    if not log.exists():
-        return
-    lines = log.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= step]
-    if len(kept) != len(lines):
-        write_text_atomic(log, "".join(kept))
+    records, torn = read_json_lines(log)  # a line torn by the kill is dropped too
+    kept = [record for record in records if record["step"] <= step]
+    if torn or len(kept) != len(records):
+        write_text_atomic(log, "".join(json.dumps(record) + "\n" for record in kept))
 
 
 def optimize(
