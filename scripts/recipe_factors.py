@@ -445,7 +445,9 @@ def class_retrain_table() -> list[str]:
         "## The DiT and flow policies retrained with the default recipe",
         "",
         "`fasa sweep experiments/retrain-classes.toml`: `fasa train --policy-class dit|flow` (the default recipe) on "
-        "the same 100 demonstrations per task, staged by `fasa ship` in `checkpoints/retrain/TASK-CLASS` and measured "
+        "the demonstrations of the first-recipe policies (100 per task; StackCube's DiT on the 300 its U-Net needed, "
+        "so its pairing mixes the recipe with the data), staged by `fasa ship` in `checkpoints/retrain/TASK-CLASS` and "
+        "measured "
         f"at the class's own sampler and K on seeds from {SEED}, paired by seed with the first-recipe policy's "
         "baseline on the same seeds (points, 95 % interval). A retrained one that beats it is promoted to "
         "`checkpoints/TASK-CLASS`, and the first-recipe one with every result that measured it moves to `legacy/`.",

@@ -278,7 +278,7 @@ def ship(args: ShipArgs) -> Path:
         "train_wall_time_min": round(training.get("train_seconds", 0) / 60, 1),
         "train_machine": "2-core x86-64 CPU, no GPU",
         "weights_bytes": size,
-        "training_log": loss_log,
+        **({"training_log": loss_log} if loss_log else {}),
         "baseline": baseline,
     }
     write_json_atomic(target / MANIFEST_FILE, manifest)

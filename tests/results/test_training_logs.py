@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from fasa.policies.diffusion_policy.training import LOG_EVERY
+
 ROOT = Path(__file__).resolve().parents[2]
 MANIFESTS = sorted(
     p
@@ -29,8 +31,8 @@ def test_the_loss_log_is_the_training_the_manifest_describes(manifest_path):
     manifest = json.loads(manifest_path.read_text())
     log = ROOT / manifest["training_log"]
     lines = [json.loads(x) for x in log.read_text().splitlines()]
-    steps = [x["step"] for x in lines]
-    assert steps == sorted(steps) and steps[-1] == manifest["iterations"]
+    # one line per LOG_EVERY steps, none twice, none missing (a resumed run's log reads as one run)
+    assert [x["step"] for x in lines] == list(range(LOG_EVERY, manifest["iterations"] + 1, LOG_EVERY))
     assert all(math.isfinite(x["loss"]) for x in lines)
     assert lines[-1]["loss"] < lines[0]["loss"]  # it learned
     args = json.loads((log.parent / "args.json").read_text())

@@ -127,11 +127,14 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
 
 
 def test_ship_writes_manifest_with_baseline_success(tiny_policy, tmp_path):
+    import shutil
+
     from fasa.ship import ShipArgs, ship
 
-    target = ship(
-        ShipArgs(task=TASK, run=tiny_policy.parent, dest=tmp_path / "ck", episodes=1, results=tmp_path / "results")
-    )
+    run = tmp_path / "run"  # a copy of the tiny run, whose 4 iterations logged no line: give it one to ship
+    shutil.copytree(tiny_policy.parent, run)
+    (run / "train_log.jsonl").write_text(json.dumps({"step": 4, "loss": 0.5}) + "\n")
+    target = ship(ShipArgs(task=TASK, run=run, dest=tmp_path / "ck", episodes=1, results=tmp_path / "results"))
     manifest = json.loads((target / "manifest.json").read_text())
     assert manifest["baseline"]["episodes"] == 1 and manifest["baseline"]["steps"] == 100
     assert manifest["iterations"] == 4 and manifest["demonstrations"] == 2
@@ -140,7 +143,7 @@ def test_ship_writes_manifest_with_baseline_success(tiny_policy, tmp_path):
     # the loss curve ships beside the baseline: the run's own log, line for line
     log = Path(manifest["training_log"])
     assert log.parent == tmp_path / "results" / f"{target.name}-train"
-    assert log.read_text() == (tiny_policy.parent / "train_log.jsonl").read_text()  # (4 iterations log no line)
+    assert log.read_text() == (run / "train_log.jsonl").read_text() != ""
     assert json.loads((log.parent / "args.json").read_text())["iterations"] == 4
 
 

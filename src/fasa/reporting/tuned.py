@@ -229,10 +229,12 @@ def table(result: dict) -> str:
         unseen = ""
         if r.get("validation"):
             unseen = f" On unseen seeds {r['validation']['seeds'][0]}-{r['validation']['seeds'][1]}: {_checked(r)}."
+        # a retired policy's command names the path it had then, which now holds other weights
+        then = f" (run when it was `{r['policy']}`; it is now `legacy/{r['policy']}`)" if r.get("legacy") else ""
         lines.append(
             f"- **{_label(r)}, {r['sampler']}-{r['base_steps']}**, seeds {r['seeds'][0]}-{r['seeds'][1]}, "
             f"engine {r['engine']}: {path}. Success {check} in N over {r['monotonicity_pairs']} pairs of "
-            f"statics.{unseen} `{r['command']}`"
+            f"statics.{unseen} `{r['command']}`{then}"
         )
     ratio, all_modes = result["mean_episodes_ratio"], result["mean_episodes_ratio_all_modes"]
     agreement = ", ".join(f"{n} {k}" for k, n in result["agreement"].items() if n)

@@ -19,7 +19,7 @@ import torch
 from fasa.data.demos import demo_dir, load_demos, load_privileged_states, load_rgb_demos
 from fasa.data.windows import WindowBatches
 from fasa.errors import UsageError
-from fasa.io import read_json_lines, write_text_atomic
+from fasa.io import append_json_line, read_json_lines, write_text_atomic
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.completion import find_derived_dims, match_state_dims
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
@@ -319,8 +319,7 @@ def optimize(
             if step % LOG_EVERY == 0:
                 record = {"step": step, "loss": round(loss.item(), 6), "lr": lr_schedule.get_last_lr()[0]}
                 record |= {key: round(value.item(), 6) for key, value in parts.items() if key != "loss"}
-                log.write(json.dumps(record) + "\n")
-                log.flush()
+                append_json_line(log, record)  # on disk before the next state save: the log never lags it
             if step % args.checkpoint_every == 0 or step == last:
                 seconds = elapsed_before + time.time() - started
                 save_training_state(state_path, model, ema, optimizer, step, {"train_seconds": seconds})
