@@ -408,16 +408,26 @@ CLASS_RETRAINS = {
 """The DiT and flow policies #23 retrains (experiments/retrain-classes.toml), each at its class's own sampler and K."""
 
 
-def class_retrain_table() -> list[str]:
-    """The DiT and flow policies retrained with the default recipe (staged in checkpoints/retrain/TASK-CLASS, or
-    promoted to checkpoints/TASK-CLASS), each
-    beside its target and the shipped first-recipe policy of the same task and class on the same seeds (paired)."""
-    rows = []
+def class_retrains():
+    """Each measured DiT or flow retrain: (task, class, sampler-K, its baseline summary, whether it ships in
+    checkpoints/TASK-CLASS, known by that manifest quoting this very summary)."""
     for (task, policy_class), setting in CLASS_RETRAINS.items():
         name = f"{task}-{policy_class}"
         own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
         if not own.exists():
             continue
+        shipped = Path("checkpoints") / name / "manifest.json"
+        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
+        yield task, policy_class, setting, own, promoted
+
+
+def class_retrain_table() -> list[str]:
+    """The DiT and flow policies retrained with the default recipe (staged in checkpoints/retrain/TASK-CLASS, or
+    promoted to checkpoints/TASK-CLASS), each beside its target and the first-recipe policy of the same task and
+    class on the same seeds (paired)."""
+    rows = []
+    for task, policy_class, setting, own, promoted in class_retrains():
+        name = f"{task}-{policy_class}"
         base = json.loads(own.read_text())["modes"]["baseline"]
         target = RETRAIN_TARGETS[task]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
@@ -429,9 +439,7 @@ def class_retrain_table() -> list[str]:
             if (first / "episodes.jsonl").exists()
             else "-"
         )
-        shipped = Path("checkpoints") / name / "manifest.json"
-        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
-        manifest = shipped if promoted else Path("checkpoints/retrain") / name / "manifest.json"
+        manifest = Path("checkpoints" if promoted else "checkpoints/retrain") / name / "manifest.json"
         minutes = json.loads(manifest.read_text()).get("train_wall_time_min", "-") if manifest.exists() else "-"
         rows.append(
             f"| {task} | {policy_class} | {setting} | {_success(own)} | {target:.0%}: {met} | "
@@ -482,13 +490,8 @@ def retrain_brief() -> list[str]:
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
         )
     classes = []
-    for (task, policy_class), setting in CLASS_RETRAINS.items():
+    for task, policy_class, setting, own, promoted in class_retrains():
         name = f"{task}-{policy_class}"
-        own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
-        if not own.exists():
-            continue
-        shipped = Path("checkpoints") / name / "manifest.json"
-        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
         classes.append(
             f"| {task} | {CLASS_NAMES[policy_class]} | {setting} | {_success(own)} | {RETRAIN_TARGETS[task]:.0%} | "
             f"{f'`checkpoints/{name}`' if promoted else 'staged, not shipped'} |"
