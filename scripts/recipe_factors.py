@@ -330,6 +330,12 @@ def first_recipe(relative: str) -> Path:
     return retired if retired.exists() else Path(relative)
 
 
+def quotes(manifest: Path, summary: Path) -> bool:
+    """Whether the checkpoint's manifest quotes this very baseline summary: the weights that summary measured are
+    the ones in that folder (a staged or replaced checkpoint's manifest quotes another)."""
+    return manifest.exists() and json.loads(manifest.read_text()).get("baseline", {}).get("results") == str(summary)
+
+
 def retrain_manifest(variant: str, task: str) -> Path:
     """The retrained checkpoint's manifest: staged in checkpoints/VARIANT/TASK, or promoted to checkpoints/TASK."""
     staged = Path("checkpoints") / variant / task / "manifest.json"
@@ -364,12 +370,8 @@ def retrain_table() -> list[str]:
         )
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
-        minutes = (
-            quoted.get("train_wall_time_min", "-") if quoted.get("baseline", {}).get("results") == str(own) else "-"
-        )
-        promoted = manifest.parent.parent.name == "checkpoints" and quoted.get("baseline", {}).get("results") == str(
-            own
-        )
+        minutes = quoted.get("train_wall_time_min", "-") if quotes(manifest, own) else "-"
+        promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
         where = "checkpoints/" + task if promoted else "staged" if manifest.parent.parent.name == variant else "no"
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%}: {met} | "
@@ -416,9 +418,7 @@ def class_retrains():
         own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
         if not own.exists():
             continue
-        shipped = Path("checkpoints") / name / "manifest.json"
-        promoted = shipped.exists() and json.loads(shipped.read_text())["baseline"]["results"] == str(own)
-        yield task, policy_class, setting, own, promoted
+        yield task, policy_class, setting, own, quotes(Path("checkpoints") / name / "manifest.json", own)
 
 
 def class_retrain_table() -> list[str]:
@@ -481,10 +481,7 @@ def retrain_brief() -> list[str]:
     for variant, demos, task, target, folder in retrainings():
         own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
         manifest = retrain_manifest(variant, task)
-        quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
-        promoted = manifest.parent.parent.name == "checkpoints" and quoted.get("baseline", {}).get("results") == str(
-            own
-        )
+        promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"

@@ -9,20 +9,15 @@ from pathlib import Path
 from fasa.errors import UsageError
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write to a temporary file first, so a kill never leaves a half-written file."""
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w") as file:
-        file.write(text)
+        file.write(json.dumps(data, indent=2) + "\n")
         file.flush()
         os.fsync(file.fileno())
     os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON to a temporary file first, so a kill never leaves a half-written file."""
-    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_json_object(path: Path) -> dict:
@@ -78,7 +73,7 @@ def read_json_lines(path: Path) -> tuple[list[dict], bool]:
 
 
 def drop_torn_tail(path: Path, records: list[dict]) -> None:
-    """Rewrite ``path`` atomically as exactly ``records`` (after :func:`read_json_lines` found a torn tail)."""
+    """Rewrite ``path`` atomically as exactly ``records`` (a torn tail, or lines to drop, left out)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(json.dumps(record) + "\n" for record in records))

@@ -19,7 +19,7 @@ import torch
 from fasa.data.demos import demo_dir, load_demos, load_privileged_states, load_rgb_demos
 from fasa.data.windows import WindowBatches
 from fasa.errors import UsageError
-from fasa.io import append_json_line, read_json_lines, write_text_atomic
+from fasa.io import append_json_line, drop_torn_tail, read_json_lines
 from fasa.policies.checkpoint import CheckpointError, load_tensors, save_tensors_atomic, write_json_atomic
 from fasa.policies.completion import find_derived_dims, match_state_dims
 from fasa.policies.diffusion_policy.configuration import DiffusionPolicyConfig
@@ -268,7 +268,7 @@ def keep_log_until(log: Path, step: int) -> None:
     records, torn = read_json_lines(log)  # a line torn by the kill is dropped too
     kept = [record for record in records if record["step"] <= step]
     if torn or len(kept) != len(records):
-        write_text_atomic(log, "".join(json.dumps(record) + "\n" for record in kept))
+        drop_torn_tail(log, kept)
 
 
 def optimize(
