@@ -12,6 +12,7 @@ import torch
 from fasa import FASAConfig, FASARuntime
 from fasa.io import weights_digest
 from fasa.policies.diffusion_policy import DiffusionPolicy
+from fasa.provenance import cpu_model
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 RETIRED_CHECKPOINTS = Path(__file__).resolve().parents[2] / "legacy" / "checkpoints"
@@ -68,8 +69,11 @@ def golden_arrays(folder: Path) -> dict[str, np.ndarray]:
 
 
 def numerics_environment() -> str:
-    """What else decides the bits: float kernels differ between torch versions and CPU instruction sets."""
-    return json.dumps({"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()})
+    """What else decides the bits: float kernels differ between torch versions, CPU instruction sets and CPU
+    models (an AMD and an Intel CPU that both run AVX512 kernels round some sums differently)."""
+    return json.dumps(
+        {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(), "cpu_model": cpu_model()}
+    )
 
 
 def test_pickcube_is_shipped():

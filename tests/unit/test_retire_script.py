@@ -1,0 +1,92 @@
+"""scripts/retire.py in a throwaway git repository: what measured the retired weights moves to legacy/, nothing
+else does, the manifest and the golden fixture follow, and the staged checkpoint takes the shipped name."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "retire.py"
+
+
+def write(path: Path, text: str | bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+
+
+def run_json(policy: str, weights: str | None = None) -> str:
+    return json.dumps({"policy": policy} | ({"weights": weights} if weights else {}))
+
+
+@pytest.fixture
+def repo(tmp_path):
+    from fasa.io import weights_digest
+
+    write(tmp_path / "checkpoints/T-dit/model.safetensors", b"old weights")
+    manifest = {"baseline": {"results": "results/baseline/T-dit-dpm-5/summary.json"}}
+    write(tmp_path / "checkpoints/T-dit/manifest.json", json.dumps(manifest))
+    write(tmp_path / "checkpoints/retrain/T-dit/model.safetensors", b"new weights")
+    write(tmp_path / "checkpoints/T-flow/model.safetensors", b"another policy")
+    old = weights_digest(tmp_path / "checkpoints/T-dit")
+    write(tmp_path / "results/baseline/T-dit-dpm-5/summary.json", run_json("checkpoints/T-dit"))
+    write(tmp_path / "results/eval/T-dit-dpm-5/run.json", run_json("checkpoints/T-dit", old))
+    write(tmp_path / "results/eval/T-dit-dpm-5/summary.json", run_json("checkpoints/T-dit", old))
+    write(
+        tmp_path / "results/calibrate/T-dit-dpm-5/calibration.json",
+        json.dumps({"args": {"policy": "checkpoints/T-dit"}}),
+    )
+    # the same name, other weights (a run of the staged ones under the shipped name): it stays
+    write(tmp_path / "results/eval/T-dit-later/run.json", run_json("checkpoints/T-dit", "sha256:0000000000000000"))
+    write(tmp_path / "results/eval/T-flow/run.json", run_json("checkpoints/T-flow"))
+    write(tmp_path / "results/classes/train/T-dit/train_log.jsonl", "{}\n")
+    write(tmp_path / "docs/page.md", "see `results/eval/T-dit-dpm-5`\n")
+    golden = {"T-dit/eager/a": np.arange(3.0), "T-flow/eager/a": np.ones(2)}
+    index = {"T-dit": "w1", "T-flow": "w2"}
+    fixture = tmp_path / "tests/fixtures/shipped_actions.npz"
+    fixture.parent.mkdir(parents=True)
+    np.savez_compressed(fixture, weights=np.array(json.dumps(index)), environment=np.array(json.dumps(index)), **golden)
+    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(["git", "add", "-A"], cwd=tmp_path, check=True)
+    return tmp_path
+
+
+def retire(repo: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=repo, capture_output=True, text=True)
+
+
+def test_retire_moves_what_measured_the_weights_and_promotes_the_staged_ones(repo):
+    done = retire(repo, "T-dit")
+    assert done.returncode == 0, done.stderr
+    legacy = repo / "legacy"
+    for moved in ("baseline/T-dit-dpm-5", "eval/T-dit-dpm-5", "calibrate/T-dit-dpm-5", "classes/train/T-dit"):
+        assert (legacy / "results" / moved).is_dir() and not (repo / "results" / moved).exists(), moved
+    assert (repo / "results/eval/T-dit-later").is_dir() and (repo / "results/eval/T-flow").is_dir()
+    assert (legacy / "checkpoints/T-dit/model.safetensors").read_bytes() == b"old weights"
+    assert (repo / "checkpoints/T-dit/model.safetensors").read_bytes() == b"new weights"
+    assert not (repo / "checkpoints/retrain/T-dit").exists()
+    manifest = json.loads((legacy / "checkpoints/T-dit/manifest.json").read_text())
+    assert manifest["baseline"]["results"] == "legacy/results/baseline/T-dit-dpm-5/summary.json"
+    golden = np.load(repo / "tests/fixtures/shipped_actions.npz")
+    assert set(golden.files) == {"weights", "environment", "legacy/T-dit/eager/a", "T-flow/eager/a"}
+    np.testing.assert_array_equal(golden["legacy/T-dit/eager/a"], np.arange(3.0))
+    assert json.loads(str(golden["weights"])) == {"legacy/T-dit": "w1", "T-flow": "w2"}
+    # the doc line naming a moved folder is reported for a hand edit; git sees moves, not deletions
+    assert "docs/page.md:1" in done.stdout
+    status = subprocess.run(["git", "status", "--porcelain"], cwd=repo, capture_output=True, text=True).stdout
+    assert "legacy/results/eval/T-dit-dpm-5/run.json" in status
+
+
+def test_dry_run_changes_nothing_and_a_second_retire_is_refused(repo):
+    before = sorted(p.relative_to(repo) for p in repo.rglob("*") if ".git" not in p.parts)
+    dry = retire(repo, "T-dit", "--dry-run")
+    assert dry.returncode == 0 and "results/eval/T-dit-dpm-5 -> legacy/results/eval/T-dit-dpm-5" in dry.stdout
+    assert sorted(p.relative_to(repo) for p in repo.rglob("*") if ".git" not in p.parts) == before
+    assert retire(repo, "T-dit").returncode == 0
+    write(repo / "checkpoints/T-dit/model.safetensors", b"new weights")
+    again = retire(repo, "T-dit")
+    assert again.returncode != 0 and "legacy/checkpoints/T-dit exists already" in again.stderr
+    missing = retire(repo, "T-none")
+    assert missing.returncode != 0 and "no shipped checkpoint checkpoints/T-none" in missing.stderr
