@@ -128,6 +128,35 @@ CASES = [
         "ddim",
         16,
     ),
+    # the retrained DiTs and flow policies at their own sampler and K, on their 100-pair curves (experiments/classes.toml)
+    (
+        "results/calibrate/PickCube-v1-dit-dpm-5",
+        "results/eval/PickCube-v1-dit-dpm-5",
+        "checkpoints/PickCube-v1-dit",
+        "dpm",
+        5,
+    ),
+    (
+        "results/calibrate/PushCube-v1-dit-dpm-5",
+        "results/eval/PushCube-v1-dit-dpm-5",
+        "checkpoints/PushCube-v1-dit",
+        "dpm",
+        5,
+    ),
+    (
+        "results/calibrate/PickCube-v1-flow-euler-10",
+        "results/eval/PickCube-v1-flow-euler-10",
+        "checkpoints/PickCube-v1-flow",
+        "euler",
+        10,
+    ),
+    (
+        "results/calibrate/PushCube-v1-flow-euler-10",
+        "results/eval/PushCube-v1-flow-euler-10",
+        "checkpoints/PushCube-v1-flow",
+        "euler",
+        10,
+    ),
 ]
 FIT_TASKS = ("PickCube-v1",)
 """The fit split; every other task's cases are held out."""
