@@ -90,3 +90,11 @@ def test_dry_run_changes_nothing_and_a_second_retire_is_refused(repo):
     assert again.returncode != 0 and "legacy/checkpoints/T-dit exists already" in again.stderr
     missing = retire(repo, "T-none")
     assert missing.returncode != 0 and "no shipped checkpoint checkpoints/T-none" in missing.stderr
+
+
+def test_a_replacement_staged_elsewhere_is_promoted_from_there(repo):
+    subprocess.run(["git", "mv", "checkpoints/retrain", "checkpoints/retrain-long"], cwd=repo, check=True)
+    done = retire(repo, "T-dit", "--staged", "checkpoints/retrain-long")
+    assert done.returncode == 0, done.stderr
+    assert (repo / "checkpoints/T-dit/model.safetensors").read_bytes() == b"new weights"
+    assert not (repo / "checkpoints/retrain-long/T-dit").exists()
