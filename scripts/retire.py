@@ -40,21 +40,32 @@ SEARCHED = ("src", "scripts", "experiments", "docs", "tests", "README.md")
 
 
 def measured_folders(name: str, digest: str, root: Path = Path("results")) -> list[Path]:
-    """The result folders under ``root`` that measured ``checkpoints/NAME`` with the weights ``digest``."""
+    """The result folders under ``root`` that measured the weights ``digest``: a folder whose records carry a
+    weights hash is decided by it alone (all must be ``digest``, whatever path named the policy, so a staging path
+    counts too); one whose records carry none, by its policy being ``checkpoints/NAME``."""
     policy = f"checkpoints/{name}"
-    found = []
+    records: dict[Path, list[dict]] = {}
     for record in sorted(p for pattern in RECORDS for p in root.rglob(pattern)):
-        data = json.loads(record.read_text())
-        named = data.get("policy") or data.get("args", {}).get("policy") or data.get("run", {}).get("policy")
-        if named != policy:
-            continue
-        recorded = data.get("weights")
-        if recorded is not None and recorded != digest:
-            continue  # it measured other weights under that name: not this checkpoint's
-        if record.parent not in found:
-            found.append(record.parent)
+        records.setdefault(record.parent, []).append(json.loads(record.read_text()))
+    found = []
+    for folder, datas in records.items():
+        hashes = {d["weights"] for d in datas if d.get("weights")}
+        named = {d.get("policy") or d.get("args", {}).get("policy") or d.get("run", {}).get("policy") for d in datas}
+        if hashes == {digest} or (not hashes and policy in named):
+            found.append(folder)
     # a folder inside another that moves goes with it
     return [f for f in found if not any(other != f and other in f.parents for other in found)]
+
+
+def linked_folders(manifest: Path) -> list[Path]:
+    """The result folders a checkpoint's manifest names (its baseline and training log)."""
+    data = json.loads(manifest.read_text())
+    links = [data.get("baseline", {}).get("results"), data.get("training_log")]
+    return [Path(link).parent for link in links if link and Path(link).parts[0] == "results"]
+
+
+def tracked(path: Path) -> bool:
+    return subprocess.run(["git", "ls-files", "--error-unmatch", str(path)], capture_output=True).returncode == 0
 
 
 def git_mv(source: Path, dest: Path, dry_run: bool) -> None:
@@ -64,15 +75,15 @@ def git_mv(source: Path, dest: Path, dry_run: bool) -> None:
         subprocess.run(["git", "mv", str(source), str(dest)], check=True)
 
 
-def repoint_manifest(manifest: Path, moved: dict[str, str], dry_run: bool) -> None:
-    """The retired manifest's file references, at the paths the files moved to."""
-    data = json.loads(manifest.read_text())
+def repoint_manifest(manifest: Path, before: Path, moved: dict[str, str], dry_run: bool) -> None:
+    """The retired manifest's file references, at the paths the files moved to (a dry run reads it where it is)."""
+    data = json.loads((before if dry_run else manifest).read_text())
     for keys in (("baseline", "results"), ("training_log",)):
         holder = data
         for key in keys[:-1]:
             holder = holder.get(key, {})
         old = holder.get(keys[-1])
-        new = next((old.replace(a, b, 1) for a, b in moved.items() if old and old.startswith(a + "/")), None)
+        new = next((b + old[len(a) :] for a, b in moved.items() if old and (old == a or old.startswith(a + "/"))), None)
         if new:
             print(f"  {manifest}: {'.'.join(keys)} = {new}")
             holder[keys[-1]] = new
@@ -111,41 +122,55 @@ def still_named(moved: dict[str, str]) -> list[str]:
         except (UnicodeDecodeError, FileNotFoundError):
             continue
         for number, line in enumerate(text.splitlines(), 1):
-            if any(old in line for old in moved):
+            if any(old in line.replace(f"legacy/{old}", "") for old in moved):
                 hits.append(f"{path}:{number}: {line.strip()[:140]}")
     return hits
 
 
-def retire(names: list[str], dry_run: bool = False, staged_root: Path = Path("checkpoints/retrain")) -> dict[str, str]:
-    """Move each checkpoint and what measured it to legacy/, promote the staged ones; returns old -> new paths."""
+def plan(names: list[str], staged_root: Path) -> list[tuple[str, list[tuple[Path, Path]]]]:
+    """Every move, per name, checked before any is made: a failure part-way would leave a half-retired tree."""
+    if len(set(names)) != len(names):
+        sys.exit(f"retire: a name is given twice: {names}")
+    if not GOLDEN.is_file():
+        sys.exit(f"retire: no golden fixture {GOLDEN} (run from the repository root)")
+    moves = []
     for name in names:
-        if not (Path("checkpoints") / name / "model.safetensors").exists():
-            sys.exit(f"retire: no shipped checkpoint checkpoints/{name}")
-        if (LEGACY / "checkpoints" / name).exists():
-            sys.exit(f"retire: legacy/checkpoints/{name} exists already (retired before?)")
-    moved: dict[str, str] = {}
-    for name in names:
-        print(f"{name}:")
         checkpoint = Path("checkpoints") / name
+        if not (checkpoint / "model.safetensors").exists() or not (checkpoint / "manifest.json").exists():
+            sys.exit(f"retire: no shipped checkpoint checkpoints/{name} (model.safetensors and manifest.json)")
         folders = measured_folders(name, weights_digest(checkpoint))
-        train = Path("results/classes/train") / name
-        if train.is_dir() and train not in folders:
-            folders.append(train)
-        for folder in folders:
-            dest = LEGACY / folder
-            if dest.exists():
-                sys.exit(f"retire: {dest} exists already; move it aside first")
-            git_mv(folder, dest, dry_run)
-            moved[str(folder)] = str(dest)
-        git_mv(checkpoint, LEGACY / checkpoint, dry_run)
-        moved[str(checkpoint)] = str(LEGACY / checkpoint)
-        if not dry_run:
-            repoint_manifest(LEGACY / checkpoint / "manifest.json", moved, dry_run)
+        extra = [*linked_folders(checkpoint / "manifest.json"), Path("results/classes/train") / name]
+        folders += [f for f in extra if f.is_dir() and f not in folders and not any(o in f.parents for o in folders)]
+        own = [(folder, LEGACY / folder) for folder in folders] + [(checkpoint, LEGACY / checkpoint)]
         staged = staged_root / name
         if (staged / "model.safetensors").exists():
-            git_mv(staged, checkpoint, dry_run)
+            own.append((staged, checkpoint))
+        for source, dest in own:
+            if not tracked(source):
+                sys.exit(f"retire: {source} is not tracked by git; commit it (or move it aside) first")
+            if dest.exists() and dest != checkpoint:
+                sys.exit(f"retire: {dest} exists already (retired before?); move it aside first")
+        moves.append((name, own))
+    return moves
+
+
+def retire(names: list[str], dry_run: bool = False, staged_root: Path = Path("checkpoints/retrain")) -> dict[str, str]:
+    """Move each checkpoint and what measured it to legacy/, promote the staged ones; returns old -> new paths."""
+    moved: dict[str, str] = {}
+    for name, own in plan(names, staged_root):
+        print(f"{name}:")
+        checkpoint = Path("checkpoints") / name
+        for source, dest in own:
+            if dest == checkpoint:
+                continue  # the promotion, once the old checkpoint is out of the way
+            git_mv(source, dest, dry_run)
+            moved[str(source)] = str(dest)
+        repoint_manifest(LEGACY / checkpoint / "manifest.json", checkpoint / "manifest.json", moved, dry_run)
+        promotion = [source for source, dest in own if dest == checkpoint]
+        if promotion:
+            git_mv(promotion[0], checkpoint, dry_run)
         else:
-            print(f"  no staged {staged}: checkpoints/{name} is retired without a replacement")
+            print(f"  no staged {staged_root / name}: checkpoints/{name} is retired without a replacement")
     rename_golden(names, dry_run)
     # the retired checkpoints' own paths are named on purpose in many places (the shipped path is reused)
     hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})

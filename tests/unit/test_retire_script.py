@@ -26,9 +26,13 @@ def repo(tmp_path):
     from fasa.io import weights_digest
 
     write(tmp_path / "checkpoints/T-dit/model.safetensors", b"old weights")
-    manifest = {"baseline": {"results": "results/baseline/T-dit-dpm-5/summary.json"}}
+    manifest = {
+        "baseline": {"results": "results/baseline/T-dit-dpm-5/summary.json"},
+        "training_log": "results/recipe/T-dit-train/train_log.jsonl",
+    }
     write(tmp_path / "checkpoints/T-dit/manifest.json", json.dumps(manifest))
     write(tmp_path / "checkpoints/retrain/T-dit/model.safetensors", b"new weights")
+    write(tmp_path / "checkpoints/retrain/T-dit/manifest.json", json.dumps({"baseline": {}}))
     write(tmp_path / "checkpoints/T-flow/model.safetensors", b"another policy")
     old = weights_digest(tmp_path / "checkpoints/T-dit")
     write(tmp_path / "results/baseline/T-dit-dpm-5/summary.json", run_json("checkpoints/T-dit"))
@@ -42,8 +46,16 @@ def repo(tmp_path):
     write(tmp_path / "results/eval/T-dit-later/run.json", run_json("checkpoints/T-dit", "sha256:0000000000000000"))
     write(tmp_path / "results/eval/T-flow/run.json", run_json("checkpoints/T-flow"))
     write(tmp_path / "results/classes/train/T-dit/train_log.jsonl", "{}\n")
+    write(tmp_path / "results/recipe/T-dit-train/train_log.jsonl", "{}\n")  # named by the manifest alone
+    # a tune folder: its run.json records other weights, its summary none; the folder is the run.json's
+    write(tmp_path / "results/tune/T-dit-new/run.json", run_json("checkpoints/T-dit", "sha256:1111111111111111"))
+    write(tmp_path / "results/tune/T-dit-new/summary.json", run_json("checkpoints/T-dit"))
+    # the retired weights measured while they were staged, under the staging path: they are its results too
+    write(tmp_path / "results/recipe/T-dit-dpm-5/run.json", run_json("checkpoints/retrain/T-dit", old))
+    # a checkpoint whose name extends the retired one's keeps its fixture entries
+    golden_extra = {"T-dit-x/eager/a": np.zeros(1)}
     write(tmp_path / "docs/page.md", "see `results/eval/T-dit-dpm-5`\n")
-    golden = {"T-dit/eager/a": np.arange(3.0), "T-flow/eager/a": np.ones(2)}
+    golden = {"T-dit/eager/a": np.arange(3.0), "T-flow/eager/a": np.ones(2), **golden_extra}
     index = {"T-dit": "w1", "T-flow": "w2"}
     fixture = tmp_path / "tests/fixtures/shipped_actions.npz"
     fixture.parent.mkdir(parents=True)
@@ -61,16 +73,25 @@ def test_retire_moves_what_measured_the_weights_and_promotes_the_staged_ones(rep
     done = retire(repo, "T-dit")
     assert done.returncode == 0, done.stderr
     legacy = repo / "legacy"
-    for moved in ("baseline/T-dit-dpm-5", "eval/T-dit-dpm-5", "calibrate/T-dit-dpm-5", "classes/train/T-dit"):
+    for moved in (
+        "baseline/T-dit-dpm-5",
+        "eval/T-dit-dpm-5",
+        "calibrate/T-dit-dpm-5",
+        "classes/train/T-dit",
+        "recipe/T-dit-train",
+        "recipe/T-dit-dpm-5",
+    ):
         assert (legacy / "results" / moved).is_dir() and not (repo / "results" / moved).exists(), moved
-    assert (repo / "results/eval/T-dit-later").is_dir() and (repo / "results/eval/T-flow").is_dir()
+    for kept in ("eval/T-dit-later", "eval/T-flow", "tune/T-dit-new"):
+        assert (repo / "results" / kept).is_dir() and not (legacy / "results" / kept).exists(), kept
     assert (legacy / "checkpoints/T-dit/model.safetensors").read_bytes() == b"old weights"
     assert (repo / "checkpoints/T-dit/model.safetensors").read_bytes() == b"new weights"
     assert not (repo / "checkpoints/retrain/T-dit").exists()
     manifest = json.loads((legacy / "checkpoints/T-dit/manifest.json").read_text())
     assert manifest["baseline"]["results"] == "legacy/results/baseline/T-dit-dpm-5/summary.json"
+    assert manifest["training_log"] == "legacy/results/recipe/T-dit-train/train_log.jsonl"
     golden = np.load(repo / "tests/fixtures/shipped_actions.npz")
-    assert set(golden.files) == {"weights", "environment", "legacy/T-dit/eager/a", "T-flow/eager/a"}
+    assert set(golden.files) == {"weights", "environment", "legacy/T-dit/eager/a", "T-flow/eager/a", "T-dit-x/eager/a"}
     np.testing.assert_array_equal(golden["legacy/T-dit/eager/a"], np.arange(3.0))
     assert json.loads(str(golden["weights"])) == {"legacy/T-dit": "w1", "T-flow": "w2"}
     # the doc line naming a moved folder is reported for a hand edit; git sees moves, not deletions
@@ -79,13 +100,17 @@ def test_retire_moves_what_measured_the_weights_and_promotes_the_staged_ones(rep
     assert "legacy/results/eval/T-dit-dpm-5/run.json" in status
 
 
+def tree(repo: Path) -> dict[Path, bytes]:
+    return {p.relative_to(repo): p.read_bytes() for p in repo.rglob("*") if p.is_file() and ".git" not in p.parts}
+
+
 def test_dry_run_changes_nothing_and_a_second_retire_is_refused(repo):
-    before = sorted(p.relative_to(repo) for p in repo.rglob("*") if ".git" not in p.parts)
+    before = tree(repo)
     dry = retire(repo, "T-dit", "--dry-run")
     assert dry.returncode == 0 and "results/eval/T-dit-dpm-5 -> legacy/results/eval/T-dit-dpm-5" in dry.stdout
-    assert sorted(p.relative_to(repo) for p in repo.rglob("*") if ".git" not in p.parts) == before
+    assert "baseline.results = legacy/results/baseline/T-dit-dpm-5/summary.json" in dry.stdout
+    assert tree(repo) == before
     assert retire(repo, "T-dit").returncode == 0
-    write(repo / "checkpoints/T-dit/model.safetensors", b"new weights")
     again = retire(repo, "T-dit")
     assert again.returncode != 0 and "legacy/checkpoints/T-dit exists already" in again.stderr
     missing = retire(repo, "T-none")
@@ -98,3 +123,11 @@ def test_a_replacement_staged_elsewhere_is_promoted_from_there(repo):
     assert done.returncode == 0, done.stderr
     assert (repo / "checkpoints/T-dit/model.safetensors").read_bytes() == b"new weights"
     assert not (repo / "checkpoints/retrain-long/T-dit").exists()
+
+
+def test_nothing_moves_when_a_folder_to_move_is_not_tracked(repo):
+    write(repo / "results/eval/T-dit-untracked/run.json", run_json("checkpoints/T-dit"))
+    before = tree(repo)
+    refused = retire(repo, "T-dit")
+    assert refused.returncode != 0 and "results/eval/T-dit-untracked is not tracked" in refused.stderr
+    assert tree(repo) == before
