@@ -410,15 +410,28 @@ CLASS_RETRAINS = {
 """The DiT and flow policies #23 retrains (experiments/retrain-classes.toml), each at its class's own sampler and K."""
 
 
+CLASS_VARIANTS = ("retrain", "retrain-long")
+"""Each DiT/flow retraining's results/recipe/VARIANT and checkpoints/VARIANT: retrain-classes.toml's 10,000
+iterations, and experiments/retrain-dit-long.toml's longer run where the 10,000 missed the target."""
+
+
 def class_retrains():
-    """Each measured DiT or flow retrain: (task, class, sampler-K, its baseline summary, whether it ships in
-    checkpoints/TASK-CLASS, known by that manifest quoting this very summary)."""
+    """Each measured DiT or flow retrain: (task, class, sampler-K, its baseline summary, its manifest, whether it
+    ships in checkpoints/TASK-CLASS, known by that manifest quoting this very summary)."""
     for (task, policy_class), setting in CLASS_RETRAINS.items():
         name = f"{task}-{policy_class}"
-        own = RESULTS / "retrain" / f"{name}-{setting}" / "summary.json"
-        if not own.exists():
-            continue
-        yield task, policy_class, setting, own, quotes(Path("checkpoints") / name / "manifest.json", own)
+        for variant in CLASS_VARIANTS:
+            own = RESULTS / variant / f"{name}-{setting}" / "summary.json"
+            if not own.exists():
+                continue
+            shipped = Path("checkpoints") / name / "manifest.json"
+            promoted = quotes(shipped, own)
+            manifest = shipped if promoted else Path("checkpoints") / variant / name / "manifest.json"
+            yield task, policy_class, setting, own, manifest, promoted
+
+
+def _iterations(manifest: Path) -> str:
+    return f"{json.loads(manifest.read_text())['iterations']:,}" if manifest.exists() else "-"
 
 
 def class_retrain_table() -> list[str]:
@@ -426,7 +439,7 @@ def class_retrain_table() -> list[str]:
     promoted to checkpoints/TASK-CLASS), each beside its target and the first-recipe policy of the same task and
     class on the same seeds (paired)."""
     rows = []
-    for task, policy_class, setting, own, promoted in class_retrains():
+    for task, policy_class, setting, own, manifest, promoted in class_retrains():
         name = f"{task}-{policy_class}"
         base = json.loads(own.read_text())["modes"]["baseline"]
         target = RETRAIN_TARGETS[task]
@@ -439,10 +452,10 @@ def class_retrain_table() -> list[str]:
             if (first / "episodes.jsonl").exists()
             else "-"
         )
-        manifest = Path("checkpoints" if promoted else "checkpoints/retrain") / name / "manifest.json"
         minutes = json.loads(manifest.read_text()).get("train_wall_time_min", "-") if manifest.exists() else "-"
         rows.append(
-            f"| {task} | {policy_class} | {setting} | {_success(own)} | {target:.0%}: {met} | "
+            f"| {task} | {policy_class} | {_iterations(manifest)} | {setting} | {_success(own)} | "
+            f"{target:.0%}: {met} | "
             f"{_success(first / 'summary.json') if first.exists() else '-'} | {versus} | {minutes} | "
             f"{f'`checkpoints/{name}`' if promoted else 'staged'} |"
         )
@@ -458,11 +471,13 @@ def class_retrain_table() -> list[str]:
         "measured "
         f"at the class's own sampler and K on seeds from {SEED}, paired by seed with the first-recipe policy's "
         "baseline on the same seeds (points, 95 % interval). A retrained one that beats it is promoted to "
-        "`checkpoints/TASK-CLASS`, and the first-recipe one with every result that measured it moves to `legacy/`.",
+        "`checkpoints/TASK-CLASS`, and the first-recipe one with every result that measured it moves to `legacy/`. "
+        "StackCube's DiT missed its target at 10,000 iterations with its loss still falling: "
+        "`fasa sweep experiments/retrain-dit-long.toml` trains it for 25,000 (staged in `checkpoints/retrain-long`).",
         "",
-        "| task | class | sampler-K | retrained | target | first recipe | retrained - first recipe (paired) "
-        "| train wall min (manifest; the CPU was shared) | shipped as |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| task | class | iterations | sampler-K | retrained | target | first recipe "
+        "| retrained - first recipe (paired) | train wall min (manifest; the CPU was shared) | shipped as |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
@@ -487,10 +502,11 @@ def retrain_brief() -> list[str]:
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
         )
     classes = []
-    for task, policy_class, setting, own, promoted in class_retrains():
+    for task, policy_class, setting, own, manifest, promoted in class_retrains():
         name = f"{task}-{policy_class}"
         classes.append(
-            f"| {task} | {CLASS_NAMES[policy_class]} | {setting} | {_success(own)} | {RETRAIN_TARGETS[task]:.0%} | "
+            f"| {task} | {CLASS_NAMES[policy_class]} | {_iterations(manifest)} | {setting} | {_success(own)} | "
+            f"{RETRAIN_TARGETS[task]:.0%} | "
             f"{f'`checkpoints/{name}`' if promoted else 'staged, not shipped'} |"
         )
     return [
@@ -500,8 +516,8 @@ def retrain_brief() -> list[str]:
         *(
             [
                 "",
-                "| task | class | sampler-K | retrained | target | shipped as |",
-                "|---|---|---|---|---|---|",
+                "| task | class | iterations | sampler-K | retrained | target | shipped as |",
+                "|---|---|---|---|---|---|---|",
                 *classes,
             ]
             if classes
