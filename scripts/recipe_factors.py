@@ -473,7 +473,8 @@ def class_retrain_table() -> list[str]:
         "baseline on the same seeds (points, 95 % interval). A retrained one that beats it is promoted to "
         "`checkpoints/TASK-CLASS`, and the first-recipe one with every result that measured it moves to `legacy/`. "
         "StackCube's DiT missed its target at 10,000 iterations with its loss still falling: "
-        "`fasa sweep experiments/retrain-dit-long.toml` trains it for 25,000 (staged in `checkpoints/retrain-long`).",
+        "`fasa sweep experiments/retrain-dit-long.toml` trains it for 25,000 (staged in `checkpoints/retrain-long` "
+        "until promoted).",
         "",
         "| task | class | iterations | sampler-K | retrained | target | first recipe "
         "| retrained - first recipe (paired) | train wall min (manifest; the CPU was shared) | shipped as |",
