@@ -128,7 +128,8 @@ CASES = [
         "ddim",
         16,
     ),
-    # the retrained DiTs and flow policies at their own sampler and K, on their 100-pair curves (experiments/classes.toml)
+    # the retrained DiTs and flow policies at their own sampler and K, on their 100-pair curves
+    # (experiments/classes.toml)
     (
         "results/calibrate/PickCube-v1-dit-dpm-5",
         "results/eval/PickCube-v1-dit-dpm-5",
