@@ -311,9 +311,10 @@ def table() -> str:
     return "\n".join(lines) + "\n"
 
 
-RETRAINS = {"retrain": 100, "retrain-300": 300}
+RETRAINS = {"retrain": 100, "retrain-300": 300, "retrain-500": 500}
 """Each retraining's folder under results/recipe (and checkpoints/ while staged) and its demonstrations per task:
-experiments/retrain.toml, then StackCube's on three times as many (experiments/retrain-stack300.toml)."""
+experiments/retrain.toml, then StackCube's on three times as many (experiments/retrain-stack300.toml), then the
+U-Nets that missed their target on more (experiments/retrain-demos.toml: PickCube's 300, StackCube's 500)."""
 RETRAIN_TARGETS = {"PickCube-v1": 0.90, "PushCube-v1": 0.90, "StackCube-v1": 0.80}
 """#23's targets at each policy's own sampler (the U-Net's DDPM K = 100), seeds 1000-1099."""
 
@@ -368,6 +369,10 @@ def retrain_table() -> list[str]:
             if ddim.exists() and knee.exists()
             else "-"
         )
+        # more demonstrations, same recipe: paired by seed with the 100-demonstration retrain at DDPM K = 100
+        fewer = RESULTS / "retrain" / f"{task}-ddpm-100" / "episodes.jsonl"
+        own_episodes = folder / f"{task}-ddpm-100" / "episodes.jsonl"
+        more = paired_difference(own_episodes, fewer) if variant != "retrain" and fewer.exists() else "-"
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
         minutes = quoted.get("train_wall_time_min", "-") if quotes(manifest, own) else "-"
@@ -376,7 +381,7 @@ def retrain_table() -> list[str]:
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%}: {met} | "
             f"{_success(first) if first.exists() else '-'} | "
-            f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {minutes} | {where if quoted else '-'} |"
+            f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {more} | {minutes} | {where if quoted else '-'} |"
         )
     if not rows:
         return []
@@ -390,12 +395,15 @@ def retrain_table() -> list[str]:
         "first-recipe one with every result that measured it moves to `legacy/` (legacy/README.md). The first-recipe "
         "baselines at DDPM K = 100 were measured with rollout 1 (one env reused across resets), so they are not "
         "paired with the new ones; at DDIM K = 16 the difference is paired by seed with the first-recipe U-Net's "
-        "knee baseline (rollout 2), in points with a 95 % interval.",
+        "knee baseline (rollout 2), in points with a 95 % interval. The U-Nets that missed their target were "
+        "retrained on more demonstrations with the same recipe and iterations (`fasa sweep "
+        "experiments/retrain-demos.toml --set task=TASK demos=N`, staged in `checkpoints/retrain-N`).",
         "",
         "| task | demonstrations | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) "
         "| retrained, DDIM 16 | retrained - first recipe, DDIM 16 (paired) "
+        "| retrained - 100-demonstration retrain, DDPM 100 (paired) "
         "| train wall min (manifest; the CPU was shared) | shipped as |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
