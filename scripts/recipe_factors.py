@@ -313,8 +313,8 @@ def table() -> str:
 
 RETRAINS = {"retrain": 100, "retrain-300": 300, "retrain-500": 500}
 """Each retraining's folder under results/recipe (and checkpoints/ while staged) and its demonstrations per task:
-experiments/retrain.toml, then StackCube's on three times as many (experiments/retrain-stack300.toml), then the
-U-Nets that missed their target on more (experiments/retrain-demos.toml: PickCube's 300, StackCube's 500)."""
+experiments/retrain.toml, then on more (experiments/retrain-demos.toml: StackCube's 300, then for the U-Nets that
+missed their target PickCube's 300 and StackCube's 500)."""
 RETRAIN_TARGETS = {"PickCube-v1": 0.90, "PushCube-v1": 0.90, "StackCube-v1": 0.80}
 """#23's targets at each policy's own sampler (the U-Net's DDPM K = 100), seeds 1000-1099."""
 
