@@ -343,40 +343,41 @@ def retrain_manifest(variant: str, task: str) -> Path:
     return staged if staged.exists() else Path("checkpoints") / task / "manifest.json"
 
 
-def retrainings() -> list[tuple[str, int, str, float, Path]]:
-    """(variant, demonstrations, task, target, results folder) of every retraining measured so far."""
-    return [
-        (variant, demos, task, target, RESULTS / variant)
-        for variant, demos in RETRAINS.items()
-        for task, target in RETRAIN_TARGETS.items()
-        if (RESULTS / variant / f"{task}-ddpm-100" / "summary.json").exists()
-    ]
+def retrainings():
+    """Each U-Net retraining measured so far: (variant, demonstrations, task, target, its DDPM-100 and DDIM-16
+    summaries, its manifest, whether it ships in checkpoints/TASK, known by that manifest quoting this
+    very summary)."""
+    for variant, demos in RETRAINS.items():
+        for task, target in RETRAIN_TARGETS.items():
+            folder = RESULTS / variant
+            own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
+            if not own.exists():
+                continue
+            manifest = retrain_manifest(variant, task)
+            promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
+            yield variant, demos, task, target, own, ddim, manifest, promoted
 
 
 def retrain_table() -> list[str]:
     """The U-Nets retrained with `fasa train`'s default recipe (`fasa sweep experiments/retrain.toml`), each beside
     its target and the first-recipe checkpoint of the same task."""
     rows = []
-    for variant, demos, task, target, folder in retrainings():
-        own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
-        manifest = retrain_manifest(variant, task)
+    for variant, demos, task, target, own, ddim, manifest, promoted in retrainings():
         base = json.loads(own.read_text())["modes"]["baseline"]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
         first = first_recipe(f"results/baseline/{task}-ddpm-100/summary.json")
         knee = first_recipe(f"results/knee/{task}-ddim-16/episodes.jsonl")
-        versus = (
-            paired_difference(folder / f"{task}-ddim-16" / "episodes.jsonl", knee)
-            if ddim.exists() and knee.exists()
-            else "-"
-        )
+        versus = paired_difference(ddim.parent / "episodes.jsonl", knee) if ddim.exists() and knee.exists() else "-"
         # more demonstrations, same recipe: paired by seed with the 100-demonstration retrain at DDPM K = 100
         fewer = RESULTS / "retrain" / f"{task}-ddpm-100" / "episodes.jsonl"
-        own_episodes = folder / f"{task}-ddpm-100" / "episodes.jsonl"
-        more = paired_difference(own_episodes, fewer) if variant != "retrain" and fewer.exists() else "-"
+        more = (
+            "-"
+            if variant == "retrain" or not fewer.exists()
+            else paired_difference(own.parent / "episodes.jsonl", fewer)
+        )
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
         minutes = quoted.get("train_wall_time_min", "-") if quotes(manifest, own) else "-"
-        promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
         where = "checkpoints/" + task if promoted else "staged" if manifest.parent.parent.name == variant else "no"
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%}: {met} | "
@@ -502,10 +503,7 @@ README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
 def retrain_brief() -> list[str]:
     """The README's lines on the retrained U-Nets: each one's baselines against its target, and where it ships."""
     rows = []
-    for variant, demos, task, target, folder in retrainings():
-        own, ddim = folder / f"{task}-ddpm-100" / "summary.json", folder / f"{task}-ddim-16" / "summary.json"
-        manifest = retrain_manifest(variant, task)
-        promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
+    for _variant, demos, task, target, own, ddim, _manifest, promoted in retrainings():
         rows.append(
             f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
