@@ -311,10 +311,14 @@ def table() -> str:
     return "\n".join(lines) + "\n"
 
 
-RETRAINS = {"retrain": 100, "retrain-300": 300, "retrain-500": 500}
+RETRAINS = {"retrain": 100, "retrain-300": 300, "retrain-500": 500, "retrain-long": 300}
 """Each retraining's folder under results/recipe (and checkpoints/ while staged) and its demonstrations per task:
 experiments/retrain.toml, then on more (experiments/retrain-demos.toml: StackCube's 300, then for the U-Nets that
-missed their target PickCube's 300 and StackCube's 500)."""
+missed their target PickCube's 300 and StackCube's 500), then StackCube's 300 for longer
+(experiments/retrain-unet-long.toml)."""
+EXTENDS = {"retrain-300": "retrain", "retrain-500": "retrain", "retrain-long": "retrain-300"}
+"""The retraining each one changes one thing of, which it is paired with by seed at DDPM K = 100: more
+demonstrations than the 100-demonstration one, or more iterations on the same 300."""
 RETRAIN_TARGETS = {"PickCube-v1": 0.90, "PushCube-v1": 0.90, "StackCube-v1": 0.80}
 """#23's targets at each policy's own sampler (the U-Net's DDPM K = 100), seeds 1000-1099."""
 
@@ -368,19 +372,20 @@ def retrain_table() -> list[str]:
         first = first_recipe(f"results/baseline/{task}-ddpm-100/summary.json")
         knee = first_recipe(f"results/knee/{task}-ddim-16/episodes.jsonl")
         versus = paired_difference(ddim.parent / "episodes.jsonl", knee) if ddim.exists() and knee.exists() else "-"
-        # more demonstrations, same recipe: paired by seed with the 100-demonstration retrain at DDPM K = 100
-        fewer = RESULTS / "retrain" / f"{task}-ddpm-100" / "episodes.jsonl"
+        # one thing changed (more demonstrations, or more iterations): paired by seed at DDPM K = 100
+        before = RESULTS / EXTENDS.get(variant, variant) / f"{task}-ddpm-100" / "episodes.jsonl"
         more = (
             "-"
-            if variant == "retrain" or not fewer.exists()
-            else paired_difference(own.parent / "episodes.jsonl", fewer)
+            if variant not in EXTENDS or not before.exists()
+            else f"{paired_difference(own.parent / 'episodes.jsonl', before)} ({EXTENDS[variant]})"
         )
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
         minutes = quoted.get("train_wall_time_min", "-") if quotes(manifest, own) else "-"
         where = "checkpoints/" + task if promoted else "staged" if manifest.parent.parent.name == variant else "no"
         rows.append(
-            f"| {task} | {demos} | {_success(own)} | {target:.0%}: {met} | "
+            f"| {task} | {demos} | {_iterations(manifest) if quotes(manifest, own) else '-'} | {_success(own)} | "
+            f"{target:.0%}: {met} | "
             f"{_success(first) if first.exists() else '-'} | "
             f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {more} | {minutes} | {where if quoted else '-'} |"
         )
@@ -398,13 +403,16 @@ def retrain_table() -> list[str]:
         "paired with the new ones; at DDIM K = 16 the difference is paired by seed with the first-recipe U-Net's "
         "knee baseline (rollout 2), in points with a 95 % interval. The U-Nets that missed their target were "
         "retrained on more demonstrations with the same recipe and iterations (`fasa sweep "
-        "experiments/retrain-demos.toml --set task=TASK demos=N`, staged in `checkpoints/retrain-N`).",
+        "experiments/retrain-demos.toml --set task=TASK demos=N`, staged in `checkpoints/retrain-N`), and "
+        "StackCube's, which missed it on 300 and on 500, for 25,000 iterations on the 300 (`fasa sweep "
+        "experiments/retrain-unet-long.toml`, staged in `checkpoints/retrain-long`). The last paired column holds "
+        "each against the retraining it changes one thing of (named in brackets).",
         "",
-        "| task | demonstrations | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) "
+        "| task | demonstrations | iterations | retrained, DDPM 100 | target | first recipe, DDPM 100 (rollout 1) "
         "| retrained, DDIM 16 | retrained - first recipe, DDIM 16 (paired) "
-        "| retrained - 100-demonstration retrain, DDPM 100 (paired) "
+        "| retrained - the retraining it extends, DDPM 100 (paired) "
         "| train wall min (manifest; the CPU was shared) | shipped as |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 
@@ -503,9 +511,11 @@ README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
 def retrain_brief() -> list[str]:
     """The README's lines on the retrained U-Nets: each one's baselines against its target, and where it ships."""
     rows = []
-    for _variant, demos, task, target, own, ddim, _manifest, promoted in retrainings():
+    for _variant, demos, task, target, own, ddim, manifest, promoted in retrainings():
         rows.append(
-            f"| {task} | {demos} | {_success(own)} | {target:.0%} | {_success(ddim) if ddim.exists() else '-'} | "
+            f"| {task} | {demos} | {_iterations(manifest) if quotes(manifest, own) else '-'} | {_success(own)} | "
+            f"{target:.0%} | "
+            f"{_success(ddim) if ddim.exists() else '-'} | "
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"
         )
     classes = []
@@ -517,8 +527,9 @@ def retrain_brief() -> list[str]:
             f"{f'`checkpoints/{name}`' if promoted else 'staged, not shipped'} |"
         )
     return [
-        "| task | demonstrations | retrained U-Net, DDPM 100 | target | DDIM 16 | paper's DP (Table 2) | shipped as |",
-        "|---|---|---|---|---|---|---|",
+        "| task | demonstrations | iterations | retrained U-Net, DDPM 100 | target | DDIM 16 | paper's DP (Table 2) "
+        "| shipped as |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
         *(
             [

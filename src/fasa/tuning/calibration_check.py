@@ -128,6 +128,15 @@ CASES = [
         "ddim",
         16,
     ),
+    # the 100-demonstration PickCube U-Net that shipped before the 300-demonstration one replaced it: its
+    # calibration and knee moved beside its other results when it went back to its staging place
+    (
+        "results/recipe/retrain/PickCube-v1-calibrate-ddim-16",
+        "results/recipe/retrain/PickCube-v1-knee-ddim-16",
+        "checkpoints/retrain/PickCube-v1",
+        "ddim",
+        16,
+    ),
     # the retrained DiTs and flow policies at their own sampler and K, on their 100-pair curves
     # (experiments/classes.toml)
     (
