@@ -17,6 +17,21 @@ experiment and doc lines that still name a moved path (aggregate tables are rege
 the fixture's new entries (``python tests/unit/test_shipped.py --write-golden``).
 
     python scripts/retire.py PickCube-v1-dit PushCube-v1-dit [--staged checkpoints/retrain] [--dry-run]
+
+``--back-to checkpoints/VARIANT`` replaces a shipped checkpoint that was itself a staged retraining (its manifest
+names its baseline under ``results/recipe/VARIANT``) without retiring it: legacy/ keeps one generation, the first
+recipe's, and a replaced retraining is still a row of the recipe tables. Instead of steps 1-3 it
+
+1. moves ``checkpoints/NAME`` back to ``checkpoints/VARIANT/NAME`` (its manifest already names where it was
+   measured);
+2. moves each folder that measured it under the shipped name (``results/KIND/NAME-REST``, KIND one of
+   :data:`SHIPPED_KINDS`) beside its other results, as ``results/recipe/VARIANT/NAME-KIND-REST``;
+3. moves the staged replacement's folders of those kinds (``results/recipe/STAGED/NAME-KIND-REST``) to the
+   shipped places (``results/KIND/NAME-REST``);
+
+and points each moved record's policy at where the weights it measured now are (the hashes are unchanged).
+
+    python scripts/retire.py PickCube-v1 --staged checkpoints/retrain-300 --back-to checkpoints/retrain
 """
 
 from __future__ import annotations
@@ -154,6 +169,104 @@ def plan(names: list[str], staged_root: Path) -> list[tuple[str, list[tuple[Path
     return moves
 
 
+SHIPPED_KINDS = {
+    "knee": "knee",
+    "tune-validation": "tune/validation",
+    "tune": "tune",
+    "calibrate": "calibrate",
+    "eval": "eval",
+}
+"""The results/ folders that measure a shipped checkpoint under its shipped name (results/SUB/NAME-REST) by the
+KIND they take beside a staged one's own results (results/recipe/VARIANT/NAME-KIND-REST); longest KIND first."""
+
+
+def beside_staged(folder: Path, name: str, variant: str) -> Path | None:
+    """results/knee/NAME-ddim-16 -> results/recipe/VARIANT/NAME-knee-ddim-16 (None: no such kind or name)."""
+    kind = next((k for k, sub in SHIPPED_KINDS.items() if folder.parent == Path("results") / sub), None)
+    if kind is None or not folder.name.startswith(f"{name}-"):
+        return None
+    return Path("results/recipe") / variant / f"{name}-{kind}-{folder.name[len(name) + 1 :]}"
+
+
+def at_shipped_place(folder: Path, name: str) -> Path | None:
+    """The inverse: results/recipe/VARIANT/NAME-knee-ddim-16 -> results/knee/NAME-ddim-16 (None: not such a kind)."""
+    for kind, sub in SHIPPED_KINDS.items():
+        if folder.name.startswith(f"{name}-{kind}-"):
+            return Path("results") / sub / f"{name}-{folder.name[len(name) + len(kind) + 2 :]}"
+    return None
+
+
+def repoint_policy(folder: Path, old: str, new: str, dry_run: bool) -> None:
+    """Each record's policy value ``old`` becomes ``new``, as a whole JSON string, so the rest stays byte for byte."""
+    for record in RECORDS:
+        path = folder / record
+        if path.is_file() and f'"{old}"' in path.read_text():
+            print(f"  {path}: policy {old} -> {new}")
+            if not dry_run:
+                path.write_text(path.read_text().replace(f'"{old}"', f'"{new}"'))
+
+
+def plan_back(name: str, staged_root: Path, back_to: Path) -> list[tuple[Path, Path, str, str]]:
+    """(source, dest, old policy, new policy) of every move that sends checkpoints/NAME back to BACK_TO/NAME and
+    ships STAGED/NAME in its place, all checked before any is made."""
+    checkpoint, staged, home = Path("checkpoints") / name, staged_root / name, back_to / name
+    for folder, what in ((checkpoint, "shipped checkpoint"), (staged, "staged checkpoint")):
+        if not (folder / "model.safetensors").exists() or not (folder / "manifest.json").exists():
+            sys.exit(f"retire: no {what} {folder} (model.safetensors and manifest.json)")
+    baseline = json.loads((checkpoint / "manifest.json").read_text()).get("baseline", {}).get("results", "")
+    if not baseline.startswith(f"results/recipe/{back_to.name}/"):
+        sys.exit(
+            f"retire: checkpoints/{name}'s manifest names its baseline {baseline!r}, not under "
+            f"results/recipe/{back_to.name}/: it was not staged in {back_to}, so it is retired to legacy/ instead"
+        )
+    if home.exists():
+        sys.exit(f"retire: {home} exists already; move it aside first")
+    out, shipped_policy, home_policy = [], f"checkpoints/{name}", str(home)
+    for folder in measured_folders(name, weights_digest(checkpoint)):
+        if folder.parts[:2] == ("results", "recipe"):
+            continue  # measured while staged: its staging results, which stay
+        dest = beside_staged(folder, name, back_to.name)
+        if dest is None:
+            sys.exit(f"retire: {folder} measured checkpoints/{name} and is of no kind in {sorted(SHIPPED_KINDS)}")
+        out.append((folder, dest, shipped_policy, home_policy))
+    vacated = {source for source, *_ in out}
+    incoming = []
+    for folder in measured_folders(name, weights_digest(staged), root=Path("results/recipe") / staged_root.name):
+        dest = at_shipped_place(folder, name)
+        if dest is not None:
+            incoming.append((folder, dest, str(staged), shipped_policy))
+    moves = [*out, (checkpoint, home, "", ""), (staged, checkpoint, "", ""), *incoming]
+    for source, dest, *_ in moves:
+        if not tracked(source):
+            sys.exit(f"retire: {source} is not tracked by git; commit it (or move it aside) first")
+        if dest.exists() and dest not in vacated and dest != checkpoint:
+            sys.exit(f"retire: {dest} exists already; move it aside first")
+    return moves
+
+
+def send_back(names: list[str], staged_root: Path, back_to: Path, dry_run: bool = False) -> dict[str, str]:
+    """Ship each STAGED/NAME, sending the checkpoint it replaces back to BACK_TO/NAME (see the module's doc)."""
+    if len(set(names)) != len(names):
+        sys.exit(f"retire: a name is given twice: {names}")
+    plans = [(name, plan_back(name, staged_root, back_to)) for name in names]
+    moved: dict[str, str] = {}
+    for name, moves in plans:
+        print(f"{name}:")
+        for source, dest, old, new in moves:
+            git_mv(source, dest, dry_run)
+            moved[str(source)] = str(dest)
+            if old:
+                repoint_policy(source if dry_run else dest, old, new, dry_run)
+    hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})
+    print("\nstill to do by hand:")
+    print(f"  python tests/unit/test_shipped.py --write-golden {' '.join(names)}   # the shipped weights' actions")
+    print("  regenerate the tables that read the moved folders (calibration_check, tuned, replay, the reports)")
+    if hand:
+        print("  lines naming a moved result folder:")
+        print("\n".join(f"    {hit}" for hit in hand))
+    return moved
+
+
 def retire(names: list[str], dry_run: bool = False, staged_root: Path = Path("checkpoints/retrain")) -> dict[str, str]:
     """Move each checkpoint and what measured it to legacy/, promote the staged ones; returns old -> new paths."""
     moved: dict[str, str] = {}
@@ -189,9 +302,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--staged", type=Path, default=Path("checkpoints/retrain"), help="where the replacements are staged"
     )
+    parser.add_argument(
+        "--back-to",
+        type=Path,
+        help="send each replaced checkpoint back to this staging folder, not to legacy/ (it was staged there)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print what would move; change nothing")
     args = parser.parse_args(argv)
-    retire(args.names, args.dry_run, args.staged)
+    if args.back_to:
+        send_back(args.names, args.staged, args.back_to, args.dry_run)
+    else:
+        retire(args.names, args.dry_run, args.staged)
 
 
 if __name__ == "__main__":

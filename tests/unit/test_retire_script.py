@@ -131,3 +131,72 @@ def test_nothing_moves_when_a_folder_to_move_is_not_tracked(repo):
     refused = retire(repo, "T-dit")
     assert refused.returncode != 0 and "results/eval/T-dit-untracked is not tracked" in refused.stderr
     assert tree(repo) == before
+
+
+@pytest.fixture
+def staged_repo(tmp_path):
+    """A shipped checkpoint that was a staged retraining (checkpoints/retrain/T, results/recipe/retrain), its
+    replacement staged in checkpoints/retrain-300 with a knee of its own."""
+    from fasa.io import weights_digest
+
+    def checkpoint(folder: str, weights: bytes, variant: str) -> str:
+        write(tmp_path / folder / "model.safetensors", weights)
+        baseline = {"baseline": {"results": f"results/recipe/{variant}/T-ddpm-100/summary.json"}}
+        write(tmp_path / folder / "manifest.json", json.dumps(baseline))
+        return weights_digest(tmp_path / folder)
+
+    old = checkpoint("checkpoints/T", b"shipped weights", "retrain")
+    new = checkpoint("checkpoints/retrain-300/T", b"better weights", "retrain-300")
+    write(tmp_path / "results/recipe/retrain/T-ddpm-100/run.json", run_json("checkpoints/retrain/T", old))
+    write(tmp_path / "results/recipe/retrain-300/T-ddpm-100/run.json", run_json("checkpoints/retrain-300/T", new))
+    knee = json.dumps({"policy": "checkpoints/T", "weights": old, "note": "checkpoints/T-x"}, indent=2) + "\n"
+    write(tmp_path / "results/knee/T-ddim-16/run.json", knee)
+    write(tmp_path / "results/tune/T-ddim-16/run.json", run_json("checkpoints/T", old))
+    write(tmp_path / "results/tune/validation/T-ddim-16/run.json", run_json("checkpoints/T", old))
+    write(tmp_path / "results/recipe/retrain-300/T-knee-ddim-16/run.json", run_json("checkpoints/retrain-300/T", new))
+    write(tmp_path / "tests/fixtures/shipped_actions.npz", b"")
+    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(["git", "add", "-A"], cwd=tmp_path, check=True)
+    return tmp_path, old, new
+
+
+def test_back_to_returns_the_replaced_retraining_to_its_staging_place_with_what_measured_it(staged_repo):
+    repo, old, new = staged_repo
+    before = tree(repo)
+    dry = retire(repo, "T", "--staged", "checkpoints/retrain-300", "--back-to", "checkpoints/retrain", "--dry-run")
+    assert dry.returncode == 0, dry.stderr
+    assert tree(repo) == before
+    done = retire(repo, "T", "--staged", "checkpoints/retrain-300", "--back-to", "checkpoints/retrain")
+    assert done.returncode == 0, done.stderr
+    assert (repo / "checkpoints/T/model.safetensors").read_bytes() == b"better weights"
+    assert (repo / "checkpoints/retrain/T/model.safetensors").read_bytes() == b"shipped weights"
+    assert not (repo / "checkpoints/retrain-300/T").exists()
+
+    def record(path: str) -> dict:
+        return json.loads((repo / path / "run.json").read_text())
+
+    # what measured the replaced weights under the shipped name: beside its staging results, naming where it is
+    for path in ("knee/T-ddim-16", "tune/T-ddim-16", "tune/validation/T-ddim-16"):
+        kind, rest = path.rsplit("/T-", 1)
+        moved = f"results/recipe/retrain/T-{kind.replace('/', '-')}-{rest}"
+        assert record(moved)["policy"] == "checkpoints/retrain/T" and record(moved)["weights"] == old, moved
+    # only the whole value changed: another string that starts with the name, and the layout, stay
+    knee = (repo / "results/recipe/retrain/T-knee-ddim-16/run.json").read_text()
+    assert knee == before[Path("results/knee/T-ddim-16/run.json")].decode().replace(
+        '"checkpoints/T"', '"checkpoints/retrain/T"'
+    )
+    assert '"checkpoints/T-x"' in knee
+    # the replacement's own knee takes the shipped place; the staging baselines stay where the recipe table reads
+    assert record("results/knee/T-ddim-16") == {"policy": "checkpoints/T", "weights": new}
+    assert not (repo / "results/recipe/retrain-300/T-knee-ddim-16").exists()
+    for stays in ("results/recipe/retrain/T-ddpm-100", "results/recipe/retrain-300/T-ddpm-100"):
+        assert (repo / stays / "run.json").read_bytes() == before[Path(stays) / "run.json"], stays
+    assert "--write-golden T" in done.stdout
+
+
+def test_back_to_refuses_a_checkpoint_that_was_not_staged_there(staged_repo):
+    repo, _, _ = staged_repo
+    before = tree(repo)
+    refused = retire(repo, "T", "--staged", "checkpoints/retrain-300", "--back-to", "checkpoints/retrain-500")
+    assert refused.returncode != 0 and "not under results/recipe/retrain-500/" in refused.stderr
+    assert tree(repo) == before
