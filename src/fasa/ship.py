@@ -272,6 +272,8 @@ def ship(args: ShipArgs) -> Path:
             "last_seed": planning.get("last_seed"),
             "conversion_failures": demo_meta.get("conversion_failures"),
             "converted": demo_meta.get("converted"),
+            # what the demonstrations cost (`fasa data`, planning and conversion), beside what they gave
+            "wall_time_s": demo_meta.get("wall_time_s"),
         },
         "iterations": training.get("iterations"),
         "batch_size": training.get("batch_size"),
@@ -317,6 +319,7 @@ def _suite_sources(demo_meta: dict) -> dict:
             "attempted": m.get("attempted"),
             "expert_failures": m.get("expert_failures"),
             "expert_success_rate": m.get("expert_success_rate"),
+            "wall_time_s": m.get("wall_time_s"),
         }
         for task, m in demo_meta.get("tasks", {}).items()
     }

@@ -256,6 +256,7 @@ def test_ship_keeps_an_rgb_policy_apart_from_the_state_one(rgb_policy, tmp_path)
     assert "--random-shift 2" in manifest["commands"]["train"]
     assert "--privileged-weight 1.0" in manifest["commands"]["train"]
     assert "--obs-mode rgb" in manifest["commands"]["data"] and manifest["demonstration_source"]["converted"] == 2
+    assert manifest["demonstration_source"]["wall_time_s"] > 0  # the data's cost travels with the checkpoint
     assert (tmp_path / "results" / f"{target.name}-ddpm-100" / "summary.json").exists()
 
 
