@@ -349,8 +349,8 @@ def retrain_manifest(variant: str, task: str) -> Path:
 
 def retrainings():
     """Each U-Net retraining measured so far: (variant, demonstrations, task, target, its DDPM-100 and DDIM-16
-    summaries, its manifest, whether it ships in checkpoints/TASK, known by that manifest quoting this
-    very summary)."""
+    summaries, its manifest, whether that manifest is this retraining's (it quotes this very summary: a
+    checkpoints/TASK that holds other weights is not), and whether it ships in checkpoints/TASK)."""
     for variant, demos in RETRAINS.items():
         for task, target in RETRAIN_TARGETS.items():
             folder = RESULTS / variant
@@ -358,15 +358,16 @@ def retrainings():
             if not own.exists():
                 continue
             manifest = retrain_manifest(variant, task)
-            promoted = manifest.parent.parent.name == "checkpoints" and quotes(manifest, own)
-            yield variant, demos, task, target, own, ddim, manifest, promoted
+            own_manifest = quotes(manifest, own)
+            promoted = own_manifest and manifest.parent.parent.name == "checkpoints"
+            yield variant, demos, task, target, own, ddim, manifest, own_manifest, promoted
 
 
 def retrain_table() -> list[str]:
     """The U-Nets retrained with `fasa train`'s default recipe (`fasa sweep experiments/retrain.toml`), each beside
     its target and the first-recipe checkpoint of the same task."""
     rows = []
-    for variant, demos, task, target, own, ddim, manifest, promoted in retrainings():
+    for variant, demos, task, target, own, ddim, manifest, own_manifest, promoted in retrainings():
         base = json.loads(own.read_text())["modes"]["baseline"]
         met = "met" if base["success_rate"] >= target else f"missed by {100 * (target - base['success_rate']):.0f}"
         first = first_recipe(f"results/baseline/{task}-ddpm-100/summary.json")
@@ -381,10 +382,10 @@ def retrain_table() -> list[str]:
         )
         quoted = json.loads(manifest.read_text()) if manifest.exists() else {}
         # the minutes of this retraining's checkpoint, not of whatever checkpoints/TASK holds
-        minutes = quoted.get("train_wall_time_min", "-") if quotes(manifest, own) else "-"
+        minutes = quoted.get("train_wall_time_min", "-") if own_manifest else "-"
         where = "checkpoints/" + task if promoted else "staged" if manifest.parent.parent.name == variant else "no"
         rows.append(
-            f"| {task} | {demos} | {_iterations(manifest) if quotes(manifest, own) else '-'} | {_success(own)} | "
+            f"| {task} | {demos} | {_iterations(manifest) if own_manifest else '-'} | {_success(own)} | "
             f"{target:.0%}: {met} | "
             f"{_success(first) if first.exists() else '-'} | "
             f"{_success(ddim) if ddim.exists() else '-'} | {versus} | {more} | {minutes} | {where if quoted else '-'} |"
@@ -511,9 +512,9 @@ README_END = "<!-- scripts/recipe_factors.py retrain: end -->"
 def retrain_brief() -> list[str]:
     """The README's lines on the retrained U-Nets: each one's baselines against its target, and where it ships."""
     rows = []
-    for _variant, demos, task, target, own, ddim, manifest, promoted in retrainings():
+    for _variant, demos, task, target, own, ddim, manifest, own_manifest, promoted in retrainings():
         rows.append(
-            f"| {task} | {demos} | {_iterations(manifest) if quotes(manifest, own) else '-'} | {_success(own)} | "
+            f"| {task} | {demos} | {_iterations(manifest) if own_manifest else '-'} | {_success(own)} | "
             f"{target:.0%} | "
             f"{_success(ddim) if ddim.exists() else '-'} | "
             f"{PAPER_DP[task]} | {f'`checkpoints/{task}`' if promoted else 'staged, not shipped'} |"

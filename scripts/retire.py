@@ -142,6 +142,19 @@ def still_named(moved: dict[str, str]) -> list[str]:
     return hits
 
 
+def print_hand_work(moved: dict[str, str], golden_command: str) -> None:
+    """What is left after the moves: the shipped weights' golden actions, the tables to regenerate, and the
+    lines that still name a moved result folder (checkpoint paths are named on purpose: the shipped path is
+    reused)."""
+    hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})
+    print("\nstill to do by hand:")
+    print(f"  {golden_command}   # the shipped checkpoints' golden actions")
+    print("  regenerate the tables that read the moved folders (calibration_check, tuned, replay, the reports)")
+    if hand:
+        print("  lines naming a moved result folder:")
+        print("\n".join(f"    {hit}" for hit in hand))
+
+
 def plan(names: list[str], staged_root: Path) -> list[tuple[str, list[tuple[Path, Path]]]]:
     """Every move, per name, checked before any is made: a failure part-way would leave a half-retired tree."""
     if len(set(names)) != len(names):
@@ -177,7 +190,8 @@ SHIPPED_KINDS = {
     "eval": "eval",
 }
 """The results/ folders that measure a shipped checkpoint under its shipped name (results/SUB/NAME-REST) by the
-KIND they take beside a staged one's own results (results/recipe/VARIANT/NAME-KIND-REST); longest KIND first."""
+KIND they take beside a staged one's own results (results/recipe/VARIANT/NAME-KIND-REST); tune-validation comes
+before tune, so that the prefix match of :func:`at_shipped_place` takes the longer."""
 
 
 def beside_staged(folder: Path, name: str, variant: str) -> Path | None:
@@ -257,13 +271,7 @@ def send_back(names: list[str], staged_root: Path, back_to: Path, dry_run: bool 
             moved[str(source)] = str(dest)
             if old:
                 repoint_policy(source if dry_run else dest, old, new, dry_run)
-    hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})
-    print("\nstill to do by hand:")
-    print(f"  python tests/unit/test_shipped.py --write-golden {' '.join(names)}   # the shipped weights' actions")
-    print("  regenerate the tables that read the moved folders (calibration_check, tuned, replay, the reports)")
-    if hand:
-        print("  lines naming a moved result folder:")
-        print("\n".join(f"    {hit}" for hit in hand))
+    print_hand_work(moved, f"python tests/unit/test_shipped.py --write-golden {' '.join(names)}")
     return moved
 
 
@@ -285,14 +293,7 @@ def retire(names: list[str], dry_run: bool = False, staged_root: Path = Path("ch
         else:
             print(f"  no staged {staged_root / name}: checkpoints/{name} is retired without a replacement")
     rename_golden(names, dry_run)
-    # the retired checkpoints' own paths are named on purpose in many places (the shipped path is reused)
-    hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})
-    print("\nstill to do by hand:")
-    print("  python tests/unit/test_shipped.py --write-golden   # the promoted checkpoints' golden actions")
-    print("  regenerate the tables that read the moved folders (calibration_check, tuned, replay, the reports)")
-    if hand:
-        print("  lines naming a moved result folder:")
-        print("\n".join(f"    {hit}" for hit in hand))
+    print_hand_work(moved, "python tests/unit/test_shipped.py --write-golden")
     return moved
 
 
