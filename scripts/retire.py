@@ -142,14 +142,15 @@ def still_named(moved: dict[str, str]) -> list[str]:
     return hits
 
 
-def print_hand_work(moved: dict[str, str], golden_command: str) -> None:
-    """What is left after the moves: the shipped weights' golden actions, the tables to regenerate, and the
-    lines that still name a moved result folder (checkpoint paths are named on purpose: the shipped path is
-    reused)."""
+def print_hand_work(moved: dict[str, str], golden_command: str, commands: tuple[str, ...] = ()) -> None:
+    """What is left after the moves: the shipped weights' golden actions, the tables to regenerate (and any
+    other COMMANDS), and the lines that still name a moved result folder (checkpoint paths are named on purpose:
+    the shipped path is reused)."""
     hand = still_named({old: new for old, new in moved.items() if not old.startswith("checkpoints/")})
     print("\nstill to do by hand:")
     print(f"  {golden_command}   # the shipped checkpoints' golden actions")
     print("  regenerate the tables that read the moved folders (calibration_check, tuned, replay, the reports)")
+    print("".join(f"  {command}\n" for command in commands), end="")
     if hand:
         print("  lines naming a moved result folder:")
         print("\n".join(f"    {hit}" for hit in hand))
@@ -271,7 +272,13 @@ def send_back(names: list[str], staged_root: Path, back_to: Path, dry_run: bool 
             moved[str(source)] = str(dest)
             if old:
                 repoint_policy(source if dry_run else dest, old, new, dry_run)
-    print_hand_work(moved, f"python tests/unit/test_shipped.py --write-golden {' '.join(names)}")
+    # a knee sent back loses its place in the reproduction report, so it gets a report of its own beside it
+    reports = tuple(
+        f"fasa report {dest} --out {dest.split('-knee-')[0]}-knee-report"
+        for source, dest in moved.items()
+        if source.startswith("results/knee/")
+    )
+    print_hand_work(moved, f"python tests/unit/test_shipped.py --write-golden {' '.join(names)}", reports)
     return moved
 
 

@@ -192,6 +192,8 @@ def test_back_to_returns_the_replaced_retraining_to_its_staging_place_with_what_
     for stays in ("results/recipe/retrain/T-ddpm-100", "results/recipe/retrain-300/T-ddpm-100"):
         assert (repo / stays / "run.json").read_bytes() == before[Path(stays) / "run.json"], stays
     assert "--write-golden T" in done.stdout
+    # the knee that left the reproduction report gets a report of its own, beside it
+    assert "fasa report results/recipe/retrain/T-knee-ddim-16 --out results/recipe/retrain/T-knee-report" in done.stdout
 
 
 def test_back_to_refuses_a_checkpoint_that_was_not_staged_there(staged_repo):

@@ -128,12 +128,21 @@ CASES = [
         "ddim",
         16,
     ),
-    # the 100-demonstration PickCube U-Net that shipped before the 300-demonstration one replaced it: its
-    # calibration and knee moved beside its other results when it went back to its staging place
+    # the U-Nets that shipped before a stronger retraining replaced them: their calibration and knee moved beside
+    # their other results when they went back to their staging places
+    # the 100-demonstration PickCube U-Net, replaced by the 300-demonstration one
     (
         "results/recipe/retrain/PickCube-v1-calibrate-ddim-16",
         "results/recipe/retrain/PickCube-v1-knee-ddim-16",
         "checkpoints/retrain/PickCube-v1",
+        "ddim",
+        16,
+    ),
+    # the 300-demonstration StackCube U-Net (10,000 iterations) that shipped before the 25,000-iteration one
+    (
+        "results/recipe/retrain-300/StackCube-v1-calibrate-ddim-16",
+        "results/recipe/retrain-300/StackCube-v1-knee-ddim-16",
+        "checkpoints/retrain-300/StackCube-v1",
         "ddim",
         16,
     ),
