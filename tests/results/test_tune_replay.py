@@ -88,3 +88,18 @@ def test_the_committed_simulation_meets_the_contract_on_every_problem():
     for name, row in sim["problems"].items():
         assert row["error_rate"] <= ALPHA, f"{name}: {row['wrong']} of {row['runs']} answers lose more than the margin"
     assert sim["naive_repeated_looks_on_the_plateau"]["error_rate"] > 2 * ALPHA  # the problems have teeth
+
+
+def test_a_validation_case_names_its_class_setting_and_which_generation_it_measured():
+    from fasa.reporting.tune_checks import _case
+
+    def case(name: str, policy: str) -> str:
+        return _case({"case": name, "policy": policy})
+
+    assert case("PickCube-v1-ddim-16", "checkpoints/PickCube-v1") == "PickCube-v1 U-Net ddim-16"
+    assert case("PushCube-v1-dit-dpm-5", "legacy/checkpoints/PushCube-v1-dit") == "PushCube-v1 DiT dpm-5 (first recipe)"
+    # a replaced retraining's calibration lives beside its other results, as NAME-calibrate-REST
+    assert (
+        case("StackCube-v1-calibrate-ddim-16", "checkpoints/retrain-300/StackCube-v1")
+        == "StackCube-v1 U-Net ddim-16 (checkpoints/retrain-300, replaced)"
+    )

@@ -91,13 +91,21 @@ def replay_table(replay: dict) -> str:
 
 
 def _case(row: dict) -> str:
-    """ "PickCube-v1 U-Net ddim-16 (retrained)" from a validation row."""
-    task, rest = row["case"].split("-v1-", 1)
+    """ "PickCube-v1 U-Net ddim-16" from a validation row, with "(first recipe)" for a retired policy and
+    "(checkpoints/VARIANT, replaced)" for a retraining a stronger one replaced (its calibration folder is then
+    ``NAME-calibrate-REST``, beside its other results)."""
+    task, rest = row["case"].replace("-v1-calibrate-", "-v1-", 1).split("-v1-", 1)
     parts = rest.split("-")
     kind = {"dit": "DiT", "flow": "flow"}.get(parts[0], "U-Net")
     setting = "-".join(parts[1:] if kind != "U-Net" else parts)
-    retired = " (first recipe)" if row["policy"].startswith("legacy/") else ""
-    return f"{task}-v1 {kind} {setting}{retired}"
+    place = Path(row["policy"]).parent
+    if row["policy"].startswith("legacy/"):
+        note = " (first recipe)"
+    elif place != Path("checkpoints"):
+        note = f" ({place.as_posix()}, replaced)"
+    else:
+        note = ""
+    return f"{task}-v1 {kind} {setting}{note}"
 
 
 def validation_table(validation: dict) -> str:
