@@ -16,6 +16,7 @@ from fasa.reporting.tune_checks import (
     REPLAY_BLOCK,
     SIMULATION_BLOCK,
     VALIDATION_BLOCK,
+    _case,
     replay_table,
     simulation_table,
     validation_table,
@@ -91,8 +92,6 @@ def test_the_committed_simulation_meets_the_contract_on_every_problem():
 
 
 def test_a_validation_case_names_its_class_setting_and_which_generation_it_measured():
-    from fasa.reporting.tune_checks import _case
-
     def case(name: str, policy: str) -> str:
         return _case({"case": name, "policy": policy})
 
