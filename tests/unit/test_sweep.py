@@ -152,3 +152,16 @@ def test_a_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     runs = sweep(SweepArgs(file=path, dry_run=True))
     assert len(runs) == 1 and not marker.exists()
     assert capsys.readouterr().out.strip() == f"fasa report --out {marker}"  # the pattern matched nothing
+
+
+def test_a_step_can_run_another_experiment_with_its_positional_file_before_the_many_valued_set():
+    # after --set's values the file would parse as one more of them: to_argv puts positional arguments first
+    path = ROOT / "experiments/retrain-unet-long.toml"
+    (knee,) = plan(load_experiment(path), only=("knee",))
+    assert knee.argv[:2] == ("sweep", "experiments/knee.toml")
+    args = tyro.cli(SweepArgs, args=list(knee.argv[1:]))
+    assert args.file == Path("experiments/knee.toml") and "label=-knee" in args.set
+    # the run it plans is experiments/knee.toml's, on the staged checkpoint, beside its other results
+    (run,) = plan(load_experiment(ROOT / args.file), parse_overrides(args.set), only=args.only)
+    assert option(run.argv, "--policy") == ["checkpoints/retrain-long/StackCube-v1"]
+    assert option(run.argv, "--out") == ["results/recipe/retrain-long/StackCube-v1-knee-ddim-16"]

@@ -149,8 +149,13 @@ def substitute(value: Any, variables: dict, where: str) -> Any:
 
 
 def to_argv(command: str, args: dict) -> list[str]:
-    """A fasa command line from a step's arguments (see the module's docstring)."""
+    """A fasa command line from a step's arguments (see the module's docstring). The positional arguments come
+    first: after an option that takes several values they would be read as more of its values."""
     argv = [command]
+    positional = args.get("_", [])
+    for item in positional if isinstance(positional, list) else [positional]:
+        item = str(item)
+        argv += sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
     for key, value in args.items():
         if key == "_":
             continue
@@ -163,10 +168,6 @@ def to_argv(command: str, args: dict) -> list[str]:
             argv += [flag, *(str(v) for v in value)]
         else:
             argv += [flag, str(value)]
-    positional = args.get("_", [])
-    for item in positional if isinstance(positional, list) else [positional]:
-        item = str(item)
-        argv += sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
     return argv
 
 

@@ -12,6 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
+from fasa.reporting.tuned import policy_kind
+
 SIMULATION = Path("results/tune/simulation.json")
 REPLAY = Path("results/tune/replay.json")
 VALIDATION = Path("results/calibrate/validation.json")
@@ -92,12 +94,9 @@ def replay_table(replay: dict) -> str:
 
 def _case(row: dict) -> str:
     """ "PickCube-v1 U-Net ddim-16" from a validation row, with "(first recipe)" for a retired policy and
-    "(checkpoints/VARIANT, replaced)" for a retraining a stronger one replaced (its calibration folder is then
-    ``NAME-calibrate-REST``, beside its other results)."""
-    task, rest = row["case"].replace("-v1-calibrate-", "-v1-", 1).split("-v1-", 1)
-    parts = rest.split("-")
-    kind = {"dit": "DiT", "flow": "flow"}.get(parts[0], "U-Net")
-    setting = "-".join(parts[1:] if kind != "U-Net" else parts)
+    "(checkpoints/VARIANT, replaced)" for a retraining that a stronger one replaced."""
+    task = row["case"].split("-v1-", 1)[0]
+    setting = "-".join(row["case"].split("-")[-2:])  # every case name ends in SAMPLER-K
     place = Path(row["policy"]).parent
     if row["policy"].startswith("legacy/"):
         note = " (first recipe)"
@@ -105,7 +104,7 @@ def _case(row: dict) -> str:
         note = f" ({place.as_posix()}, replaced)"
     else:
         note = ""
-    return f"{task}-v1 {kind} {setting}{note}"
+    return f"{task}-v1 {policy_kind(row['policy'])} {setting}{note}"
 
 
 def validation_table(validation: dict) -> str:

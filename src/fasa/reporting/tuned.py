@@ -190,11 +190,15 @@ def measure(roots: tuple[Path, ...] = (TUNE_ROOT, LEGACY_TUNE_ROOT), sweep_roots
     }
 
 
+def policy_kind(policy: str) -> str:
+    """ "DiT", "flow" or "U-Net": the class a shipped checkpoint's name says (TASK-dit, TASK-flow, or a U-Net)."""
+    name = Path(policy).name
+    return "DiT" if name.endswith("-dit") else "flow" if name.endswith("-flow") else "U-Net"
+
+
 def _label(r: dict) -> str:
-    policy = Path(r["policy"]).name
-    kind = "DiT" if policy.endswith("-dit") else "flow" if policy.endswith("-flow") else "U-Net"
-    where = r["task"] if policy != "MT10" else f"{r['task']} (MT10)"
-    return f"{where} {kind}" + (" (first recipe, legacy)" if r.get("legacy") else "")
+    where = r["task"] if Path(r["policy"]).name != "MT10" else f"{r['task']} (MT10)"
+    return f"{where} {policy_kind(r['policy'])}" + (" (first recipe, legacy)" if r.get("legacy") else "")
 
 
 def table(result: dict) -> str:

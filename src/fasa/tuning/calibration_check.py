@@ -128,9 +128,9 @@ CASES = [
         "ddim",
         16,
     ),
-    # the U-Nets that shipped before a stronger retraining replaced them: their calibration and knee moved beside
-    # their other results when they went back to their staging places
-    # the 100-demonstration PickCube U-Net, replaced by the 300-demonstration one
+    # the U-Nets that shipped before a stronger retraining replaced them (scripts/retire.py --back-to): their
+    # calibration and knee moved beside their other results. First the 100-demonstration PickCube U-Net, replaced
+    # by the 300-demonstration one
     (
         "results/recipe/retrain/PickCube-v1-calibrate-ddim-16",
         "results/recipe/retrain/PickCube-v1-knee-ddim-16",
