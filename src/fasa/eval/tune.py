@@ -31,6 +31,8 @@ from fasa.tuning.sequential import ALPHA
 
 TUNE_KEYS = ("command", "candidates", "margin", "alpha", "block", "max_pairs", "max_episodes")
 """run.json fields beside `fasa eval`'s that a resumed tune run must repeat."""
+CONFIRM_KEY = "confirm_pairs"
+"""run.json's confirmation size; a run from before the confirmation has none, and gets it when it is confirmed."""
 SCHEDULE_PLOT = "tune.png"
 
 
@@ -71,11 +73,14 @@ def tune(args: TuneArgs) -> dict:
         "block": args.block,
         "max_pairs": args.max_pairs,
         "max_episodes": args.max_episodes,
+        CONFIRM_KEY: args.confirm_pairs,
     }
     choice = getattr(ev, "engine_choice", ev.trace)
     folder = open_run(args.out_dir, request, choice, weights_digest(ev.policy_dir))
     try:
         changed = [key for key in TUNE_KEYS if folder.run.get(key) != request[key]]
+        if CONFIRM_KEY in folder.run and folder.run[CONFIRM_KEY] != request[CONFIRM_KEY]:
+            changed.append(CONFIRM_KEY)
         if changed:
             details = ", ".join(f"{key} {folder.run.get(key)!r} there, {request[key]!r} now" for key in changed)
             raise UsageError(f"{folder.path} holds a different tune run ({details}); choose another --out")
@@ -103,8 +108,13 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     from fasa.tuning.sequential import Search, resume
 
     if folder.finished:
-        print(f"{folder.path} is already finished; its schedule is {folder.path / SCHEDULE_FILE}")
-        return json.loads((folder.path / SCHEDULE_FILE).read_text())
+        written = json.loads((folder.path / SCHEDULE_FILE).read_text())
+        if "confirmation" in written or args.confirm_pairs == 0:
+            print(f"{folder.path} is already finished; its schedule is {folder.path / SCHEDULE_FILE}")
+            return written
+        _reopen_to_confirm(
+            folder, args.confirm_pairs
+        )  # a search finished before tunes ended with a confirmation: confirm it now
     stats = meta.get("fasa_stats")
     configs = {mode: mode_config(mode, args.base_steps, stats) for mode in ev.modes}
     lines = folder.lines
@@ -124,25 +134,38 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
 
     bar = tqdm(total=args.max_episodes, initial=len(known), desc=f"tune {args.task}", unit="ep")
     started = time.time()
-    try:
-        with contextlib.ExitStack() as stack:
-            pool = None
+    with contextlib.ExitStack() as stack:
+        pool = None
+
+        def run(jobs: list[tuple[str, int]]) -> None:
+            nonlocal pool
+            if pool is None:
+                pool = stack.enter_context(make_backend(args.backend, setup, args.workers, args.address))
+            with folder.episodes_path.open("a") as file:
+                for line in pool.run([job(m, i) for m, i in jobs]):
+                    append_json_line(file, line)
+                    lines.append(line)
+                    known.update(_known([line]))
+                    bar.update(1)
+
+        try:
             while (step := resume(search, known)) is not None:
-                missing = [j for j in step.jobs() if j not in known]
-                if pool is None:
-                    pool = stack.enter_context(make_backend(args.backend, setup, args.workers, args.address))
                 lo, hi = step.bracket
                 bar.set_description(f"tune {args.task} N in ({lo}, {hi}] testing {step.candidate}")
-                with folder.episodes_path.open("a") as file:
-                    for line in pool.run([job(m, i) for m, i in missing]):
-                        append_json_line(file, line)
-                        lines.append(line)
-                        known.update(_known([line]))
-                        bar.update(1)
-                        bar.set_postfix(episodes=len(known), pairs=f"{step.candidate}:{step.stop}")
-    finally:
-        bar.close()
-    schedule, summary = results(folder, args, search, lines, configs)
+                bar.set_postfix(pairs=f"{step.candidate}:{step.stop}")
+                run([j for j in step.jobs() if j not in known])
+            confirmation = _confirmation(args, search)
+            if confirmation is not None:
+                bar.total = bar.n + 2 * args.confirm_pairs * len(confirmation.order)
+                while (attempt := confirmation.advance({k: v[0] for k, v in known.items()})) is not None:
+                    bar.set_description(f"tune {args.task} confirming {attempt.mode}")
+                    bar.set_postfix(
+                        seeds=f"{args.seed + attempt.start}-{args.seed + attempt.start + attempt.pairs - 1}"
+                    )
+                    run([j for j in attempt.jobs() if j not in known])
+        finally:
+            bar.close()
+    schedule, summary = results(folder, args, search, lines, configs, confirmation)
     summary["wall_time_s"] = round(time.time() - started, 1)
     summary["episodes_run_in_wall_time"] = len(lines) - ran_before  # a resumed run's wall time covers these only
     summary["workers"] = args.workers
@@ -150,6 +173,28 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     _write(folder, schedule, summary)
     print("\n" + format_schedule(schedule))
     return schedule
+
+
+def _confirmation(args: TuneArgs, search):
+    """The confirmation of the search's answer (None with --confirm-pairs 0): the kept candidates to try, in order."""
+    from fasa.tuning.confirmation import Confirmation, fallback_order
+
+    if args.confirm_pairs == 0:
+        return None
+    kept = {n: c.calls for n, c in search.candidates.items() if c.status == "kept" and c.calls is not None}
+    order = fallback_order(search.answer(), kept)
+    return Confirmation(order, first_episode=args.max_pairs, pairs=args.confirm_pairs, margin=args.margin / 100)
+
+
+def _reopen_to_confirm(folder, confirm_pairs: int) -> None:
+    """Take the writer lock of a finished folder whose schedule has no confirmation and record the confirmation's
+    size in its run.json; the search replays from its episodes, so its part of the schedule is rebuilt as it was."""
+    from fasa.eval.results import RUN_FILE, _take_writer_lock
+    from fasa.io import write_json_atomic
+
+    folder.lock = _take_writer_lock(folder.path)
+    folder.run = {**folder.run, CONFIRM_KEY: confirm_pairs}
+    write_json_atomic(folder.path / RUN_FILE, folder.run)
 
 
 def _write(folder, schedule: dict, summary: dict) -> None:

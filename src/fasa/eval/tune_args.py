@@ -50,6 +50,11 @@ class TuneArgs:
     block: int = 10
     """Paired episodes between two decisions (the test is valid at every look; a block of at least the
     number of workers keeps them busy)."""
+    confirm_pairs: int = 100
+    """Paired episodes of the confirmation that ends the search: the answer runs once more beside the baseline on
+    this many fresh seeds (after the search's, from SEED + MAX_PAIRS) and stands only if the paired difference's
+    plain 95 % lower bound is at least -MARGIN; else the next kept candidate with more calls is confirmed on seeds
+    of its own. Not counted in --max-episodes. 0 skips it (the schedule is then written unconfirmed)."""
     seed: int = 5000
     """Pair i runs on env seed SEED + i in every mode. The default keeps the search's episodes apart from
     `fasa eval`'s (from 1000): the chosen schedule was selected on these seeds, so its success here is biased
@@ -77,6 +82,8 @@ class TuneArgs:
     def __post_init__(self) -> None:
         if not 0 < self.margin < 100 * MU_TOP:
             raise UsageError(f"--margin must be in (0, {100 * MU_TOP:g}) points, got {self.margin}")
+        if self.confirm_pairs == 1 or self.confirm_pairs < 0:
+            raise UsageError(f"--confirm-pairs must be 0 (no confirmation) or >= 2, got {self.confirm_pairs}")
         if self.max_pairs < 1 or self.block < 1 or self.max_episodes < 2:
             raise UsageError(
                 f"--max-pairs and --block must be >= 1, --max-episodes >= 2, got {self.max_pairs}, {self.block}, "
@@ -151,7 +158,17 @@ class TuneArgs:
         parts.append(f"--sampler {self.sampler} --base-steps {self.base_steps}")
         if self.candidates != TuneArgs(**{**self._fields(), "candidates": None}).candidates:
             parts.append("--candidates " + " ".join(f"'{c}'" if "[" in c else c for c in self.candidates))
-        options = ("margin", "max_episodes", "max_pairs", "block", "seed", "workers", "max_episode_steps", "engine")
+        options = (
+            "margin",
+            "max_episodes",
+            "max_pairs",
+            "block",
+            "confirm_pairs",
+            "seed",
+            "workers",
+            "max_episode_steps",
+            "engine",
+        )
         for name in (*options, "device"):
             value = getattr(self, name)
             if value != defaults[name].default:

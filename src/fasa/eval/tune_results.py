@@ -21,15 +21,21 @@ PROCEDURE = (
 )
 
 
-def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) -> tuple[dict, dict]:
-    """schedule.json's and summary.json's contents from a finished search (pure: the tests rebuild them)."""
+def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict, confirmation=None) -> tuple[dict, dict]:
+    """schedule.json's and summary.json's contents from a finished search and its finished confirmation (a
+    :class:`~fasa.tuning.confirmation.Confirmation`, or None when none ran) (pure: the tests rebuild them).
+
+    The search's evidence and summary come from its own episodes (below --max-pairs); the confirmation's
+    episodes (from --max-pairs on) are summarized apart, so a confirmed answer's search evidence reads as it did."""
     from fasa.eval.summary import summarize
     from fasa.schedule_file import FORMAT_VERSION, SCHEDULE_FILE, folder_sha256
+    from fasa.tuning.confirmation import record
     from fasa.tuning.sequential import monotonicity
 
+    every_line, lines = lines, [x for x in lines if x["episode"] < args.max_pairs]
     ran = [m for m in ("baseline", *args.candidates) if any(x["mode"] == m for x in lines)]
     summary = summarize(lines, {**folder.run, "modes": ran})
-    answer = search.answer()
+    answer = search.answer() if confirmation is None else confirmation.answer
     by_mode = summary["modes"]
     candidates = {}
     for name, c in search.candidates.items():
@@ -55,7 +61,7 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
     else:
         c, b = search.candidates[answer], search.evidence(answer)
         pairs, diff, lower, upper, calls = len(c.d), b.mean, b.lower, b.upper, float(c.calls)
-        latency_ratio, latency_pairs, latency_note = latency(lines, answer, by_mode[answer]["speedup"])
+        latency_ratio, latency_pairs, latency_note = latency(every_line, answer, by_mode[answer]["speedup"])
     wins = {m: {x["episode"]: bool(x["success"]) for x in lines if x["mode"] == m} for m in ran}
     base_on_pairs = [wins["baseline"][i] for i in range(pairs) if i in wins.get("baseline", {})]
     check = monotonicity({m: w for m, w in wins.items() if m.startswith("static-")})
@@ -90,7 +96,7 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
             "latency_ratio": latency_ratio,
             "latency_pairs": latency_pairs,
             "latency_note": latency_note,
-            "episodes_spent": len(lines),
+            "episodes_spent": len(every_line),
         },
         "search": {
             "procedure": PROCEDURE,
@@ -111,7 +117,10 @@ def results(folder, args: TuneArgs, search, lines: list[dict], configs: dict) ->
         },
         "command": args.command(),
     }
-    summary["tune"] = {"schedule": SCHEDULE_FILE, "answer": answer, "episodes": len(lines)}
+    if confirmation is not None:
+        schedule["confirmation"] = record(confirmation, args.seed)
+        summary["confirmation"] = schedule["confirmation"]
+    summary["tune"] = {"schedule": SCHEDULE_FILE, "answer": answer, "episodes": len(every_line)}
     return schedule, summary
 
 
@@ -161,7 +170,27 @@ def format_schedule(schedule: dict) -> str:
         f"{e['latency_ratio']:.2f}x), paired difference {100 * e['paired_difference']:+.1f} points, lower bound "
         f"{100 * e['lower_bound']:+.1f}, over {e['pairs']} pairs; {e['episodes_spent']} episodes in all"
     )
+    rows += confirmation_lines(schedule)
     return "\n".join(rows)
 
 
-__all__ = ["PROCEDURE", "format_schedule", "latency", "results"]
+def confirmation_lines(schedule: dict) -> list[str]:
+    """The confirmation's attempts, one line each, and whether the schedule is confirmed."""
+    confirmation = schedule.get("confirmation")
+    if confirmation is None:
+        return ["not confirmed: no confirmation ran (--confirm-pairs 0, or a search from before tunes confirmed)"]
+    rows = []
+    for a in confirmation["attempts"]:
+        lo, hi = a["ci95"]
+        verdict = "confirmed" if a["confirmed"] else "not confirmed"
+        rows.append(
+            f"confirmation of {a['mode']} on seeds {a['seeds'][0]}-{a['seeds'][1]}: {100 * a['success_rate']:.0f} % "
+            f"against {100 * a['baseline_success_rate']:.0f} %, {100 * a['paired_difference']:+.1f} "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}] points: {verdict}"
+        )
+    if confirmation["answer"] == "baseline" and confirmation["attempts"]:
+        rows.append("no kept candidate was confirmed: the answer is the baseline")
+    return rows
+
+
+__all__ = ["PROCEDURE", "confirmation_lines", "format_schedule", "latency", "results"]
