@@ -61,6 +61,21 @@ class EpisodeRecord:
     fallbacks: int = 0
     retries: int = 0
     """Requests whose first sample was not finite and were sampled again at max_steps."""
+    delay: list[int] = field(default_factory=list)
+    """Per request: the control steps from the request to its chunk (:mod:`fasa.request`)."""
+    execution: list[str] = field(default_factory=list)
+    """Per request: how its chunk ran (sync, naive or rtc)."""
+    seam_jump: list[float | None] = field(default_factory=list)
+    """Per request: ``|a - last|`` between the chunk's first executed action and the policy's action executed
+    before it (None: the episode's first chunk; :func:`fasa.eval.rollout.seam`)."""
+    chunk_change: list[float | None] = field(default_factory=list)
+    """Per request: the mean ``|a_{j+1} - a_j|`` over the chunk's executed actions, the scale of seam_jump."""
+    stall_steps: int = 0
+    """Steps the robot held waiting for a chunk after the episode's first (--execution sync at a delay)."""
+    startup_steps: int = 0
+    """Steps the robot held waiting for the episode's first chunk (any execution at a delay)."""
+    steps_to_success: int | None = None
+    """The env steps up to and including the first successful one (None: never solved)."""
 
     def add_request(self, decision, steps: int, timing_ms: dict, sensed, retried: bool, probe=None) -> None:
         """Record one request: its denoiser calls, timings, the controller's decision and the sensed force."""
@@ -80,6 +95,15 @@ class EpisodeRecord:
         if probe is not None:
             self.probe_cosine.append(probe.cosine)
             self.probe_steps.append(probe.steps)
+
+    def add_timing(
+        self, delay: int, execution: str, seam_jump: float | None = None, chunk_change: float | None = None
+    ) -> None:
+        """Record how the last request's chunk ran: its delay, the execution and its seam (see the fields)."""
+        self.delay.append(int(delay))
+        self.execution.append(execution)
+        self.seam_jump.append(seam_jump)
+        self.chunk_change.append(chunk_change)
 
 
 __all__ = ["EpisodeRecord", "as_adapter", "request_seed", "reset_episode"]

@@ -40,8 +40,8 @@ from fasa.policy_protocol import (
     policy_batching,
     policy_option,
 )
-from fasa.probe import ProbedPolicy, ProbeOutcome, check_probe_host, probed_sampling
-from fasa.request import ActionResult, PendingRequest, checked_chunk, rewinder
+from fasa.probe import ProbedPolicy, ProbeOutcome, check_probe_host, probe_range, probed_sampling
+from fasa.request import ActionResult, Guide, PendingRequest, accepts_guide, checked_chunk, rewinder
 
 
 def _weights_identity(policy: Any, weights: Any, schedule: Any) -> tuple[str, str]:
@@ -176,7 +176,9 @@ class FASARuntime:
             request, encoding, decision, self.config.max_steps, timing, started, name=self.request_name
         )
 
-    def act(self, observation: Any, force: np.ndarray | None = None, generator: Any = None) -> ActionResult:
+    def act(
+        self, observation: Any, force: np.ndarray | None = None, generator: Any = None, *, guide: Guide | None = None
+    ) -> ActionResult:
         """One action request: encode, decide the step count, denoise.
 
         Should the actions hold a NaN or inf, they are sampled once more at ``config.max_steps``
@@ -185,30 +187,73 @@ class FASARuntime:
         are rewound; None or any other generator runs on). ``retried``, ``steps`` and
         ``timing_ms["retry"]`` record it. Non-finite actions again raise FloatingPointError naming
         the request (counted from 0 since reset) and the step counts.
+
+        ``guide`` (:class:`~fasa.request.Guide`, asynchronous execution): passed to the policy's ``generate``
+        (and ``generate_probed``), which returns ``guide.length`` actions, inpainted toward its target where it has
+        one; a policy whose ``generate`` takes no ``guide`` is a one-line UsageError. None: today's request.
         """
+        if guide is not None:
+            check_guided(self.policy, guide, probing=self.config.probe_tau is not None)
         pending = self.begin(observation, force)
         decision, encoding = pending.decision, pending.encoding
         rewind = rewinder(generator)
-        probed = probed_sampling(self.policy, self.config, encoding, decision, generator)
+        if guide is None:
+            probed = probed_sampling(self.policy, self.config, encoding, decision, generator)
+        elif self.config.probe_tau is not None and not decision.fallback:  # probed_sampling, with the guide
+            lo, hi = probe_range(self.config, decision)
+            probed = self.policy.generate_probed(encoding, self.config.probe_tau, lo, hi, generator, guide=guide)
+        else:
+            probed = None
         if probed is not None:
             actions, probe = probed
         else:
-            actions, probe = self.policy.generate(encoding, pending.steps, generator), None
+            actions, probe = self._generate(encoding, pending.steps, generator, guide), None
         # offer times each sampling itself: from the decision, and the retry from the first offer
-        result = pending.offer(self._checked(actions, pending.label), probe=probe)
+        shape = None if guide is None else (guide.length, *(self.chunk_shape or ())[1:])
+        result = pending.offer(self._checked(actions, pending.label, shape), probe=probe)
         if result is None:
             rewind()
             result = pending.offer(
-                self._checked(self.policy.generate(encoding, pending.steps, generator), pending.label)
+                self._checked(self._generate(encoding, pending.steps, generator, guide), pending.label, shape)
             )
         return result
 
-    def _checked(self, actions: Any, request: str) -> np.ndarray:
+    def _generate(self, encoding: Encoding, steps: int, generator: Any, guide: Guide | None) -> Any:
+        """The policy's ``generate``, with ``guide`` only where there is one (a policy without the keyword runs)."""
+        if guide is None:
+            return self.policy.generate(encoding, steps, generator)
+        return self.policy.generate(encoding, steps, generator, guide=guide)
+
+    def _checked(self, actions: Any, request: str, guided: tuple[int, ...] | None = None) -> np.ndarray:
         """``actions`` checked against generate's contract (:func:`fasa.request.checked_chunk`); the first chunk
-        sets the shape."""
+        sets the shape. A guided chunk (``guided``: its length and, once known, its action dims) has its own
+        length and leaves the shape as it is."""
+        if guided is not None:
+            expected = guided if len(guided) == 2 else None
+            actions = checked_chunk(actions, request, expected)
+            if actions.shape[0] != guided[0]:
+                raise ValueError(
+                    f"{request}: generate returned {actions.shape[0]} actions; the guide asked {guided[0]}"
+                )
+            return actions
         actions = checked_chunk(actions, request, self.chunk_shape)
         self.chunk_shape = actions.shape
         return actions
+
+
+def check_guided(policy: Any, guide: Guide, probing: bool = False) -> None:
+    """A one-line UsageError where ``policy`` cannot take ``guide``: its ``generate`` has no ``guide`` keyword (it
+    cannot return more than its chunk, nor inpaint), or (``probing``: a probe mode) its ``generate_probed`` has
+    none."""
+    from fasa.errors import UsageError
+
+    name = type(policy).__name__
+    if not accepts_guide(policy.generate):
+        what = "cannot inpaint (--execution rtc)" if guide.inpaints else "cannot return actions past its chunk"
+        raise UsageError(f"{name} {what}: its generate takes no guide keyword")
+    probed = getattr(policy, "generate_probed", None)
+    if probing and callable(probed) and not accepts_guide(probed):
+        raise UsageError(f"{name}.generate_probed takes no guide keyword: run a mode without the probe")
 
 
 __all__ = [
@@ -220,6 +265,7 @@ __all__ = [
     "Encoding",
     "FASAPolicy",
     "FASARuntime",
+    "Guide",
     "PendingRequest",
     "ProbeOutcome",
     "ProbedPolicy",

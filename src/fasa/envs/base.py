@@ -12,6 +12,7 @@ simulator's own API:
   for an RGB observation ``(state, image)`` with a uint8 (H, W, 3) camera image. The state's
   first ``2 * num_joints`` entries are the arm's joint positions then velocities, which the
   policy normalizes with its dataset's statistics for FASA's MotionIndex;
+* ``hold_action(last)`` is the action that keeps the robot still for a step (while it waits for a chunk);
 * ``force()`` is F_t, the contact force on the two fingers (left then right, world frame,
   newtons, 6 numbers), or None where a family has no such signal.
 
@@ -79,6 +80,15 @@ class EnvAdapter(ABC):
     @abstractmethod
     def qpos_qvel(self) -> tuple[np.ndarray, np.ndarray]:
         """The arm's (and gripper's) joint positions and velocities from the simulator state, raw units."""
+
+    def hold_action(self, last: np.ndarray | None = None) -> np.ndarray:
+        """The action that keeps the robot where it is for one step: what it runs while it waits for a chunk
+        (``fasa eval --delay``: every request under ``--execution sync``, an episode's first request under any).
+
+        ``last``: the action executed last (None at an episode's start), for an action space where holding depends
+        on it (an absolute gripper command). An adapter whose action space has no such action says so here.
+        """
+        raise NotImplementedError(f"{type(self).__name__} defines no hold action (EnvAdapter.hold_action)")
 
     def close(self) -> None:  # noqa: B027  (an adapter without resources has nothing to close)
         """Free the simulator."""

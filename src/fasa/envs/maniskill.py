@@ -192,6 +192,25 @@ class ManiSkillAdapter(EnvAdapter):
             np.float64
         )
 
+    def hold_action(self, last: np.ndarray | None = None) -> np.ndarray:
+        """``pd_ee_delta_pos``'s hold: a zero end-effector delta (the controller's target is the pose the hand has
+        now) and the gripper's absolute command kept: ``last``'s, or at an episode's start the command of the
+        fingers' present opening (the controller maps [-1, 1] onto its joint range [lower, upper]; the tasks reset
+        open, at 1)."""
+        base = self.env.unwrapped
+        mode = getattr(base, "control_mode", CONTROL_MODE)
+        if mode != CONTROL_MODE:
+            raise NotImplementedError(f"ManiSkillAdapter.hold_action is {CONTROL_MODE}'s, the env runs {mode}")
+        hold = np.zeros(self.act_dim, dtype=np.float32)
+        if last is not None:
+            hold[-1] = np.asarray(last, dtype=np.float32).reshape(-1)[-1]
+            return hold
+        gripper = base.agent.controller.controllers["gripper"]
+        low, high = float(gripper.config.lower), float(gripper.config.upper)
+        opening = float(_array(gripper.qpos).reshape(-1)[0])
+        hold[-1] = np.clip(2.0 * (opening - low) / (high - low) - 1.0, -1.0, 1.0)
+        return hold
+
     def close(self) -> None:
         self.env.close()
 

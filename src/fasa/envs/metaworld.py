@@ -170,6 +170,14 @@ class MetaWorldAdapter(EnvAdapter):
         data = self.env.data
         return np.array(data.qpos[self._qpos], dtype=np.float64), np.array(data.qvel[self._qvel], dtype=np.float64)
 
+    def hold_action(self, last: np.ndarray | None = None) -> np.ndarray:
+        """Meta-World's hold: a zero hand displacement (the mocap target stays where it is) and the gripper command
+        the actuators hold now (``data.ctrl``: a step sets it to ``[a, -a]`` from the action's last entry, and a
+        reset to ``[-1, 1]``, open), so ``last`` is not needed."""
+        hold = np.zeros(self.act_dim, dtype=np.float32)
+        hold[-1] = float(self.env.data.ctrl[0])
+        return hold
+
     def close(self) -> None:
         self.env.close()
 

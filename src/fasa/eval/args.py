@@ -4,8 +4,10 @@ and the request they make, which run.json records and a resumed run must repeat.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import fasa.adapters.lerobot_format  # noqa: F401  (registers --policy-format lerobot before FORMATS is read)
 from fasa.errors import UsageError
@@ -117,6 +119,15 @@ class EvalArgs:
     to traced with one line. Default as --trace; a resumed run keeps its run.json's."""
     device: str = "cpu"
     """cpu, or cuda (torch on the GPU; a one-line error without one)."""
+    delay: int = 0
+    """Control steps from a request to its chunk (the inference latency, in steps, deterministic): the episode
+    runs on while a chunk is computed, as a real robot's would. 0: today's synchronous rollout, bit for bit, in
+    every --execution. At most pred_horizon - (obs_horizon - 1) - act_horizon (7 for the shipped U-Nets)."""
+    execution: Literal["sync", "naive", "rtc"] = "sync"
+    """How chunks run at a --delay (fasa.request): sync holds the robot for the delay (stall steps, counted in
+    the episode's steps); naive runs the previous chunk on meanwhile, then the new one from the index matching the
+    time; rtc as naive, with the new chunk inpainted to agree with the actions run meanwhile and pulled toward the
+    previous one (real-time chunking's soft mask). Every mode runs with it: the mode decides the step count."""
 
     def __post_init__(self) -> None:
         from fasa.envs.registry import check_task
@@ -192,6 +203,36 @@ class EvalArgs:
             raise UsageError(f"--trace {self.trace} and --engine {self.engine} disagree: give one of them")
         if self.policy_format == "lerobot" and self.device != "cpu":
             raise UsageError(f"--device {self.device}: a LeRobot policy is evaluated on the CPU here")
+        self._check_timing(entry.name)
+
+    def _check_timing(self, policy_format: str) -> None:
+        """--delay and --execution, in one line each: a known execution, a delay of at least 0 that the policy's
+        window holds (a fasa checkpoint's config.json says; another policy is checked when its episodes start)."""
+        from fasa.request import NEUTRAL, check_timing, delay_limit
+
+        check_timing(self.delay, self.execution)
+        if {"delay": self.delay, "execution": self.execution} == NEUTRAL:
+            return
+        if policy_format == "lerobot":
+            raise UsageError("--delay/--execution: a LeRobot policy runs in its own episode loop, synchronously")
+        if policy_format != "fasa" or self.server is not None or self.delay == 0:
+            return
+        config = self.policy_dir / "config.json"
+        try:
+            c = json.loads(config.read_text())["config"]
+            window = (int(c["pred_horizon"]), int(c["obs_horizon"]), int(c["act_horizon"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # a missing or unreadable checkpoint is named where the run loads it
+        limit = min(delay_limit(*window), window[2])
+        where = f"{self.policy_dir}: pred_horizon {window[0]} - (obs_horizon {window[1]} - 1) - act_horizon {window[2]}"
+        check_timing(self.delay, self.execution, limit, where)
+
+    def timing(self) -> dict:
+        """What each job records of the timing: delay and execution where they are not 0 and sync (a run of
+        today's timing keeps its job dicts, run.json and resumes as they were)."""
+        from fasa.request import timing_fields
+
+        return timing_fields(self.delay, self.execution)
 
     @property
     def engine_choice(self) -> str | None:
@@ -302,6 +343,7 @@ class EvalArgs:
             request["policy_format"] = self.policy_format
         if self.device != "cpu":  # a CPU run's run.json stays as it was; a GPU's episodes are not a CPU's
             request["device"] = self.device
+        request.update(self.timing())  # a delayed run's episodes are not a synchronous one's
         if self.server is not None:  # the server's policy (by name), not a folder here; its URL may change
             request["policy"] = self.served["policy"]
             request["through_server"] = True

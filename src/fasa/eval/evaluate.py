@@ -64,6 +64,7 @@ def _jobs(args: EvalArgs, modes: list[str], done: set, stats: dict | None, match
                     "seed": args.seed + i,
                     "config": config.to_dict(),
                     "static_steps": matched.get(mode) if mode in matched else parse_mode(mode).steps,
+                    **args.timing(),  # delay and execution, where not today's 0 and sync
                 }
             )
     return jobs

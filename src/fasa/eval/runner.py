@@ -26,6 +26,8 @@ ROUNDED_KEYS = (
     "delta_vision",
     "delta_force",
     "force_norm",
+    "seam_jump",
+    "chunk_change",
 )
 """Per-request float lists stored with 4 decimals (NaN as null): the files stay small and readable."""
 
@@ -151,21 +153,28 @@ def _round_floats(values: list, digits: int = 4) -> list:
 
 
 def run_job(job: dict) -> dict:
-    """One episode of one mode: ``job`` has mode, episode, seed, config (a FASAConfig dict), static_steps."""
+    """One episode of one mode: ``job`` has mode, episode, seed, config (a FASAConfig dict), static_steps, and
+    where they are not the neutral 0 and sync, delay and execution (:mod:`fasa.request`)."""
+    from fasa.errors import UsageError
     from fasa.eval.rollout import run_episode
+    from fasa.request import NEUTRAL
     from fasa.runtime import FASARuntime, policy_option
 
     policy = _WORKER["policy"]
     config = FASAConfig.from_dict(job["config"])
+    timing = {key: job.get(key, value) for key, value in NEUTRAL.items()}
     remote = _WORKER.get("remote")
     if remote is not None:  # every request through the server; the same seeds as in-process
         remote.replies.clear()
-        record = run_episode(remote, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
+        record = run_episode(remote, _WORKER["env"], job["seed"], use_force=config.w_force > 0, **timing)
     elif _WORKER.get("foreign") is not None:  # the format's own episode loop (fasa.policies.formats)
+        if timing != NEUTRAL:
+            raise UsageError("--delay/--execution: a policy in its own episode loop (LeRobot's) runs synchronously")
         episode, loaded = _WORKER["foreign"]
         record = episode(loaded, config, _WORKER["env"], job["seed"], use_force=config.w_force > 0)
     else:
-        record = run_episode(FASARuntime(policy, config), _WORKER["env"], job["seed"], use_force=config.w_force > 0)
+        runtime = FASARuntime(policy, config)
+        record = run_episode(runtime, _WORKER["env"], job["seed"], use_force=config.w_force > 0, **timing)
     line = {"mode": job["mode"], "episode": job["episode"], **asdict(record)}
     line["static_steps"] = job.get("static_steps")
     if policy is not None:

@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from fasa.sampling import ddim, euler
+from fasa.sampling import ddim, euler, inpainting
 from fasa.sampling.schedule import check_steps, set_timesteps
 
 Denoiser = Callable[[torch.Tensor, torch.Tensor, Any], torch.Tensor]
@@ -184,18 +184,28 @@ class DiffusersSampler:
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         noise: torch.Tensor | None = None,
+        prefix: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Draw one batch of samples with exactly ``num_steps`` denoiser calls.
 
-        ``noise`` (of ``shape``) is the starting sample; None draws it from ``generator``.
+        ``noise`` (of ``shape``) is the starting sample; None draws it from ``generator``. ``prefix`` and ``mask``:
+        the known part to inpaint and its weights per index (:mod:`fasa.sampling.inpainting`), put back at the
+        start and after every step at the level the sample is at; None (both) samples as without them, bit for bit.
         """
         run = self._run(num_steps, device)
         if noise is None:
             noise = initial_noise(shape, generator, device, dtype)
+        known = inpainting.inpainting(prefix, mask, noise)
         sample = noise * run.init_noise_sigma
+        if known is not None:
+            levels = run.levels()
+            sample = inpainting.blend(sample, known, *inpainting.as_float(levels[0], sample.dtype))
         for i, timestep in enumerate(run.timesteps):
             model_output = denoiser(run.scale_model_input(sample, timestep), timestep, condition)
             sample, _ = run.step(model_output, i, sample, generator)
+            if known is not None:
+                sample = inpainting.blend(sample, known, *inpainting.as_float(levels[i + 1], sample.dtype))
         return sample
 
     @torch.no_grad()
@@ -240,6 +250,13 @@ class _DDIMRun:
         """(next sample, x0) after the step at ``index`` of the schedule (DDIM with eta = 0 draws no noise)."""
         return self.math.step(model_output, self.schedule[index], sample, self.num_steps)
 
+    def levels(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Where the sample lies (:func:`fasa.sampling.inpainting.diffusion_level`) at the start and after each
+        step: alpha_bar at the first timestep, then at the timestep each step goes to (the final one last)."""
+        first = self.math.alphas_cumprod[self.schedule[0]]
+        after = [self.math.alphas(t, self.num_steps)[1] for t in self.schedule]
+        return [inpainting.diffusion_level(a) for a in [first, *after]]
+
 
 class _SchedulerRun:
     """A run of a diffusers scheduler already set to its step count."""
@@ -258,6 +275,24 @@ class _SchedulerRun:
         # DDPM and DDIM return their x0; DPM-Solver++ keeps it as the last converted model output
         x0 = getattr(step, "pred_original_sample", None)
         return step.prev_sample, x0 if x0 is not None else self.scheduler.model_outputs[-1]
+
+    def levels(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Where the sample lies at the start and after each step, as the scheduler moves it: DPM-Solver++ along
+        its ``sigmas`` (:func:`~fasa.sampling.inpainting.sigma_level`), DDPM and a diffusers DDIM along
+        ``alphas_cumprod`` to each step's previous timestep (the clean level after the last)."""
+        scheduler = self.scheduler
+        if hasattr(scheduler, "sigmas") and hasattr(scheduler, "_sigma_to_alpha_sigma_t"):  # DPM-Solver++
+            return [inpainting.sigma_level(sigma) for sigma in scheduler.sigmas.cpu()]
+        alphas = scheduler.alphas_cumprod.cpu()
+        final = getattr(scheduler, "final_alpha_cumprod", torch.tensor(1.0))  # DDPM's "one"
+        levels = [inpainting.diffusion_level(alphas[int(self.timesteps[0])])]
+        for t in self.timesteps.tolist():
+            if hasattr(scheduler, "previous_timestep"):
+                prev = int(scheduler.previous_timestep(t))
+            else:  # DDIMScheduler: t - num_train_timesteps // num_inference_steps
+                prev = t - scheduler.config.num_train_timesteps // scheduler.num_inference_steps
+            levels.append(inpainting.diffusion_level(alphas[prev] if prev >= 0 else final))
+        return levels
 
 
 class FlowMatchingSampler:
@@ -280,13 +315,24 @@ class FlowMatchingSampler:
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         noise: torch.Tensor | None = None,
+        prefix: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Integrate from ``noise`` (None: drawn from ``generator``) with ``num_steps`` Euler steps."""
+        """Integrate from ``noise`` (None: drawn from ``generator``) with ``num_steps`` Euler steps.
+
+        ``prefix`` and ``mask``: the known part and its weights (:mod:`fasa.sampling.inpainting`), put back after
+        every step on the straight path at the step's time, ``(1 - t) * prefix + t * noise`` (at t = 1 that point is
+        the noise itself, so the start is left as it is); None (both) integrates as without them, bit for bit.
+        """
         times = euler.timesteps(num_steps)
         sample = initial_noise(shape, generator, device, dtype) if noise is None else noise
-        for time in times:
+        known = inpainting.inpainting(prefix, mask, sample)
+        for i, time in enumerate(times):
             t = torch.full((shape[0],), time, device=device, dtype=dtype)
             sample = euler.step(sample, velocity(sample, t, condition), num_steps)
+            if known is not None:
+                after = times[i + 1] if i + 1 < len(times) else 0.0
+                sample = inpainting.blend(sample, known, *inpainting.as_float(inpainting.flow_level(after), dtype))
         return sample
 
     @torch.no_grad()

@@ -46,6 +46,7 @@ from fasa.policies.diffusion_policy.registry import build_denoiser, build_object
 from fasa.policies.diffusion_policy.vision import PlainConvEncoder
 from fasa.policies.normalization import Normalizer
 from fasa.probe import ProbeOutcome, sample_probed
+from fasa.request import Guide
 from fasa.runtime import Batching, Encoding
 from fasa.sampling.engines import DEFAULT_ENGINE, DenoiserSignature, Engine, build_engine, check_device
 
@@ -279,31 +280,85 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(f"observation must have shape {(c.obs_horizon, c.obs_dim)}, got {tuple(state.shape)}")
         return state, frames
 
+    @property
+    def guide_horizon(self) -> int:
+        """The most actions ``generate`` returns from the newest observation's step (a :class:`~fasa.request.Guide`'s
+        longest ``length``): the prediction window past its ``obs_horizon - 1`` steps of the past."""
+        return self.config.pred_horizon - (self.config.obs_horizon - 1)
+
     @torch.inference_mode()
-    def generate(self, encoding: Encoding, num_steps: int, generator: torch.Generator | None = None) -> np.ndarray:
-        """An action chunk of shape (act_horizon, act_dim) from ``num_steps`` denoising steps."""
+    def generate(
+        self,
+        encoding: Encoding,
+        num_steps: int,
+        generator: torch.Generator | None = None,
+        guide: Guide | None = None,
+    ) -> np.ndarray:
+        """An action chunk of shape (act_horizon, act_dim) from ``num_steps`` denoising steps.
+
+        ``guide`` (asynchronous execution, :mod:`fasa.request`): the chunk holds ``guide.length`` actions from the
+        newest observation's step instead, and where the guide has a target, the window is inpainted toward it
+        (:meth:`inpainting`). None: today's sampling, bit for bit.
+        """
         c = self.config
         condition = encoding.condition
+        shape = (condition.shape[0], c.pred_horizon, c.act_dim)
+        denoiser = self._engine or self.denoiser
+        if guide is None:
+            trajectory = self.sampler.sample(
+                denoiser, shape, num_steps, condition=condition, generator=generator, device=condition.device
+            )
+            return self.chunk_actions(trajectory)
+        known = self.inpainting(guide, condition.device)
         trajectory = self.sampler.sample(
-            self._engine or self.denoiser,
-            (condition.shape[0], c.pred_horizon, c.act_dim),
-            num_steps,
-            condition=condition,
-            generator=generator,
-            device=condition.device,
+            denoiser, shape, num_steps, condition=condition, generator=generator, device=condition.device, **known
         )
-        return self.chunk_actions(trajectory)
+        return self.chunk_actions(trajectory, guide.length)
+
+    def inpainting(self, guide: Guide, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+        """A guide as the sampler's ``prefix`` and ``mask`` (none where it has no target): its actions min-max
+        normalized as the denoiser samples them (``action_normalizer``, the inverse of :meth:`chunk_actions`'
+        denormalizing), placed at the window's index ``obs_horizon - 1`` on (the newest observation's step), with
+        weight 0 on the past indices before it and on the indices past the guide's actions."""
+        c = self.config
+        if guide.length > self.guide_horizon:
+            raise ValueError(
+                f"a guide of {guide.length} actions exceeds the window's {self.guide_horizon} "
+                f"(pred_horizon {c.pred_horizon} - (obs_horizon {c.obs_horizon} - 1))"
+            )
+        if guide.target is None:
+            return {}
+        target = torch.as_tensor(np.asarray(guide.target), dtype=torch.float32, device=device)
+        if target.shape[1] != c.act_dim:
+            raise ValueError(f"a guide's actions must have act_dim={c.act_dim} dims, got {target.shape[1]}")
+        if self.action_normalizer is not None:
+            target = self.action_normalizer(target)
+        start, n = c.obs_horizon - 1, target.shape[0]
+        prefix = torch.zeros((1, c.pred_horizon, c.act_dim), device=device)
+        mask = torch.zeros(c.pred_horizon, device=device)
+        prefix[0, start : start + n] = target
+        mask[start : start + n] = torch.as_tensor(np.asarray(guide.weights), dtype=torch.float32, device=device)
+        return {"prefix": prefix, "mask": mask}
 
     @torch.inference_mode()
     def generate_probed(
-        self, encoding: Encoding, tau: float, lo: int, hi: int, generator: torch.Generator | None = None
+        self,
+        encoding: Encoding,
+        tau: float,
+        lo: int,
+        hi: int,
+        generator: torch.Generator | None = None,
+        guide: Guide | None = None,
     ) -> tuple[np.ndarray, ProbeOutcome]:
         """An action chunk at the step count the denoiser-consistency probe picks in [lo, hi]
-        (see :mod:`fasa.probe`), from the noise ``generate`` would draw."""
+        (see :mod:`fasa.probe`), from the noise ``generate`` would draw; ``guide`` as in :meth:`generate` (the probe
+        measures the first two calls of the run without it; the inpainted run reuses the calls it shares with them
+        and counts the others)."""
         c = self.config
         condition = encoding.condition
+        sampler = self.sampler if guide is None else _Inpainted(self.sampler, self.inpainting(guide, condition.device))
         trajectory, outcome = sample_probed(
-            self.sampler,
+            sampler,
             self._engine or self.denoiser,
             (condition.shape[0], c.pred_horizon, c.act_dim),
             tau,
@@ -312,13 +367,14 @@ class DiffusionPolicy(nn.Module):
             condition=condition,
             generator=generator,
         )
-        return self.chunk_actions(trajectory), outcome
+        return self.chunk_actions(trajectory, None if guide is None else guide.length), outcome
 
-    def chunk_actions(self, trajectory: torch.Tensor) -> np.ndarray:
-        """The executed part of a sampled trajectory (1, pred_horizon, act_dim), as actions (what generate returns)."""
+    def chunk_actions(self, trajectory: torch.Tensor, length: int | None = None) -> np.ndarray:
+        """The executed part of a sampled trajectory (1, pred_horizon, act_dim), as actions (what generate returns):
+        ``length`` actions from the newest observation's step (None: ``act_horizon``)."""
         c = self.config
         start = c.obs_horizon - 1
-        chunk = self.objective.finish(trajectory)[0, start : start + c.act_horizon]
+        chunk = self.objective.finish(trajectory)[0, start : start + (c.act_horizon if length is None else length)]
         if self.action_normalizer is not None:
             chunk = self.action_normalizer.denormalize(chunk)
         return chunk.cpu().numpy()
@@ -402,6 +458,20 @@ class DiffusionPolicy(nn.Module):
         if engine is not None or device != "cpu":
             policy.use_engine(engine or "eager", device)
         return policy.eval()
+
+
+class _Inpainted:
+    """A sampler whose ``sample`` inpaints ``known`` (its ``prefix`` and ``mask``): the probe's own loop
+    (:func:`fasa.probe.sample_probed`) samples through it unchanged."""
+
+    def __init__(self, sampler, known: dict[str, torch.Tensor]) -> None:
+        self.sampler, self.known = sampler, known
+
+    def probe(self, *args, **kwargs):
+        return self.sampler.probe(*args, **kwargs)
+
+    def sample(self, *args, **kwargs) -> torch.Tensor:
+        return self.sampler.sample(*args, **kwargs, **self.known)
 
 
 def _check_target(target: torch.Tensor | None, expected: tuple[int, ...], what: str) -> None:
