@@ -248,3 +248,24 @@ def test_the_probe_modes_take_the_guide_too():
     )
     assert result.probe is not None and result.actions.shape == (15, 4)
     np.testing.assert_allclose(result.actions[:2], target[:2], atol=1e-5)
+
+
+def test_rtcs_own_autograd_guidance_pulls_the_prefix_toward_what_ran_on_the_eager_module_only():
+    policy = small_policy("flow", "euler")
+    encoding = policy.encode(np.random.default_rng(0).normal(size=(2, 30)).astype(np.float32))
+    target = np.tile(np.array([0.3, -0.5, 0.4, 0.6]), (7, 1))
+    guide = Guide(15, target, rtc_weights(7, 3))
+    free = policy.generate(encoding, 8, torch.Generator().manual_seed(4), guide=Guide(15))
+    inpainted = policy.generate(encoding, 8, torch.Generator().manual_seed(4), guide=guide)
+    guided = policy.use_guidance("autograd").generate(encoding, 8, torch.Generator().manual_seed(4), guide=guide)
+    assert guided.shape == (15, 4) and np.isfinite(guided).all()
+    assert not np.allclose(guided, inpainted, atol=1e-4)  # another method, not the forward-only blend
+    near, far = np.abs(guided[:3] - target[:3]).mean(), np.abs(free[:3] - target[:3]).mean()
+    assert near < 0.5 * far
+    # without a target the autograd path is not taken: the same chunk as the forward-only policy's
+    np.testing.assert_array_equal(policy.generate(encoding, 8, torch.Generator().manual_seed(4), guide=Guide(15)), free)
+    policy.use_engine("traced")
+    with pytest.raises(ValueError, match="eager module"):
+        policy.generate(encoding, 8, guide=guide)
+    with pytest.raises(ValueError, match="flow-matching form"):
+        small_policy().use_guidance("autograd")

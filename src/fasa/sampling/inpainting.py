@@ -15,17 +15,19 @@ Every sampler here moves a sample along a path ``x = a * y + s * eps`` from pure
 - Euler flow matching (:mod:`fasa.sampling.euler`'s convention ``x_t = t * noise + (1 - t) * actions``):
   ``a = 1 - t``, ``s = t``.
 
-At each level the sampler reaches (the start, and after every step), with ``y`` the target, ``m`` the weights
-(broadcast over the action dims) and ``eps`` the run's own starting noise:
+At each level the sampler reaches (the start, and after every step; a flow sample starts at the noise itself,
+where the known part lies already), with ``y`` the target, ``m`` the weights (broadcast over the action dims) and
+``eps`` the run's own starting noise:
 
     x <- (1 - m) * x + m * (a * y + s * eps)
 
 At the end of every run ``a = 1`` and ``s = 0`` (the clean level), so an index of weight 1 comes out as ``y``
 itself: the hard prefix. An index of weight w in (0, 1) is pulled toward ``y`` at every level, less as w falls;
-weight 0 leaves the sampler's own arithmetic. The known part is noised with the run's starting noise rather than
-a fresh draw (RePaint's): a fresh draw would consume the request's generator (DDPM draws its variance noise from
-it), and the DDIM and Euler paths are deterministic functions of their starting noise, on which the known part
-then lies.
+weight 0 leaves the sampler's own arithmetic, bit for bit. The known part is noised with the run's starting noise
+rather than a fresh draw (RePaint's): a fresh draw would consume the request's generator (DDPM draws its variance
+noise from it), and the DDIM and Euler paths are deterministic functions of their starting noise, on which the
+known part then lies. The levels are computed once per request (:func:`known_path`), so a step costs one
+``torch.lerp`` more than without a prefix.
 """
 
 from __future__ import annotations
@@ -77,13 +79,23 @@ def inpainting(prefix: torch.Tensor | None, mask: torch.Tensor | None, noise: to
 
 
 def blend(sample: torch.Tensor, known: Inpainting, a: torch.Tensor | float, s: torch.Tensor | float) -> torch.Tensor:
-    """``(1 - m) * x + m * (a * y + s * eps)``: the known part put back at the level ``(a, s)`` (see the module).
+    """``(1 - m) * x + m * (a * y + s * eps)``: the known part put back at the level ``(a, s)`` (see the module)."""
+    return put_back(sample, known, a * known.target + s * known.noise)
 
-    Where ``m`` is 1 the sample's own value is not read (``torch.where``), so an index the sampler made NaN or
-    inf there still comes out as the target."""
-    noised = a * known.target + s * known.noise
-    mixed = (1 - known.weights) * sample + known.weights * noised
-    return torch.where(known.weights >= 1, noised.expand_as(mixed), mixed)
+
+def known_path(known: Inpainting, levels: list[tuple], dtype: torch.dtype) -> torch.Tensor:
+    """``a_l * y + s_l * eps`` at every level ``(a_l, s_l)`` of a run, stacked (levels, B or 1, H, A): computed once
+    per request, so that a step puts the known part back with one operation (:func:`put_back`)."""
+    a, s = (torch.stack([torch.as_tensor(level[i], dtype=torch.float64) for level in levels]) for i in (0, 1))
+    shape = (len(levels),) + (1,) * known.target.ndim
+    a, s = a.to(dtype).reshape(shape).to(known.target.device), s.to(dtype).reshape(shape).to(known.target.device)
+    return a * known.target + s * known.noise
+
+
+def put_back(sample: torch.Tensor, known: Inpainting, noised: torch.Tensor) -> torch.Tensor:
+    """``(1 - m) * x + m * noised`` as ``torch.lerp``, which computes ``noised - (noised - x) * (1 - m)`` for
+    m >= 0.5: exactly ``noised`` where m is 1 (a finite x), so a hard index ends as the target itself."""
+    return torch.lerp(sample, noised.expand_as(sample), known.weights.expand_as(sample))
 
 
 def diffusion_level(alpha_bar: torch.Tensor | float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,9 +117,63 @@ def flow_level(t: float) -> tuple[float, float]:
     return 1.0 - t, t
 
 
-def as_float(level: tuple, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """A level's two coefficients as 0-d tensors of the sample's dtype (computed in float64 first)."""
-    return tuple(torch.as_tensor(x, dtype=torch.float64).to(dtype) for x in level)  # type: ignore[return-value]
+GUIDANCE_CLIP = 5.0
+"""RTC's beta: the most the guidance weight may reach (at the noisy end the pseudo-inverse weight grows without
+bound)."""
 
 
-__all__ = ["Inpainting", "as_float", "blend", "diffusion_level", "flow_level", "inpainting", "sigma_level"]
+def rtc_guided_euler(
+    velocity,
+    noise: torch.Tensor,
+    num_steps: int,
+    known: Inpainting,
+    condition=None,
+    clip: float = GUIDANCE_CLIP,
+) -> torch.Tensor:
+    """RTC's own guidance (Black, Galliker, Levine 2025, Algorithm 1: pseudo-inverse guidance, PiGDM, through the
+    denoiser's Jacobian by autograd): the reference the forward-only :func:`blend` is compared against.
+
+    In RTC's time tau = 1 - t (0: noise, 1: actions) and this project's ``x_t = t * noise + (1 - t) * actions``,
+    ``v = noise - actions``, each of the ``num_steps`` Euler steps is
+
+        A1 = x - t * v(x, t)                                 (the clean chunk the velocity implies)
+        g = J^T [ m * (y - A1) ],   J = dA1 / dx             (one vector-Jacobian product)
+        r2 = t^2 / ((1 - t)^2 + t^2),  c = min(clip, t / ((1 - t) * r2))   (RTC's (1 - tau) / (tau r_tau^2))
+        x <- x + dt * v + (1 / N) * c * g
+
+    The target's weights ``m`` are the same soft mask; nothing freezes the prefix exactly, so the hard indices come
+    out near ``y``, not equal to it. It needs a denoiser autograd can differentiate (torch's eager module), and the
+    graph of one call per step.
+    """
+    from fasa.sampling import euler
+
+    times = euler.timesteps(num_steps)
+    with torch.inference_mode(False), torch.enable_grad():
+        # inference tensors (an encoding's condition) cannot be saved for backward: copies outside that mode
+        condition = condition.clone() if isinstance(condition, torch.Tensor) else condition
+        target, weights = known.target.clone(), known.weights.clone()
+        sample = noise.clone()
+        for time in times:
+            sample = sample.detach().requires_grad_(True)
+            t = torch.full((sample.shape[0],), time, device=sample.device, dtype=sample.dtype)
+            v = velocity(sample, t, condition)
+            clean = sample - time * v
+            (g,) = torch.autograd.grad(clean, sample, grad_outputs=(target - clean).detach() * weights)
+            r2 = time**2 / ((1 - time) ** 2 + time**2)
+            c = clip if time >= 1.0 else min(clip, time / ((1 - time) * r2))
+            sample = euler.step(sample.detach(), v.detach(), num_steps) + (c / num_steps) * g
+    return sample.detach()
+
+
+__all__ = [
+    "GUIDANCE_CLIP",
+    "Inpainting",
+    "blend",
+    "diffusion_level",
+    "flow_level",
+    "inpainting",
+    "known_path",
+    "put_back",
+    "rtc_guided_euler",
+    "sigma_level",
+]

@@ -199,13 +199,13 @@ class DiffusersSampler:
         known = inpainting.inpainting(prefix, mask, noise)
         sample = noise * run.init_noise_sigma
         if known is not None:
-            levels = run.levels()
-            sample = inpainting.blend(sample, known, *inpainting.as_float(levels[0], sample.dtype))
+            path = inpainting.known_path(known, run.levels(), sample.dtype)
+            sample = inpainting.put_back(sample, known, path[0])
         for i, timestep in enumerate(run.timesteps):
             model_output = denoiser(run.scale_model_input(sample, timestep), timestep, condition)
             sample, _ = run.step(model_output, i, sample, generator)
             if known is not None:
-                sample = inpainting.blend(sample, known, *inpainting.as_float(levels[i + 1], sample.dtype))
+                sample = inpainting.put_back(sample, known, path[i + 1])
         return sample
 
     @torch.no_grad()
@@ -295,6 +295,10 @@ class _SchedulerRun:
         return levels
 
 
+GUIDANCE = ("inpaint", "autograd")
+"""How a flow sampler keeps a known prefix: forward-only inpainting, or RTC's autograd guidance (the reference)."""
+
+
 class FlowMatchingSampler:
     """Euler integration of a flow-matching velocity field with ``num_steps`` per call.
 
@@ -317,22 +321,30 @@ class FlowMatchingSampler:
         noise: torch.Tensor | None = None,
         prefix: torch.Tensor | None = None,
         mask: torch.Tensor | None = None,
+        guidance: str = "inpaint",
     ) -> torch.Tensor:
         """Integrate from ``noise`` (None: drawn from ``generator``) with ``num_steps`` Euler steps.
 
         ``prefix`` and ``mask``: the known part and its weights (:mod:`fasa.sampling.inpainting`), put back after
         every step on the straight path at the step's time, ``(1 - t) * prefix + t * noise`` (at t = 1 that point is
         the noise itself, so the start is left as it is); None (both) integrates as without them, bit for bit.
+        ``guidance="autograd"``: RTC's own guidance through the velocity's Jacobian instead
+        (:func:`~fasa.sampling.inpainting.rtc_guided_euler`; a torch module differentiable by autograd only).
         """
         times = euler.timesteps(num_steps)
         sample = initial_noise(shape, generator, device, dtype) if noise is None else noise
         known = inpainting.inpainting(prefix, mask, sample)
+        if guidance not in GUIDANCE:
+            raise ValueError(f"guidance must be one of {GUIDANCE}, got {guidance!r}")
+        if known is not None and guidance == "autograd":
+            return inpainting.rtc_guided_euler(velocity, sample, num_steps, known, condition)
+        if known is not None:  # the levels after each step: times[1:], then t = 0
+            path = inpainting.known_path(known, [inpainting.flow_level(t) for t in [*times[1:], 0.0]], dtype)
         for i, time in enumerate(times):
             t = torch.full((shape[0],), time, device=device, dtype=dtype)
             sample = euler.step(sample, velocity(sample, t, condition), num_steps)
             if known is not None:
-                after = times[i + 1] if i + 1 < len(times) else 0.0
-                sample = inpainting.blend(sample, known, *inpainting.as_float(inpainting.flow_level(after), dtype))
+                sample = inpainting.put_back(sample, known, path[i])
         return sample
 
     @torch.no_grad()

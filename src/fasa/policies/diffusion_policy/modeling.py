@@ -125,6 +125,8 @@ class DiffusionPolicy(nn.Module):
         self.extra: dict = {}
         self.use_sampler(config.sampler, config.num_inference_steps)
         self._engine: Engine | None = None  # a plain object, not a submodule: state_dict() never sees it
+        self.guidance = "inpaint"
+        """How a guide's target is kept (:meth:`use_guidance`)."""
 
     # -- sampling ---------------------------------------------------------------------
     def use_sampler(self, name: str, base_steps: int) -> None:
@@ -136,6 +138,19 @@ class DiffusionPolicy(nn.Module):
         self.sampler_name = name
         self.sampler = self.objective.sampler(name)
         self.base_steps = base_steps
+
+    def use_guidance(self, name: str) -> DiffusionPolicy:
+        """How ``generate`` keeps a guide's target: ``inpaint`` (forward-only, every sampler and engine:
+        :mod:`fasa.sampling.inpainting`) or ``autograd`` (RTC's own pseudo-inverse guidance, the reference: a flow
+        policy on the eager engine only, since it differentiates the denoiser)."""
+        if name not in ("inpaint", "autograd"):
+            raise ValueError(f"guidance must be 'inpaint' or 'autograd', got {name!r}")
+        if name == "autograd" and self.config.objective != "flow":
+            raise ValueError(
+                f"autograd guidance is RTC's flow-matching form; this policy's objective is {self.config.objective}"
+            )
+        self.guidance = name
+        return self
 
     def trace_for_inference(self) -> DiffusionPolicy:
         """Sample through a traced, frozen copy of the denoiser (same actions, faster on a CPU).
@@ -310,6 +325,12 @@ class DiffusionPolicy(nn.Module):
             )
             return self.chunk_actions(trajectory)
         known = self.inpainting(guide, condition.device)
+        if known and self.guidance == "autograd":
+            if self._engine is not None:
+                raise ValueError(
+                    f"autograd guidance differentiates the eager module; the policy samples on {self.engine}"
+                )
+            known["guidance"] = "autograd"
         trajectory = self.sampler.sample(
             denoiser, shape, num_steps, condition=condition, generator=generator, device=condition.device, **known
         )
