@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup vulkan bench test test-fast lint docs timing lerobot lerobot-sim test-lerobot
+.PHONY: setup vulkan bench test test-fast lint docs timing regen lerobot lerobot-sim test-lerobot
 
 setup: vulkan $(STAMP)
 
@@ -39,6 +39,20 @@ lint: $(STAMP)
 
 timing: setup
 	$(BIN)/fasa timing --threads 1
+
+# Every generated block of the README and the docs, from the committed results alone (nothing is measured; the
+# speed block of docs/speed.md is a measurement: `make timing`). tests/results checks that the blocks are current.
+regen: $(STAMP)
+	$(BIN)/python scripts/recipe_factors.py --table --readme README.md
+	$(BIN)/python -m fasa.reporting.tuned --readme README.md --doc docs/tuning.md
+	$(BIN)/python scripts/speedup.py --table --readme README.md
+	$(BIN)/python -m fasa.reporting.tune_checks --readme results/tune/README.md
+	$(BIN)/python -m fasa.reporting.camera --doc docs/reproduction.md
+	$(BIN)/fasa report results/eval/*-dd[ip]m-*/ results/knee/*/ --out results/report --doc docs/reproduction.md
+	$(BIN)/fasa report results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ --out results/classes/report \
+		--doc docs/classes.md --block classes
+	$(BIN)/fasa report results/metaworld/eval/*-ddim-16/ results/metaworld/eval/*-ddim-16-probe/ \
+		--out results/metaworld/report --doc docs/metaworld.md --block metaworld
 
 # LeRobot lives in its own venv: lerobot 0.4.4 (the newest that runs on Python 3.11) pins
 # torch<2.11 and torchvision, which pip takes from PyPI (a CUDA build), so it cannot share

@@ -268,7 +268,20 @@ def help_text() -> str:
     return "; ".join([*lines, STATIC, STATIC_MATCH, SCHEDULE, grammar])
 
 
+def short_label(mode: str) -> str:
+    """A mode's name for progress lines and tables: a schedule by its folder's name (schedule:PickCube-v1-ddim-16)
+    rather than its whole path; every other mode as it is."""
+    from pathlib import Path
+
+    path = parse_mode(mode).schedule
+    if path is None:
+        return mode
+    where = Path(path)
+    return f"{SCHEDULE_PREFIX}{(where.parent if where.name == 'schedule.json' else where).name}"
+
+
 __all__ = [
+    "short_label",
     "OPTIONS",
     "REGISTRY",
     "Mode",

@@ -95,6 +95,13 @@ class Schedule:
     data: dict
     """The whole file (evidence, candidates, provenance)."""
 
+    @property
+    def confirmed(self) -> bool:
+        """Whether `fasa tune` confirmed it on fresh seeds (:mod:`fasa.tuning.confirmation`); a schedule from before
+        tunes ended with a confirmation, or one written by hand, is not."""
+        confirmation = self.data.get("confirmation")
+        return isinstance(confirmation, dict) and confirmation.get("confirmed") is True
+
 
 def _field(data: dict, path: Path, name: str, kind: type | tuple[type, ...], what: str) -> Any:
     if name not in data:

@@ -63,6 +63,18 @@ def test_a_committed_schedule_tuned_for_other_weights_gives_way_in_one_line(tune
     assert "\n" not in note and not any(m.startswith("schedule:") for m in plan.modes)
 
 
+def test_a_committed_schedule_never_confirmed_gives_way_in_one_line(tuned_path, tmp_path):
+    data = json.loads(tuned_path.read_text())
+    data.pop("confirmation")  # as a search finished before tunes ended with a confirmation
+    unconfirmed = tmp_path / "unconfirmed" / "schedule.json"
+    unconfirmed.parent.mkdir()
+    unconfirmed.write_text(json.dumps(data))
+    plan = bench_plan(BenchArgs(), PICK, unconfirmed)
+    assert f"schedule:{unconfirmed}" not in plan.modes and plan.modes[:2] == ("baseline", "fasa")
+    (note,) = plan.notes
+    assert "not confirmed on fresh seeds" in note
+
+
 @pytest.mark.parametrize(
     ("options", "why"),
     [
@@ -112,6 +124,7 @@ def test_bench_runs_the_tuned_schedule_in_the_simulator(maniskill, tmp_path, cap
     printed = capsys.readouterr().out
     tuned = read_schedule(tuned_path)
     assert printed.index("chosen: ") < printed.index("per-episode traces and summary.json")
+    assert "confirmation of " in printed and "compound speedup against the baseline (ddim K=16) on traced" in printed
     summary = json.loads((out / "summary.json").read_text())
     mode = f"schedule:{tuned_path}"
     assert set(summary["modes"]) == {"baseline", mode} and (summary["sampler"], summary["base_steps"]) == ("ddim", 16)

@@ -360,16 +360,18 @@ def test_a_cache_another_user_could_write_is_refused(tmp_path):
 
 
 @pytest.mark.sim
-def test_an_auto_run_records_which_engine_each_batch_size_ran_on(maniskill, tmp_path):
+def test_an_auto_run_records_the_engine_it_measured_fastest_by_name(maniskill, tmp_path):
+    from fasa.eval.default_engine import measured_fastest
+
     out = tmp_path / "run"
     main(
         ["eval", "--task", "PickCube-v1", "--policy", str(CHECKPOINTS / "PickCube-v1-dit"), "--modes", "baseline",
          "--episodes", "1", "--max-episode-steps", "3", "--engine", "auto", "--out", str(out)]
     )  # fmt: skip
     line = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
-    assert line["engine"] == "auto"
-    assert list(line["engine_choices"]) == ["1"]  # one robot: batch 1 only
-    assert line["engine_choices"]["1"] in ("traced", "onnxruntime", "openvino")
+    fastest = measured_fastest(CHECKPOINTS / "PickCube-v1-dit", "dpm", 5)  # one robot: batch 1, read from the cache
+    assert fastest in ("traced", "onnxruntime", "openvino")
+    assert line["engine"] == json.loads((out / "run.json").read_text())["engine"] == fastest
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ SRC = Path(__file__).resolve().parents[2] / "src"
 LAYERS = [  # bottom first; a module's layer is the first whose prefixes match it (docs/architecture.md's rows)
     ("core", ["fasa.config", "fasa.controller", "fasa.feedback", "fasa.io", "fasa.errors", "fasa.standardize",
               "fasa.paths", "fasa.provenance"]),
-    ("shared", ["fasa.modes", "fasa.stats", "fasa.results_io", "fasa.schedule_file"]),
+    ("shared", ["fasa.modes", "fasa.stats", "fasa.results_io", "fasa.schedule_file", "fasa.progress"]),
     ("pipeline", ["fasa.runtime", "fasa.policy_protocol", "fasa.request", "fasa.feedback_shapes", "fasa.probe",
                   "fasa.sampling"]),
     ("policies", ["fasa.policies", "fasa.data", "fasa.envs", "fasa.episodes"]),

@@ -40,7 +40,8 @@ def _lines(folder: Path) -> list[dict]:
 @pytest.mark.sim
 def test_eval_through_a_server_repeats_the_in_process_episodes(maniskill, server, tmp_path):
     common = {"task": "PickCube-v1", "episodes": 2, "sampler": "ddim", "base_steps": 4, "max_episode_steps": 40}
-    local = evaluate(EvalArgs(modes=("fasa",), out=tmp_path / "local", **common))
+    # the server's engine (load_service traces by default): the default eval engine is the fastest, maybe another
+    local = evaluate(EvalArgs(modes=("fasa",), engine="traced", out=tmp_path / "local", **common))
     remote = evaluate(EvalArgs(server=server.url, api_key="sesame", out=tmp_path / "remote", **common))
     here, there = _lines(tmp_path / "local"), _lines(tmp_path / "remote")
     assert (

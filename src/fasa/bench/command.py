@@ -56,7 +56,8 @@ class BenchArgs:
     """K, the baseline's steps; default the tuned schedule's (16), else the rule's (the policy's own K with its
     own sampler, else 100 for ddpm and 16 for the others); --synthetic: 16."""
     engine: str | None = None
-    """What computes the denoiser calls: eager, traced (the default), onnxruntime, openvino or auto (as `fasa eval`)."""
+    """What computes the denoiser calls: eager, traced, onnxruntime, openvino or auto, the fastest this machine has
+    for the policy (the default, as `fasa eval`)."""
     device: str = "cpu"
     """cpu, or cuda (a one-line error without a GPU)."""
 
@@ -162,6 +163,8 @@ def bench_plan(args: BenchArgs, policy: Path, committed: Path | None = None) -> 
         why = f"{path} was tuned on {tuned.sampler} K={tuned.base_steps}, not {sampler} K={base_steps}"
     elif args.schedule is None and folder_sha256(policy) != tuned.weights_sha256:
         why = f"{path} was tuned for other weights than {policy}'s"
+    elif args.schedule is None and not tuned.confirmed:
+        why = f"{path} was not confirmed on fresh seeds (rerun its `fasa tune` command to confirm it)"
     if why is None:
         modes = ("baseline", f"{SCHEDULE_PREFIX}{path}")
         return BenchPlan(sampler, base_steps, modes, (describe_schedule(tuned),))
@@ -202,7 +205,7 @@ def bench(args: BenchArgs) -> None:
     for note in plan.notes:
         print(note + "\n")
     out = args.out or Path("runs/bench") / f"{args.task}-{time.strftime('%Y%m%d-%H%M%S')}"
-    evaluate(
+    summary = evaluate(
         EvalArgs(
             task=args.task,
             modes=plan.modes,
@@ -216,7 +219,28 @@ def bench(args: BenchArgs) -> None:
             device=args.device,
         )
     )
+    print("\n" + compound_speedup(summary, policy, plan, args.device))
     print(f"\nper-episode traces and summary.json in {out}")
+
+
+def compound_speedup(summary: dict, policy: Path, plan: BenchPlan, device: str = "cpu") -> str:
+    """What the user gets against what they run today: each mode's request latency ratio to the baseline on the run's
+    engine (paired, interleaved episodes), times the engine's per-call ratio to traced torch (``auto``'s interleaved
+    measurement on this machine): the compound speedup over the baseline's budget on torch."""
+    from fasa.eval.default_engine import engine_ratio
+    from fasa.results_io import recorded_engine
+
+    engine = recorded_engine(summary) or "traced"
+    ratio = engine_ratio(policy, plan.sampler, plan.base_steps, device) if engine != "traced" else 1.0
+    base = summary["modes"]["baseline"]["latency_ms"]["mean"]
+    rows = [f"compound speedup against the baseline ({plan.sampler} K={plan.base_steps}) on traced torch:"]
+    for mode, entry in summary["modes"].items():
+        latency = base / entry["latency_ms"]["mean"]
+        rows.append(
+            f"  {mode}: {latency:.2f}x latency on {engine} x {ratio:.2f}x {engine} over traced per call "
+            f"= {latency * ratio:.2f}x; success {100 * entry['success_rate']:.0f} %"
+        )
+    return "\n".join(rows)
 
 
 def synthetic_schedule(base_steps: int, modes: tuple[str, ...] = SYNTHETIC_MODES) -> None:
@@ -250,6 +274,7 @@ __all__ = [
     "bench",
     "bench_modes",
     "bench_plan",
+    "compound_speedup",
     "describe_schedule",
     "synthetic_schedule",
     "tuned_schedule_file",

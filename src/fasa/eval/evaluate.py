@@ -90,7 +90,9 @@ def evaluate(args: EvalArgs) -> dict:
     request = args.request()
     _check_same_schedules(args.out_dir, request)
     # this process is its one writer
-    folder: RunFolder = open_run(args.out_dir, request, args.engine_choice, weights_digest(args.policy_dir))
+    from fasa.eval.default_engine import run_engine
+
+    folder: RunFolder = open_run(args.out_dir, request, run_engine(args), weights_digest(args.policy_dir))
     try:
         return _evaluate_in(folder, args, meta)
     finally:
@@ -138,11 +140,11 @@ def _evaluate_through_server(args: EvalArgs) -> dict:
 
 
 def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
-    from tqdm import tqdm
-
     from fasa.eval.backends import make_backend
     from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
+    from fasa.modes import short_label
+    from fasa.progress import progress
 
     stats = meta.get("fasa_stats")
     if folder.finished:
@@ -154,7 +156,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
     setup = worker_setup(args, folder.run)
     direct = [m for m in args.modes if parse_mode(m).kind != "static-match"]
     later = [m for m in args.modes if parse_mode(m).kind == "static-match"]
-    bar = tqdm(total=args.episodes * len(args.modes), initial=len(done), desc=f"eval {args.task}", unit="ep")
+    bar = progress(total=args.episodes * len(args.modes), initial=len(done), desc=f"eval {args.task}", unit="ep")
 
     tally = {mode: [0, 0] for mode in args.modes}  # successes, episodes: the bar's running rates
     for line in lines:
@@ -169,7 +171,7 @@ def _evaluate_in(folder: RunFolder, args: EvalArgs, meta: dict) -> dict:
                 tally[line["mode"]][0] += bool(line["success"])
                 tally[line["mode"]][1] += 1
                 bar.update(1)
-                bar.set_postfix({m: f"{100 * won / ran:.0f}%" for m, (won, ran) in tally.items() if ran})
+                bar.set_postfix({short_label(m): f"{100 * won / ran:.0f}%" for m, (won, ran) in tally.items() if ran})
 
     started = time.time()
     try:

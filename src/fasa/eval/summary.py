@@ -75,6 +75,8 @@ def summarize(lines: list[dict], run: dict) -> dict:
 
 def format_summary(summary: dict) -> str:
     """The table `fasa eval` prints at the end."""
+    from fasa.modes import short_label
+
     rows = [
         f"{summary['task']}  sampler={summary['sampler']}  K={summary['base_steps']}  "
         f"episodes={summary['episodes']}  seed={summary['seed']}",
@@ -84,7 +86,8 @@ def format_summary(summary: dict) -> str:
         ci = f"[{100 * m['success_ci95'][0]:.0f}, {100 * m['success_ci95'][1]:.0f}]"
         speedup = f"{m['speedup']:.2f}x" if m["speedup"] else "-"
         ratio = f"{m['step_ratio']:.2f}x" if m["step_ratio"] else "-"
-        label = mode + (f" (N={m['static_steps']})" if "static_steps" in m and mode.startswith("static-match") else "")
+        matched = f" (N={m['static_steps']})" if "static_steps" in m and mode.startswith("static-match") else ""
+        label = short_label(mode) + matched
         rows.append(
             f"{label:<26}{100 * m['success_rate']:>8.1f}%{ci:>16}{m['mean_steps']:>8.1f}"
             f"{m['latency_ms']['mean']:>12.1f}{speedup:>9}{ratio:>11}"

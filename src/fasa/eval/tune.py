@@ -75,8 +75,9 @@ def tune(args: TuneArgs) -> dict:
         "max_episodes": args.max_episodes,
         CONFIRM_KEY: args.confirm_pairs,
     }
-    choice = getattr(ev, "engine_choice", ev.trace)
-    folder = open_run(args.out_dir, request, choice, weights_digest(ev.policy_dir))
+    from fasa.eval.default_engine import run_engine
+
+    folder = open_run(args.out_dir, request, run_engine(ev), weights_digest(ev.policy_dir))
     try:
         changed = [key for key in TUNE_KEYS if folder.run.get(key) != request[key]]
         if CONFIRM_KEY in folder.run and folder.run[CONFIRM_KEY] != request[CONFIRM_KEY]:
@@ -98,12 +99,11 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
     import json
     import time
 
-    from tqdm import tqdm
-
     from fasa.eval.backends import make_backend
     from fasa.eval.runner import worker_setup
     from fasa.io import append_json_line
     from fasa.modes import mode_config, parse_mode
+    from fasa.progress import progress
     from fasa.schedule_file import SCHEDULE_FILE
     from fasa.tuning.sequential import Search, resume
 
@@ -132,7 +132,7 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
             "static_steps": parse_mode(mode).steps,
         }
 
-    bar = tqdm(total=args.max_episodes, initial=len(known), desc=f"tune {args.task}", unit="ep")
+    bar = progress(total=args.max_episodes, initial=len(known), desc=f"tune {args.task}", unit="ep")
     started = time.time()
     with contextlib.ExitStack() as stack:
         pool = None

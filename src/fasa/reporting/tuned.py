@@ -130,6 +130,7 @@ def row(schedule_path: Path, sweeps: list[Path]) -> dict:
         "monotonicity_pairs": schedule.get("monotonicity", {}).get("pairs_checked"),
         "sweeps": [str(folder) for folder, _ in matching],
         "validation": validation(schedule_path.parent),
+        "confirmation": schedule.get("confirmation"),
     }
     if not matching:
         return {**entry, "sweep_answer": None, "agreement": "no sweep"}
@@ -231,7 +232,9 @@ def table(result: dict) -> str:
         )
         check = "monotone" if r["monotone"] else "**not monotone**"
         unseen = ""
-        if r.get("validation"):
+        if r.get("confirmation") is not None:
+            unseen = f" Confirmation: {_checked(r)}."
+        elif r.get("validation"):
             unseen = f" On unseen seeds {r['validation']['seeds'][0]}-{r['validation']['seeds'][1]}: {_checked(r)}."
         # a retired policy's command names the path it had then, which now holds other weights
         then = f" (run when it was `{r['policy']}`; it is now `legacy/{r['policy']}`)" if r.get("legacy") else ""
@@ -261,7 +264,25 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _confirmed(confirmation: dict) -> str:
+    """The confirmation's last attempt (the confirmed one, or the last that failed), and the answers it moved from."""
+    attempts = confirmation["attempts"]
+    if not attempts:
+        return "the baseline itself"
+    last = attempts[-1]
+    low, high = (100 * x for x in last["ci95"])
+    moved = [a["mode"] for a in attempts if not a["confirmed"]]
+    verdict = "**confirmed**" if last["confirmed"] else "**not confirmed**: the answer is the baseline"
+    since = f" ({', '.join(moved)} failed it)" if moved and last["confirmed"] else ""
+    return (
+        f"{100 * last['paired_difference']:+.1f} [{low:+.1f}, {high:+.1f}] on {last['pairs']} pairs, seeds "
+        f"{last['seeds'][0]}-{last['seeds'][1]}: {verdict}{since}"
+    )
+
+
 def _checked(r: dict) -> str:
+    if r.get("confirmation") is not None:
+        return _confirmed(r["confirmation"])
     v = r.get("validation")
     if v is None:
         return "not yet"
@@ -275,7 +296,7 @@ def brief(result: dict) -> str:
     """The README's table: per tuned policy, the schedule to deploy and what it was measured to keep."""
     lines = [
         "| policy | fixed K | tuned schedule | step ratio | success, tuned (fixed K) | paired difference "
-        "[always-valid lower bound] | pairs | episodes spent | checked on unseen seeds: difference [95 % CI] |",
+        "[always-valid lower bound] | pairs | episodes spent | confirmed on fresh seeds: difference [95 % CI] |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:

@@ -51,8 +51,9 @@ class ServeArgs:
     """An evaluation mode, as `fasa eval --modes` names them: baseline, fasa, fasa-plus,
     fasa-force-free, range-only, step-only, static-N, or an adaptive one with options in brackets."""
     schedule: Path | None = None
-    """A schedule.json of `fasa tune`: serve it (mode schedule:PATH) on its own sampler and K by default (as --mode
-    schedule:PATH); one tuned for other weights than --policy's is refused unless --force."""
+    """A schedule.json of `fasa tune` (confirmed on fresh seeds, as every committed results/tune/*/schedule.json
+    is): serve it (mode schedule:PATH) on its own sampler and K by default (as --mode schedule:PATH); one tuned for
+    other weights than --policy's is refused unless --force, and one never confirmed is served with a warning."""
     force: bool = False
     """Serve a --schedule tuned for other weights."""
     host: str = "127.0.0.1"
@@ -89,7 +90,8 @@ class ServeArgs:
     """Denoise through a traced, frozen U-Net (same actions, faster on a CPU)."""
     engine: str | None = None
     """What computes the batched denoiser calls (fasa.sampling.engines): eager, traced, onnxruntime, openvino, or
-    auto (per batch size the fastest, measured during the warm-up). Default: traced, or eager with --no-trace."""
+    auto (per batch size the fastest, measured during the warm-up and kept in the cache beside the exported graph).
+    Default: auto for a fasa checkpoint on the CPU, traced for a Python policy, eager with --no-trace."""
     device: str = "cpu"
     """Where torch samples: cpu, or cuda (the policy on the GPU; ONNX Runtime's CUDA provider with --engine
     onnxruntime where onnxruntime-gpu is installed). Without a GPU, cuda is a one-line error."""
@@ -164,6 +166,23 @@ class ServeArgs:
 
         if (self.engine not in (None, "eager", "traced") or self.device != "cpu") and runs_as_is(str(self.policy)):
             raise UsageError(f"--engine/--device: {self.policy} has no use_engine; it runs as it is")
+
+
+def _warn_unconfirmed(mode: str) -> None:
+    """One line on stderr where the schedule served was never confirmed on fresh seeds (it still serves)."""
+    import sys
+
+    from fasa.modes import parse_mode
+    from fasa.schedule_file import read_schedule
+
+    path = parse_mode(mode).schedule
+    if path is not None and not read_schedule(path).confirmed:
+        print(
+            f"fasa serve: warning: {path} was not confirmed on fresh seeds; rerun its `fasa tune` command (it is in "
+            "the file) to confirm it",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _batching_text(service, max_batch: int) -> str:
@@ -258,6 +277,7 @@ def serve(args: ServeArgs) -> None:
     service = None
     try:
         print(f"fasa serve: loading {args.policy} ({args.sampler} K={args.base_steps}, mode {args.mode})", flush=True)
+        _warn_unconfirmed(args.mode)
         import torch
 
         from fasa.runtime import policy_option
@@ -265,20 +285,22 @@ def serve(args: ServeArgs) -> None:
 
         if args.threads is not None:
             torch.set_num_threads(args.threads)
+        fastest = args.engine is None and args.trace and args.device == "cpu" and args.policy_format == "fasa"
+        asked = "auto" if fastest else args.engine  # the fastest engine is the default
         service = load_service(
             str(args.policy),
             sampler=args.sampler,
             base_steps=args.base_steps,
             mode=args.mode,
             max_batch=args.max_batch,
-            trace=args.trace and args.engine in (None, "traced") and args.device == "cpu",
-            warm_up=args.engine in (None, "traced", "eager") and args.device == "cpu",
+            trace=args.trace and asked in (None, "traced") and args.device == "cpu",
+            warm_up=asked in (None, "traced", "eager") and args.device == "cpu",
             policy_format=args.policy_format,
         )
-        if args.engine not in (None, "traced", "eager") or args.device != "cpu":
+        if asked not in (None, "traced", "eager") or args.device != "cpu":
             from fasa.serve.batching import use_engine
 
-            engine = args.engine or ("traced" if args.trace else "eager")
+            engine = asked or ("traced" if args.trace else "eager")
             if service.batch is not None:
                 use_engine(service.batch, service.policy, engine, args.device)
             else:  # the unbatched path samples through the policy's own generate

@@ -104,8 +104,9 @@ class CalibrateArgs:
     """Result folder; default runs/calibrate/TASK-SAMPLER-K."""
     threads: int = 1
     """torch CPU threads."""
-    engine: str = "traced"
-    """What computes the denoiser calls: eager, traced, onnxruntime, openvino or auto (fasa.sampling.engines)."""
+    engine: str = "auto"
+    """What computes the denoiser calls: eager, traced, onnxruntime, openvino or auto, the fastest this machine has
+    for the policy (fasa.sampling.engines)."""
     device: str = "cpu"
     """cpu, or cuda (a one-line error without a GPU)."""
 
@@ -308,7 +309,8 @@ def calibrate(args: CalibrateArgs) -> dict:
         "policy": str(args.policy_dir),
         "sampler": args.sampler,
         "base_steps": args.base_steps,
-        "engine": policy_option(policy, "engine"),
+        # auto: the engine it measured fastest and ran on, by name
+        "engine": getattr(getattr(policy, "_traced", None), "chosen", None) or policy_option(policy, "engine"),
         "obs_horizon": policy_option(policy, "obs_horizon"),
         "act_horizon": executed_actions(policy, episodes),
         "demos": {

@@ -9,7 +9,7 @@ from torch import nn
 
 from fasa.sampling.engines.auto import AutoEngine
 from fasa.sampling.engines.base import DenoiserSignature, EagerEngine, Engine, TracedEngine, _say, freeze_module
-from fasa.sampling.engines.onnx import _onnxruntime
+from fasa.sampling.engines.onnx import _onnxruntime, cache_dir, weights_key
 from fasa.sampling.engines.openvino import _openvino
 from fasa.sampling.options import EngineError, check_engine
 
@@ -58,7 +58,7 @@ def build_engine(
                 )
             except EngineError as error:
                 _say(f"engine auto: leaving out {other} ({error})")
-        return AutoEngine(candidates)
+        return AutoEngine(candidates, store=auto_store(module, signature, device, threads, directory))
     try:
         if name == "onnxruntime":
             return _onnxruntime(module, signature, threads, device, directory)
@@ -68,3 +68,20 @@ def build_engine(
         engine.fallback = f"engine {name} unavailable: {error}"
         _say(f"engine {name} unavailable, running {engine.name} instead: {error}")
         return engine
+
+
+def auto_store(
+    module: nn.Module, signature: DenoiserSignature, device: str, threads: int, directory: Path | None
+) -> Path:
+    """Where ``auto`` keeps what it measured for ``module`` on this machine: beside the exported graphs, keyed by
+    the weights and the exporter (as the graph is), the device and the thread count."""
+    key = weights_key(module, signature)
+    return (directory or cache_dir()) / "auto" / f"{type(module).__name__}-{key}-{device}-t{threads}.json"
+
+
+def fastest_engine(engine: Engine, signature: DenoiserSignature, batch: int = 1, device: str = "cpu") -> str:
+    """The engine that computes a call of ``batch`` under ``engine``: for ``auto`` the one it measured fastest
+    (measuring now, on the zeros a trace is made on, where this machine has not measured it), else its own name."""
+    if isinstance(engine, AutoEngine):
+        return engine.choose(*signature.example(batch, device)).name
+    return engine.name
