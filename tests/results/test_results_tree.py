@@ -65,6 +65,16 @@ def _rel(path: Path) -> str:
     return path.relative_to(ROOT).as_posix()
 
 
+def _search_lines(folder: Path, lines: list[dict]) -> tuple[list[dict], list[dict]]:
+    """A tune folder's search episodes (below its pair cap) and its confirmation's (from the cap on); every other
+    run's episodes are all its own."""
+    run_path = folder / RUN_FILE
+    cap = json.loads(run_path.read_text()).get("max_pairs") if run_path.exists() else None
+    if cap is None or not (folder / "schedule.json").exists():
+        return lines, []
+    return [x for x in lines if x["episode"] < cap], [x for x in lines if x["episode"] >= cap]
+
+
 def _assert_close(stored, recomputed, where: str) -> None:
     """Numbers equal to rel 1e-9, everything else exactly, recursing into dicts and lists."""
     if isinstance(stored, dict):
@@ -90,6 +100,7 @@ def test_the_results_tree_has_finished_runs_and_the_checkpoints_manifests():
 @pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
 def test_summary_recomputes_from_its_episodes(folder):
     summary, lines = load_run(folder)
+    lines, _ = _search_lines(folder, lines)  # a tune's summary is its search's; its confirmation is summarized apart
     run = {key: summary[key] for key in REQUEST}
     run["machine"] = summary.get("machine")
     run["modes"] = list(summary["modes"])
@@ -109,8 +120,19 @@ def test_summary_recomputes_from_its_episodes(folder):
 
 @pytest.mark.parametrize("folder", RUNS, ids=[_rel(f) for f in RUNS])
 def test_finished_run_holds_every_paired_episode_once(folder):
-    """Each mode ran episodes 0..N-1 on env seeds seed + episode; run.json asked for what the summary says."""
+    """Each mode ran episodes 0..N-1 on env seeds seed + episode; run.json asked for what the summary says; a tune's
+    confirmation ran each attempt's block once, its baseline and candidate on the seeds schedule.json records."""
     summary, lines = load_run(folder)
+    lines, confirming = _search_lines(folder, lines)
+    if confirming:
+        attempts = json.loads((folder / "schedule.json").read_text())["confirmation"]["attempts"]
+        expected = sorted(
+            (mode, i, summary["seed"] + i)
+            for a in attempts
+            for i in range(a["episodes"][0], a["episodes"][1] + 1)
+            for mode in ("baseline", a["mode"])
+        )
+        assert sorted((x["mode"], x["episode"], x["seed"]) for x in confirming) == expected
     n = summary["episodes"]
     sequential = (folder / "schedule.json").exists()  # `fasa tune` stops each candidate where its evidence suffices
     for mode in summary["modes"]:

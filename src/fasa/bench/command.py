@@ -20,14 +20,15 @@ SYNTHETIC_MODES = ("fasa", "range-only", "step-only", "baseline")
 
 @dataclass(frozen=True)
 class BenchArgs:
-    """The main job: the shipped PickCube policy in ManiSkill3 under the schedule `fasa tune` chose for it
-    (the committed results/tune/TASK-ddim-16/schedule.json, DDIM with K = 16), against the fixed-K baseline on the
-    same paired episodes, after the evidence the search left in that file (the schedule, its step ratio, its paired
-    success difference with the always-valid lower bound, the episodes the search spent).
+    """The main job: the shipped PickCube policy in ManiSkill3 under the schedule `fasa tune` chose and confirmed
+    for it (the committed results/tune/TASK-ddim-16/schedule.json, DDIM with K = 16), against the fixed-K baseline on
+    the same paired episodes, on the fastest engine this machine has, after the evidence the search left in that
+    file (the schedule, its step ratio, its paired success difference with the always-valid lower bound, its
+    confirmation on fresh seeds); then the compound speedup over the baseline on traced torch.
 
-    Where no tuned schedule fits (none for the task, or another --sampler or --base-steps than it was tuned on),
-    one line says so and it runs the baseline, FASA and the fastest schedules that kept the baseline's success in
-    the committed below-the-knee sweeps (results/knee/TASK-SAMPLER-K) instead.
+    Where no tuned schedule fits (none for the task, another --sampler or --base-steps than it was tuned on, other
+    weights, or never confirmed), one line says so and it runs the baseline, FASA and the fastest schedules that
+    kept the baseline's success in the committed below-the-knee sweeps (results/knee/TASK-SAMPLER-K) instead.
 
     With --synthetic it replays the controller over a synthetic grasp episode instead (no
     simulator, no policy) and prints each mode's step schedule.
