@@ -44,9 +44,9 @@ timing: setup
 # speed block of docs/speed.md is a measurement: `make timing`). tests/results checks that the blocks are current.
 regen: $(STAMP)
 	$(BIN)/python scripts/recipe_factors.py --table --readme README.md
-	$(BIN)/python -m fasa.reporting.tuned --readme README.md --doc docs/tuning.md
+	$(BIN)/python -m lab.tuned --readme README.md --doc docs/tuning.md
 	$(BIN)/python scripts/speedup.py --table --readme README.md
-	$(BIN)/python -m fasa.reporting.tune_checks --readme results/tune/README.md
+	$(BIN)/python -m lab.tune_checks --readme results/tune/README.md
 	$(BIN)/python -m fasa.reporting.camera --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dd[ip]m-*/ results/knee/*/ --out results/report --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ --out results/classes/report \

@@ -114,7 +114,7 @@ def measure(rounds: int) -> dict:
 
 
 def _label(row: dict) -> str:
-    from fasa.reporting.tuned import policy_kind
+    from lab.tuned import policy_kind
 
     where = row["task"] if Path(row["policy"]).name != "MT10" else f"{row['task']} (MT10)"
     return f"{where} {policy_kind(row['policy'])}"

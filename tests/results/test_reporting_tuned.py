@@ -1,4 +1,4 @@
-"""The table of committed tune runs against their sweeps (fasa.reporting.tuned), on the committed files."""
+"""The table of committed tune runs against their sweeps (lab.tuned), on the committed files."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from fasa.reporting.tuned import BLOCK, brief, measure, table
-from fasa.tuning.replay import sweep_answer
+from lab.tuned import BLOCK, brief, measure, table
+from lab.replay import sweep_answer
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,5 +1,5 @@
-"""The search of `fasa tune` replayed on committed sweeps and tune runs (fasa.tuning.replay), and the tables of
-results/tune/README.md that report it with the simulated problems (fasa.reporting.tune_checks): on the committed
+"""The search of `fasa tune` replayed on committed sweeps and tune runs (lab.replay), and the tables of
+results/tune/README.md that report it with the simulated problems (lab.tune_checks): on the committed
 files, no simulator."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from fasa.reporting.pages import markers
-from fasa.reporting.tune_checks import (
+from lab.tune_checks import (
     REPLAY_BLOCK,
     SIMULATION_BLOCK,
     VALIDATION_BLOCK,
@@ -21,7 +21,7 @@ from fasa.reporting.tune_checks import (
     simulation_table,
     validation_table,
 )
-from fasa.tuning.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
+from lab.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
 from fasa.tuning.sequential import ALPHA, alpha_split
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -1,5 +1,5 @@
 """The sequential paired procedure of `fasa tune` on simulated problems whose answer is known
-(fasa.tuning.simulate: correlated paired Bernoulli outcomes with exact true rates). The error the procedure
+(lab.simulate: correlated paired Bernoulli outcomes with exact true rates). The error the procedure
 controls: answering with a schedule whose true loss exceeds the margin. The contract: at most 5 % of the
 runs, on every problem, stated in the assertion."""
 
@@ -27,7 +27,7 @@ from fasa.tuning.sequential import (
     run_search,
     tree_root,
 )
-from fasa.tuning.simulate import (
+from lab.simulate import (
     BASE,
     MARGIN,
     K,

@@ -15,7 +15,7 @@ the actions less than a fresh noise draw at K steps would. The candidate with th
 steps whose mean deviation is at most ``tolerance`` x noise_spread is the fast end of a range.
 
 Held against the simulator's static curves (results/calibrate/validation.json, python -m
-fasa.tuning.calibration_check), that fast end loses success, and no open-loop criterion is both
+lab.calibration_check), that fast end loses success, and no open-loop criterion is both
 safe and within 2x of the simulator's answer on the held-out policies. So ``recommended`` is the
 range's safe end: the fewest static N such that it and every slower static candidate have the
 upper 95 % end of their mean deviation at most ``SAFE_TOLERANCE`` x noise_spread (the tolerance

@@ -11,7 +11,7 @@ simulator's there) and reported on the held-out split: how often calibrate's N i
 simulator's (safe), and within 2x of it in steps. The split is fixed here, by task: PickCube fits,
 PushCube and StackCube are held out.
 
-``python -m fasa.tuning.calibration_check --run`` measures the calibrations it lacks (fasa calibrate, minutes
+``python -m lab.calibration_check --run`` measures the calibrations it lacks (fasa calibrate, minutes
 each on a CPU) and writes results/calibrate/validation.json; without --run it only reads what is committed.
 """
 
@@ -320,7 +320,7 @@ def validate() -> dict:
     met = rate >= 0.9 and within_rate >= 0.9
     result.update(
         {
-            "command": "python -m fasa.tuning.calibration_check",
+            "command": "python -m lab.calibration_check",
             "split": f"fit: {', '.join(FIT_TASKS)}; held out: every other task",
             "margin_points": 100 * MARGIN,
             "simulator_answer": "the committed static curve's fastest N whose fixed-n paired 95 % interval's lower "

@@ -19,7 +19,7 @@ correction for its many comparisons.
 The committed `fasa tune` runs are replayed too (:func:`replay_tune_run`): their own episodes through the present
 search, where they hold every episode it asks for.
 
-``python -m fasa.tuning.replay --out results/tune/replay.json`` regenerates the committed file.
+``python -m lab.replay --out results/tune/replay.json`` regenerates the committed file.
 """
 
 from __future__ import annotations
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
     summary = ratios(rows)
     own = [replay(folder, margin=args.margin / 100, priced_as_tune=False) for folder in folders]
     result = {
-        "command": f"python -m fasa.tuning.replay --out {args.out}"
+        "command": f"python -m lab.replay --out {args.out}"
         + (f" --margin {args.margin:g}" * (args.margin != 5)),
         "procedure_version": PROCEDURE_VERSION,
         "margin_points": args.margin,

@@ -3,7 +3,7 @@ problems with a known answer (results/tune/simulation.json), the committed sweep
 through it (results/tune/replay.json), and `fasa calibrate` held against the committed static curves
 (results/calibrate/validation.json). Each fills its own generated block of the page.
 
-    python -m fasa.reporting.tune_checks --readme results/tune/README.md
+    python -m lab.tune_checks --readme results/tune/README.md
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from fasa.reporting.tuned import policy_kind
+from lab.tuned import policy_kind
 
 SIMULATION = Path("results/tune/simulation.json")
 REPLAY = Path("results/tune/replay.json")

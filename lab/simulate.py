@@ -6,7 +6,7 @@ noise, correlated with the baseline's by N / K for static-N (a schedule near K a
 A candidate's true paired difference is its rate minus the baseline's, exactly. The error the procedure
 controls: answering with a schedule whose true loss exceeds the margin.
 
-``python -m fasa.tuning.simulate --out results/tune/simulation.json`` measures it on every problem
+``python -m lab.simulate --out results/tune/simulation.json`` measures it on every problem
 (tests/unit/test_tune_sequential.py asserts the same on fewer runs).
 """
 
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> None:
         for _ in range(naive_runs)
     )
     result = {
-        "command": f"python -m fasa.tuning.simulate --out {args.out} --runs {args.runs}",
+        "command": f"python -m lab.simulate --out {args.out} --runs {args.runs}",
         "procedure_version": PROCEDURE_VERSION,
         "contract": "the rate of answering with a schedule whose true paired loss exceeds the margin is <= 5 %",
         "margin": MARGIN,
