@@ -35,7 +35,7 @@ docs: $(STAMP)
 	$(BIN)/mkdocs build --strict --quiet --site-dir site
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests lab
 
 timing: setup
 	$(BIN)/fasa timing --threads 1
@@ -47,6 +47,7 @@ regen: $(STAMP)
 	$(BIN)/python -m lab.tuned --readme README.md --doc docs/tuning.md
 	$(BIN)/python scripts/speedup.py --table --readme README.md
 	$(BIN)/python -m lab.tune_checks --readme results/tune/README.md
+	$(BIN)/python -m lab.async_report --doc docs/async.md
 	$(BIN)/python -m fasa.reporting.camera --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dd[ip]m-*/ results/knee/*/ --out results/report --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ --out results/classes/report \

@@ -14,6 +14,7 @@ nav:
   - Use it:
       - Your own policy and LeRobot: integrations.md
       - Serving: serving.md
+      - Asynchronous execution: async.md
       - Calibrate and tune: tuning.md
   - Evaluation: evaluation.md
   - Speed: speed.md

@@ -255,8 +255,7 @@ def main(argv: list[str] | None = None) -> None:
     summary = ratios(rows)
     own = [replay(folder, margin=args.margin / 100, priced_as_tune=False) for folder in folders]
     result = {
-        "command": f"python -m lab.replay --out {args.out}"
-        + (f" --margin {args.margin:g}" * (args.margin != 5)),
+        "command": f"python -m lab.replay --out {args.out}" + (f" --margin {args.margin:g}" * (args.margin != 5)),
         "procedure_version": PROCEDURE_VERSION,
         "margin_points": args.margin,
         "note": "the search of fasa tune answered from committed sweeps (the sweep's static N as candidates, each "

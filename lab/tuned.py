@@ -165,8 +165,7 @@ def measure(roots: tuple[Path, ...] = (TUNE_ROOT, LEGACY_TUNE_ROOT), sweep_roots
     sweeps = sweep_folders(sweep_roots)
     rows = [row(path, sweeps) for root in roots for path in sorted(Path(root).glob("*/schedule.json"))]
     return {
-        "command": "python -m lab.tuned --out results/tune/measured.json --doc docs/tuning.md "
-        "--readme README.md",
+        "command": "python -m lab.tuned --out results/tune/measured.json --doc docs/tuning.md --readme README.md",
         "note": "each committed fasa tune run beside the committed sweep(s) of the same task, policy, sampler and K; "
         "the sweep's answer is its fastest static N whose fixed-n paired 95 % interval clears -5 points; its cost is "
         "its episodes in the modes tune's candidates cover (baseline, static N < K, tune's default adaptive one)",
