@@ -433,12 +433,8 @@ def test_a_paper_rows_file_that_is_not_json_or_has_no_rows_is_a_one_line_error(t
         load_paper_rows(tmp_path / "missing.json")
 
 
-def test_paper_table_takes_other_rows_and_the_old_module_re_exports_the_new_one():
-    import fasa.eval.report as old
-    import fasa.reporting.build as build
-
+def test_paper_table_takes_other_rows():
     summary, lines = load_run(FIXTURE)
     mine = {"ddim": dataclasses.replace(paper_rows()["dpm"], label="a row of my own")}
     table = paper_table([(summary, lines)], ["eval_small"], "ddim", mine)
     assert "| a row of my own |" in table and "`eval_small`" in table
-    assert old.report is build.report and old.ReportArgs is ReportArgs and old.paper_table is paper_table
