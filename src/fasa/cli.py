@@ -45,6 +45,7 @@ def _commands() -> dict:
     from fasa.eval.evaluate import EvalArgs, evaluate
     from fasa.eval.sweep import SweepArgs, sweep
     from fasa.eval.tune import TuneArgs, tune
+    from fasa.policies.diffusion_policy.distill_args import DistillArgs
     from fasa.reporting.args import ReportArgs
     from fasa.reporting.build import report
     from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
@@ -57,10 +58,16 @@ def _commands() -> dict:
 
         return run_training(args)
 
+    def distill(args):
+        from fasa.policies.diffusion_policy.distill import main as run_distillation
+
+        return run_distillation(args)
+
     return {
         "bench": (bench, BenchArgs),
         "calibrate": (calibrate, CalibrateArgs),
         "data": (data, DataArgs),
+        "distill": (distill, DistillArgs),
         "eval": (evaluate, EvalArgs),
         "export-lerobot": (export_lerobot, ExportLeRobotArgs),
         "train": (train, TrainArgs),
