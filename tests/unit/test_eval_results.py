@@ -83,7 +83,9 @@ def test_an_evaluation_that_fails_lets_go_of_its_folder(tmp_path, monkeypatch):
         raise RuntimeError("the simulator went away")
 
     monkeypatch.setattr(evaluate_module, "_evaluate_in", fail)
-    args = EvalArgs(task="PickCube-v1", episodes=1, modes=["baseline"], out=tmp_path, sampler="ddim", base_steps=4)
+    args = EvalArgs(
+        task="PickCube-v1", episodes=1, modes=["baseline"], out=tmp_path, sampler="ddim", base_steps=4, engine="traced"
+    )
     with pytest.raises(RuntimeError, match="went away") as caught:  # its traceback keeps the frames alive,
         evaluate_module.evaluate(args)  # as a notebook's last error would
     assert caught.traceback
