@@ -48,8 +48,9 @@ def _commands() -> dict:
     from fasa.policies.diffusion_policy.distill_args import DistillArgs
     from fasa.reporting.args import ReportArgs
     from fasa.reporting.build import report
-    from fasa.serve.commands import LoadtestArgs, ServeArgs, loadtest, serve
     from fasa.serve.loadtest.record_command import LoadtestRecordArgs, loadtest_record
+    from fasa.serve.loadtest_command import LoadtestArgs, loadtest
+    from fasa.serve.serve_command import ServeArgs, serve
     from fasa.ship import ShipArgs, ship
     from fasa.train import TrainArgs
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from lab.tuned import BLOCK, brief, measure, table
 from lab.replay import sweep_answer
+from lab.tuned import BLOCK, brief, measure, table
 
 ROOT = Path(__file__).resolve().parents[2]
 

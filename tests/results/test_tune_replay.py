@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from fasa.reporting.pages import markers
+from fasa.tuning.sequential import ALPHA, alpha_split
+from lab.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
 from lab.tune_checks import (
     REPLAY_BLOCK,
     SIMULATION_BLOCK,
@@ -21,8 +23,6 @@ from lab.tune_checks import (
     simulation_table,
     validation_table,
 )
-from lab.replay import covered_episodes, replay, replay_tune_run, tune_adaptive
-from fasa.tuning.sequential import ALPHA, alpha_split
 
 ROOT = Path(__file__).resolve().parents[2]
 LEGACY_PICK = Path("legacy/results/knee/PickCube-v1-ddim-16")

@@ -14,7 +14,7 @@ from fasa.errors import UsageError
 from fasa.eval.evaluate import EvalArgs, evaluate
 from fasa.paths import find_policy
 from fasa.policies.loading import resolve
-from fasa.serve.commands import ServeArgs
+from fasa.serve.serve_command import ServeArgs
 
 ROOT = Path(__file__).resolve().parents[2]
 PICK = find_policy("PickCube-v1")

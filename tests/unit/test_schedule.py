@@ -197,7 +197,7 @@ def test_eval_runs_a_schedule_as_a_mode_and_refuses_a_foreign_one_before_any_epi
 
 
 def test_serve_takes_a_schedule_and_refuses_a_foreign_one(schedule):
-    from fasa.serve.commands import ServeArgs
+    from fasa.serve.serve_command import ServeArgs
 
     args = ServeArgs(policy=PICK, schedule=schedule)
     assert args.mode == f"schedule:{schedule}" and (args.sampler, args.base_steps) == ("ddim", 16)

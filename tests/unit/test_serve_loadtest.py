@@ -101,7 +101,7 @@ def test_options_that_disagree_are_one_line_before_anything_starts(argv, message
 def test_a_plain_url_and_one_report_file_still_parse_as_before():
     import tyro
 
-    from fasa.serve.commands import LoadtestArgs
+    from fasa.serve.loadtest_command import LoadtestArgs
 
     args = tyro.cli(LoadtestArgs, args=["--url", "ws://127.0.0.1:8765", "--clients", "4", "--out", "r.json"])
     assert args.clients == (4,) and args.out == Path("r.json") and not args.serve and args.serve_argv()[:1] == []

@@ -21,8 +21,8 @@ torch = pytest.importorskip("torch")
 from test_serve_limits import GOOD, POLICY, TIMEOUT, _open, _served, start_serve  # noqa: E402
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
-from fasa.serve.commands import ServeArgs, exposure_warning  # noqa: E402
 from fasa.serve.protocol import packb, unpackb  # noqa: E402
+from fasa.serve.serve_command import ServeArgs, exposure_warning  # noqa: E402
 from fasa.serve.server import PolicyServer, ServerThread, load_service  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -272,7 +272,8 @@ def test_idle_timeout_default_refusal_and_one_api_key_helper(monkeypatch):
     $FASA_API_KEY through one helper (an empty variable is no key), a key given wins."""
     from fasa.errors import UsageError
     from fasa.eval.evaluate import EvalArgs
-    from fasa.serve.commands import LoadtestArgs, api_key_or_env
+    from fasa.serve.client import api_key_or_env
+    from fasa.serve.loadtest_command import LoadtestArgs
     from fasa.serve.protocol import DEFAULT_IDLE_TIMEOUT_S
 
     assert ServeArgs(policy=POLICY).idle_timeout == DEFAULT_IDLE_TIMEOUT_S == 120.0
@@ -293,7 +294,7 @@ def test_the_open_file_limit_is_raised_to_what_the_limits_need():
     connections and their handshakes need, and warns in one line when the hard limit is lower."""
     script = (
         "import resource\n"
-        "from fasa.serve.commands import file_handles_for\n"
+        "from fasa.serve.serve_command import file_handles_for\n"
         "from fasa.serve.limits import HANDSHAKE_BURST\n"
         "soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)\n"
         "resource.setrlimit(resource.RLIMIT_NOFILE, (100, hard))\n"

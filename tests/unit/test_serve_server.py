@@ -441,7 +441,7 @@ def test_user_errors_are_one_line_and_exit_2(argv, message, capsys):
 
 
 def test_the_client_side_loads_no_torch():
-    modules = "fasa.cli, fasa.serve.client, fasa.serve.commands, fasa.serve.loadtest"
+    modules = "fasa.cli, fasa.serve.client, fasa.serve.serve_command, fasa.serve.loadtest_command, fasa.serve.loadtest"
     code = f"import sys\nimport {modules}\nprint('torch' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=TIMEOUT, check=True)
     assert done.stdout.strip() == "False"
