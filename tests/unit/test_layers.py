@@ -12,7 +12,7 @@ LAYERS = [  # bottom first; a module's layer is the first whose prefixes match i
               "fasa.paths", "fasa.provenance"]),
     ("shared", ["fasa.modes", "fasa.stats", "fasa.results_io", "fasa.schedule_file", "fasa.progress"]),
     ("pipeline", ["fasa.runtime", "fasa.policy_protocol", "fasa.request", "fasa.feedback_shapes", "fasa.probe",
-                  "fasa.sampling"]),
+                  "fasa.sampling", "fasa.executor"]),
     ("policies", ["fasa.policies", "fasa.data", "fasa.envs", "fasa.episodes"]),
     ("edge", ["fasa.serve", "fasa.adapters", "fasa.eval", "fasa.tuning", "fasa.reporting", "fasa.bench"]),
     ("commands", ["fasa.cli", "fasa.train", "fasa.ship", "fasa.__main__"]),
