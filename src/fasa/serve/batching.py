@@ -14,6 +14,11 @@ other diffusers scheduler) hands it the lanes' timesteps and step counts.
 A sample batched with others differs from the same sample alone only by the denoiser's
 floating-point reductions over a larger batch (well within 1e-5 for the shipped U-Net).
 
+A sample may keep a known part (``add(..., prefix=, mask=)``: an executed prefix, real-time chunking's soft mask;
+:mod:`fasa.sampling.inpainting`): after the batched step its lane alone is put back toward it at the level its own
+schedule reached, the sampler's forward-only inpainting, so lanes with and without a prefix share every denoiser
+call and a lane alone gives the sampler's own inpainted sample.
+
 :class:`ContinuousBatch` is the single-threaded engine (``add`` / ``iterate``);
 :class:`~fasa.serve.worker.BatchWorker` runs it on a thread of its own, fed through a queue, for the server.
 The lanes', the kernels' and the worker's names are importable from here too.
@@ -25,7 +30,7 @@ from typing import Any
 
 import torch
 
-from fasa.sampling import Denoiser
+from fasa.sampling import Denoiser, inpainting
 from fasa.serve.kernels import DDIMKernel, FlowEulerKernel, Kernel, Lane, SchedulerKernel, batching_for, kernel_for
 from fasa.serve.worker import Abandoned, BatchWorker, Job, SampleRequest, SampleResult
 
@@ -77,12 +82,37 @@ class ContinuousBatch:
         """How many more lanes may join now (None: no limit)."""
         return None if self.max_batch is None else self.max_batch - len(self.lanes)
 
-    def add(self, condition: Any, num_steps: int, generator: torch.Generator | None = None, tag: Any = None) -> Lane:
-        """Start a sample: draws its initial noise from ``generator`` now, joins at the next iteration."""
+    def add(
+        self,
+        condition: Any,
+        num_steps: int,
+        generator: torch.Generator | None = None,
+        tag: Any = None,
+        *,
+        prefix: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> Lane:
+        """Start a sample: draws its initial noise from ``generator`` now, joins at the next iteration.
+
+        ``prefix`` and ``mask`` (both or neither): the known part the sample keeps and its weights, as a sampler's
+        ``sample`` takes them (:func:`fasa.sampling.inpainting.inpainting`); put back at the start where the
+        sampler does, and after every step.
+        """
         if self.room == 0:
             raise RuntimeError(f"the batch is full ({self.max_batch} samples)")
-        noise, timesteps, state = self.kernel.start((1, *self.sample_shape), num_steps, generator)
-        lane = Lane(noise, condition, timesteps, num_steps, generator=generator, state=state, tag=tag)
+        shape = (1, *self.sample_shape)
+        if prefix is None and mask is None:
+            sample, timesteps, state = self.kernel.start(shape, num_steps, generator)
+            lane = Lane(sample, condition, timesteps, num_steps, generator=generator, state=state, tag=tag)
+        else:
+            noise, sample, timesteps, state = self.kernel.begin(shape, num_steps, generator)
+            lane = Lane(sample, condition, timesteps, num_steps, generator=generator, state=state, tag=tag)
+            lane.known = inpainting.inpainting(prefix, mask, noise)
+            first, after = self.kernel.levels(lane)
+            path = inpainting.known_path(lane.known, [first, *after] if first is not None else after, sample.dtype)
+            if first is not None:
+                lane.sample = inpainting.put_back(sample, lane.known, path[0])
+            lane.path = path[1:] if first is not None else path
         self.lanes.append(lane)
         return lane
 
@@ -108,6 +138,8 @@ class ContinuousBatch:
         finished, active = [], []
         for i, lane in enumerate(lanes):
             lane.sample = stepped[i : i + 1]
+            if lane.known is not None:
+                lane.sample = inpainting.put_back(lane.sample, lane.known, lane.path[lane.position])
             lane.position += 1
             lane.batch_sizes.append(len(lanes))
             (finished if lane.done else active).append(lane)

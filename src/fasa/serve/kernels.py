@@ -15,6 +15,11 @@ timesteps and step counts:
 
 Step counts and schedules are checked by :mod:`fasa.sampling.schedule`, as the samplers check them. A lane
 (:class:`Lane`, one sample in flight) is defined here, below the batcher and its worker that both hold lanes.
+
+A lane may carry a known part to inpaint (an executed prefix, :mod:`fasa.sampling.inpainting`): each kernel names
+the levels its sample passes through (:meth:`DDIMKernel.levels`), where the batcher puts the known part back, at the
+start and after every step, as the sampler alone does; lanes without one are stepped as before, bit for bit, so a
+batch mixes both.
 """
 
 from __future__ import annotations
@@ -24,9 +29,13 @@ from typing import Any, Protocol
 
 import torch
 
-from fasa.sampling import Denoiser, euler, initial_noise
+from fasa.sampling import Denoiser, euler, initial_noise, inpainting
 from fasa.sampling.ddim import DDIM
+from fasa.sampling.inpainting import Inpainting
 from fasa.sampling.schedule import set_timesteps
+
+Level = tuple[Any, Any]
+"""``(a, s)``: where a sample ``a * y + s * eps`` lies (:mod:`fasa.sampling.inpainting`)."""
 
 
 @dataclass(eq=False)
@@ -51,6 +60,11 @@ class Lane:
     """Set (from any thread) to drop the sample at the next iteration."""
     batch_sizes: list[int] = field(default_factory=list)
     """The batch size of every denoiser call this sample took part in."""
+    known: Inpainting | None = None
+    """The known part this sample keeps (None: none, the lane steps as without inpainting)."""
+    path: torch.Tensor | None = None
+    """The known part at every level the sample reaches after a step (:func:`fasa.sampling.inpainting.known_path`),
+    one row per step."""
 
     @property
     def done(self) -> bool:
@@ -78,6 +92,16 @@ class Kernel(Protocol):
         """The stacked next samples after one step of each lane at its own timestep."""
         ...
 
+    def begin(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
+        """(the drawn noise, the initial sample, schedule, per-lane state): :meth:`start` with the noise before
+        any scaling, which an inpainted lane noises its known part with."""
+        ...
+
+    def levels(self, lane: Lane) -> tuple[Level | None, list[Level]]:
+        """Where a lane's sample lies at its start (None: the known part lies there already, as a flow's noise)
+        and after each of its steps."""
+        ...
+
 
 class DDIMKernel:
     """DDIM's step (:mod:`fasa.sampling.ddim`, diffusers' arithmetic) for lanes at their own timesteps.
@@ -97,8 +121,18 @@ class DDIMKernel:
         return self.ddim.timesteps(num_steps)
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
+        return self.begin(shape, num_steps, generator)[1:]
+
+    def begin(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
         timesteps = self.schedule(num_steps)
-        return initial_noise(shape, generator) * self.ddim.init_noise_sigma, timesteps, None
+        noise = initial_noise(shape, generator)
+        return noise, noise * self.ddim.init_noise_sigma, timesteps, None
+
+    def levels(self, lane: Lane) -> tuple[Level | None, list[Level]]:
+        """DiffusersSampler's DDIM levels: alpha_bar at the first timestep, then at each step's previous one."""
+        first = self.ddim.alphas_cumprod[lane.timesteps[0]]
+        after = [self.ddim.alphas(t, lane.num_steps)[1] for t in lane.timesteps]
+        return inpainting.diffusion_level(first), [inpainting.diffusion_level(a) for a in after]
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return samples  # DDIMScheduler.scale_model_input is the identity
@@ -115,8 +149,16 @@ class FlowEulerKernel:
         self.timestep_dtype = timestep_dtype
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
+        return self.begin(shape, num_steps, generator)[1:]
+
+    def begin(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
         timesteps = euler.timesteps(num_steps)
-        return initial_noise(shape, generator), timesteps, None
+        noise = initial_noise(shape, generator)
+        return noise, noise, timesteps, None
+
+    def levels(self, lane: Lane) -> tuple[Level | None, list[Level]]:
+        """FlowMatchingSampler's: none at the start (the noise itself), then each step's next time, 0 last."""
+        return None, [inpainting.flow_level(t) for t in [*lane.timesteps[1:], 0.0]]
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return samples
@@ -140,9 +182,21 @@ class SchedulerKernel:
         self.scheduler_config = dict(scheduler_config)
 
     def start(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
+        return self.begin(shape, num_steps, generator)[1:]
+
+    def begin(self, shape: tuple[int, ...], num_steps: int, generator: torch.Generator | None) -> tuple:
         scheduler = self.scheduler_class.from_config(self.scheduler_config)
         set_timesteps(scheduler, num_steps)
-        return initial_noise(shape, generator) * scheduler.init_noise_sigma, list(scheduler.timesteps), scheduler
+        noise = initial_noise(shape, generator)
+        return noise, noise * scheduler.init_noise_sigma, list(scheduler.timesteps), scheduler
+
+    def levels(self, lane: Lane) -> tuple[Level | None, list[Level]]:
+        """The levels DiffusersSampler reads of the same scheduler (DPM-Solver++'s sigmas, DDPM's alphas), from the
+        lane's own instance before its first step."""
+        from fasa.sampling.samplers import _SchedulerRun  # the sampler's own reading, so the two cannot drift
+
+        levels = _SchedulerRun(lane.state).levels()
+        return levels[0], levels[1:]
 
     def model_input(self, lanes: list[Lane], samples: torch.Tensor) -> torch.Tensor:
         return torch.cat(

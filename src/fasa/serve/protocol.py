@@ -8,6 +8,19 @@ Python bytes). Arrays of object, void (structured or subarray) and complex dtype
 both ways: an object array is what pickle-based encodings smuggle code through, and openpi
 refuses all three.
 
+A request may also carry what asynchronous execution asks of its chunk (:mod:`fasa.request`, real-time chunking),
+for a policy that can inpaint (the metadata's ``guide_horizon`` is then a number):
+
+- ``delay``: an int D >= 0, the control steps from this request to its chunk (at most the metadata's
+  ``delay_limit``). With it, the reply's ``actions`` hold the policy's whole window, ``guide_horizon`` actions from
+  the step of the request's newest observation, instead of ``act_horizon``.
+- ``prefix``: (n, action dims) float32 or float64 actions, in the env's units, for the chunk's first n indices
+  (needs ``delay``, with D <= n <= ``guide_horizon``): the actions the robot executes while the chunk is computed,
+  then the rest of the chunk it runs now. The first D are kept exactly, the rest pulled toward it with RTC's
+  decaying weights (:func:`fasa.request.rtc_weights`).
+
+A request with neither is answered as before, bit for bit (openpi's clients send neither).
+
 Everything a client can get wrong raises :class:`ProtocolError` with a one-line message that
 names the key and what was expected; the server sends that line back as a text frame (what
 openpi's client raises as an error) and keeps the connection open. Needs numpy and msgpack,
@@ -59,6 +72,13 @@ FORCE_SHAPE = (6,)
 
 OPTIONAL_KEYS = ("force", "reset", "seed")
 """Keys a request may carry besides the policy's observation keys."""
+
+GUIDE_KEYS = ("prefix", "delay")
+"""Keys a request to a policy that can inpaint may carry besides (asynchronous execution)."""
+
+PREFIX_LIMIT = 1e6
+"""The largest magnitude a prefix action may have: an env's actions lie within a few units; far beyond, the
+normalized prefix overflows the denoiser's float32 arithmetic, so such a prefix is refused up front."""
 
 SEED_RANGE = (0, 2**64 - 1)
 """A request's ``seed`` seeds a torch.Generator, which takes an unsigned 64-bit number."""
@@ -244,10 +264,33 @@ class RequestSpec:
     bounds: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """Per observation key, the lowest and highest value of each dim of its last axis (the range the
     policy's normalizer represents, :data:`STATE_LIMIT_STD`); values outside are refused."""
+    guide: GuideSpec | None = None
+    """What a request's ``prefix`` and ``delay`` may be (None: the policy cannot inpaint; both are refused)."""
 
     @property
     def keys(self) -> tuple[str, ...]:
         return tuple(self.observation)
+
+    @property
+    def optional(self) -> tuple[str, ...]:
+        """The keys a request may hold besides the observation's."""
+        return OPTIONAL_KEYS + (GUIDE_KEYS if self.guide is not None else ())
+
+
+@dataclass(frozen=True)
+class GuideSpec:
+    """A policy's window for asynchronous execution: its chunks from the newest observation's step."""
+
+    act_dim: int
+    act_horizon: int
+    """The actions a chunk runs before the next request starts."""
+    window: int
+    """``guide_horizon``: the actions a guided chunk holds."""
+
+    @property
+    def delay_limit(self) -> int:
+        """The largest delay: what a chunk holds past act_horizon, at most act_horizon (as ``fasa eval --delay``)."""
+        return min(self.window - self.act_horizon, self.act_horizon)
 
 
 @dataclass
@@ -259,6 +302,10 @@ class Request:
     reset: bool = False
     seed: int | None = None
     extra: dict = field(default_factory=dict)
+    delay: int | None = None
+    """The control steps from the request to its chunk (None: a request as before, its chunk of act_horizon)."""
+    prefix: np.ndarray | None = None
+    """(n, act_dim) actions the chunk's first n indices keep (the first ``delay``) or lean toward (the rest)."""
 
 
 def _describe(value: Any) -> str:
@@ -294,8 +341,9 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
     """A decoded message as a :class:`Request`, or a ProtocolError naming what is wrong.
 
     The map must hold exactly the policy's observation keys plus any of ``force`` (a float32 or
-    float64 array of shape [6], newtons), ``reset`` (a bool) and ``seed`` (an int in [0, 2**64)).
-    Float arrays must be finite. Arrays are copied, so the request owns writable memory.
+    float64 array of shape [6], newtons), ``reset`` (a bool) and ``seed`` (an int in [0, 2**64)), and for a policy
+    that can inpaint (``spec.guide``) ``delay`` and ``prefix`` (see the module). Float arrays must be finite. Arrays
+    are copied, so the request owns writable memory.
     """
     if not isinstance(message, dict):
         raise ProtocolError(f"a request must be a msgpack map, got {type(message).__name__}")
@@ -305,12 +353,19 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
     missing = [k for k in spec.keys if k not in message]
     if missing:
         raise ProtocolError(
-            f"missing key {missing[0]!r}: a request needs {list(spec.keys)} (and may hold {list(OPTIONAL_KEYS)})"
+            f"missing key {missing[0]!r}: a request needs {list(spec.keys)} (and may hold {list(spec.optional)})"
         )
-    extra = sorted(k for k in message if k not in spec.keys and k not in OPTIONAL_KEYS)
+    if spec.guide is None:
+        asked = [key for key in GUIDE_KEYS if key in message]
+        if asked:
+            raise ProtocolError(
+                f"{asked[0]}: this policy cannot inpaint (its generate takes no guide, or it states no guide_horizon); "
+                "send requests without prefix and delay"
+            )
+    extra = sorted(k for k in message if k not in spec.keys and k not in spec.optional)
     if extra:
         raise ProtocolError(
-            f"unexpected key {extra[0]!r}: a request holds {list(spec.keys)} and optionally {list(OPTIONAL_KEYS)}"
+            f"unexpected key {extra[0]!r}: a request holds {list(spec.keys)} and optionally {list(spec.optional)}"
         )
     observation = {}
     for key, array_spec in spec.observation.items():
@@ -345,7 +400,47 @@ def validate_request(message: Any, spec: RequestSpec) -> Request:
         if not SEED_RANGE[0] <= int(seed) <= SEED_RANGE[1]:
             raise ProtocolError(f"seed: must be in [0, 2**64), got {int(seed)}")
         request.seed = int(seed)
+    if spec.guide is not None:
+        _validate_guide(message, spec.guide, request)
     return request
+
+
+def _validate_guide(message: dict, spec: GuideSpec, request: Request) -> None:
+    """A request's ``delay`` and ``prefix`` (see the module) into ``request``, or a ProtocolError naming them."""
+    delay, prefix = message.get("delay"), message.get("prefix")
+    if delay is None:
+        if prefix is not None:
+            raise ProtocolError("prefix: needs delay (the control steps its first actions run while the chunk is made)")
+        return
+    if isinstance(delay, (bool, np.bool_)) or not isinstance(delay, (int, np.integer)):
+        raise ProtocolError(f"delay: expected an integer of control steps, got {_describe(delay)}")
+    limit = spec.delay_limit
+    if not 0 <= int(delay) <= limit:
+        raise ProtocolError(
+            f"delay: must be in [0, {limit}] control steps (the policy's window of {spec.window} actions less "
+            f"act_horizon {spec.act_horizon}), got {int(delay)}"
+        )
+    request.delay = int(delay)
+    if prefix is None:
+        return
+    if (
+        not isinstance(prefix, np.ndarray)
+        or prefix.dtype not in (np.float32, np.float64)
+        or prefix.ndim != 2
+        or prefix.shape[1] != spec.act_dim
+        or not 1 <= prefix.shape[0] <= spec.window
+    ):
+        raise ProtocolError(
+            f"prefix: expected a float32 or float64 array of shape [n, {spec.act_dim}] with 1 <= n <= "
+            f"{spec.window} (the policy's window), got {_describe(prefix)}"
+        )
+    _check_finite("prefix", prefix)
+    if np.abs(prefix).max() > PREFIX_LIMIT:
+        bad = np.argwhere(np.abs(prefix) > PREFIX_LIMIT)[0]
+        raise ProtocolError(f"prefix: holds {prefix[tuple(bad)]:.6g} at index {bad.tolist()} (|a| <= {PREFIX_LIMIT:g})")
+    if request.delay > prefix.shape[0]:
+        raise ProtocolError(f"delay: {request.delay} exceeds the prefix's {prefix.shape[0]} actions")
+    request.prefix = np.array(prefix)
 
 
 __all__ = [
@@ -356,6 +451,9 @@ __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
     "DEFAULT_SHUTDOWN_GRACE_S",
     "FORCE_SHAPE",
+    "GUIDE_KEYS",
+    "PREFIX_LIMIT",
+    "GuideSpec",
     "MSGPACK_MAX_DEPTH",
     "SHUTDOWN_CLOSE_S",
     "STATE_LIMIT_STD",

@@ -17,11 +17,20 @@ generator=torch.Generator().manual_seed(seed))`` at the same controller state; b
 others, the same within the denoiser's floating-point reductions (1e-5). A request without
 ``seed`` gets a random one, which the reply names. Non-finite actions are sampled once more at
 ``max_steps`` from the same noise, as the runtime does.
+
+A request with ``delay`` (and ``prefix``: asynchronous execution, :mod:`fasa.serve.protocol`) becomes a
+:class:`~fasa.request.Guide` of the policy's whole window: the unbatched path passes it to ``FASARuntime.act``; the
+batcher denoises it in the same batch as the requests without one, its lane inpainted toward the prefix
+(:mod:`fasa.serve.batching`), for a policy whose ``inpainting(guide, device)`` gives the sampler's prefix and mask
+and whose ``finish`` cuts a chunk of a given length (fasa's DiffusionPolicy); a batching policy without them runs a
+guided request whole (``FASARuntime.act``) on the batcher's thread, between two iterations. Either way a guided
+request alone gives ``FASARuntime.act(..., guide=...)``'s actions, bit for bit.
 """
 
 from __future__ import annotations
 
 import asyncio
+import inspect
 import math
 import secrets
 import threading
@@ -32,9 +41,10 @@ from typing import Any
 import numpy as np
 
 from fasa.config import FASAConfig
+from fasa.request import Guide, accepts_guide, rtc_weights
 from fasa.runtime import ActionResult, FASARuntime, PendingRequest, policy_batching, policy_option
 from fasa.serve.batching import BatchWorker, ContinuousBatch, SampleRequest, SampleResult, batching_for
-from fasa.serve.protocol import FORCE_SHAPE, STATE_LIMIT_STD, ArraySpec, Request, RequestSpec
+from fasa.serve.protocol import FORCE_SHAPE, STATE_LIMIT_STD, ArraySpec, GuideSpec, Request, RequestSpec
 
 
 def request_spec(policy: Any) -> RequestSpec:
@@ -54,7 +64,37 @@ def request_spec(policy: Any) -> RequestSpec:
         low = np.clip(mean - STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
         high = np.clip(mean + STATE_LIMIT_STD * std, -limit, limit).astype(np.float32)
         bounds["state"] = (low, high)
-    return RequestSpec(observation=observation, finite=("state",), bounds=bounds)
+    return RequestSpec(observation=observation, finite=("state",), bounds=bounds, guide=guide_spec(policy))
+
+
+def guide_spec(policy: Any) -> GuideSpec | None:
+    """The window a policy inpaints over (None: it cannot: its ``generate`` takes no guide, or it states no
+    ``guide_horizon`` or ``action_shape``, or its window holds nothing past act_horizon)."""
+    shape, window = policy_option(policy, "action_shape"), getattr(policy, "guide_horizon", None)
+    if shape is None or window is None or not accepts_guide(getattr(policy, "generate", None)):
+        return None
+    spec = GuideSpec(act_dim=int(shape[1]), act_horizon=int(shape[0]), window=int(window))
+    return spec if spec.delay_limit >= 1 else None
+
+
+def request_guide(request: Request, spec: GuideSpec | None) -> Guide | None:
+    """A validated request's :class:`~fasa.request.Guide`: None without ``delay`` (a request as before); the whole
+    window, inpainted toward ``prefix`` with RTC's weights (its first ``delay`` frozen) where it has one."""
+    if request.delay is None or spec is None:
+        return None
+    if request.prefix is None:
+        return Guide(spec.window)
+    return Guide(spec.window, request.prefix, rtc_weights(len(request.prefix), request.delay))
+
+
+def _takes_length(finish: Any) -> bool:
+    """Whether a batching ``finish`` takes a chunk length after the sample (DiffusionPolicy.chunk_actions does)."""
+    try:
+        parameters = list(inspect.signature(finish).parameters.values())
+    except (TypeError, ValueError):
+        return False
+    positional = [p for p in parameters if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    return len(positional) >= 2 or any(p.kind is p.VAR_POSITIONAL for p in parameters)
 
 
 def _number(value: float | None) -> float | None:
@@ -97,6 +137,10 @@ class PolicyService:
         self.batch: ContinuousBatch | None = None
         """The continuous batcher of a policy with ``batching()``; None: one request at a time (SerialWorker)."""
         self.finish = batching.finish if batching is not None else None
+        self.batched_guides = (
+            batching is not None and callable(getattr(policy, "inpainting", None)) and _takes_length(batching.finish)
+        )
+        """Guided requests join the batch, inpainted lane by lane (else they run whole on the batcher's thread)."""
         if batching is not None:
             kernel, denoiser = batching_for(batching.sampler, batching.denoiser, batching.timestep_dtype)
             self.batch = ContinuousBatch(denoiser, kernel, batching.sample_shape, max_batch)
@@ -166,7 +210,8 @@ class PolicyService:
         from fasa import __version__
 
         tasks = policy_option(self.policy, "onehot_tasks")
-        return {
+        guide = self.spec.guide
+        meta = {
             "server": "fasa",
             "fasa_version": __version__,
             "policy": self.name,
@@ -189,7 +234,22 @@ class PolicyService:
             "weights": self.weights,
             "tasks": list(tasks) if tasks else None,
             "batching": self.batch is not None,
+            # asynchronous execution (fasa.serve.protocol): None where the policy cannot inpaint
+            "guide_horizon": guide.window if guide is not None else None,
+            "delay_limit": guide.delay_limit if guide is not None else None,
         }
+        if guide is not None:
+            meta["optional"]["delay"] = (
+                f"int in [0, {guide.delay_limit}]: control steps from this request to its chunk; the reply then "
+                f"holds {guide.window} actions from the newest observation's step"
+            )
+            meta["optional"]["prefix"] = {
+                "shape": ["n", guide.act_dim],
+                "dtype": "float32 or float64",
+                "meaning": "actions for the chunk's first n indices (with delay <= n): the first delay kept, the rest "
+                "pulled toward with real-time chunking's decaying weights",
+            }
+        return meta
 
     # -- one request --------------------------------------------------------------------
     def _observation(self, request: Request) -> Any:
@@ -209,24 +269,29 @@ class PolicyService:
             runtime.reset()
         return runtime, self._observation(request), request.force if self.use_force else None
 
-    def _prepare(self, session: Session, request: Request, seed: int):
-        """The batched job's first half, on the batcher's thread: ``FASARuntime.begin`` (encode once, decide)."""
+    def _prepare(self, session: Session, request: Request, seed: int, guide: Guide | None = None):
+        """The batched job's first half, on the batcher's thread: ``FASARuntime.begin`` (encode once, decide), and
+        a guide's prefix and mask in the sample's units (``policy.inpainting``)."""
         import torch
 
-        def prepare() -> tuple[SampleRequest, PendingRequest]:
+        def prepare() -> tuple[SampleRequest, tuple[PendingRequest, dict]]:
             runtime, observation, force = self._begin(session, request)
             pending = runtime.begin(observation, force)
+            condition = pending.encoding.condition
+            known = {} if guide is None else self.policy.inpainting(guide, condition.device)
             generator = torch.Generator().manual_seed(seed)
-            return SampleRequest(pending.encoding.condition, pending.steps, generator), pending
+            return SampleRequest(condition, pending.steps, generator, **known), (pending, known)
 
         return prepare
 
-    def _retry(self, pending: PendingRequest, seed: int):
-        """The retry's job: the same condition at ``pending.steps`` (max_steps), the first sampling's noise again."""
+    def _retry(self, pending: PendingRequest, seed: int, known: dict | None = None):
+        """The retry's job: the same condition at ``pending.steps`` (max_steps), the first sampling's noise again
+        (and the same known part)."""
         import torch
 
         def prepare() -> tuple[SampleRequest, dict]:
-            return SampleRequest(pending.encoding.condition, pending.steps, torch.Generator().manual_seed(seed)), {}
+            generator = torch.Generator().manual_seed(seed)
+            return SampleRequest(pending.encoding.condition, pending.steps, generator, **(known or {})), {}
 
         return prepare
 
@@ -247,25 +312,34 @@ class PolicyService:
         if not self.worker.alive:
             raise RuntimeError("the batching worker has stopped; restart the server")
         seed = request.seed if request.seed is not None else secrets.randbits(63)
-        if self.batch is None:
-            return await self._infer_alone(session, request, seed, closed)
+        guide = request_guide(request, self.spec.guide)
+        if self.batch is None or (guide is not None and not self.batched_guides):
+            return _guided(await self._infer_alone(session, request, seed, closed, guide), request)
         received = time.perf_counter()
-        first = await self._await(self.worker.submit(self._prepare(session, request, seed)), closed)
-        pending: PendingRequest = first.context
+        first = await self._await(self.worker.submit(self._prepare(session, request, seed, guide)), closed)
+        pending, known = first.context
         results = [first]
-        result = pending.offer(self.finish(first.sample), first.denoise_ms)
+        result = pending.offer(self._finish(first.sample, guide), first.denoise_ms)
         if result is None:  # non-finite: the runtime's retry, once more at max_steps from the same noise
-            again = await self._await(self.worker.submit(self._retry(pending, seed)), closed)
+            again = await self._await(self.worker.submit(self._retry(pending, seed, known)), closed)
             results.append(again)
-            result = pending.offer(self.finish(again.sample), again.denoise_ms)
+            result = pending.offer(self._finish(again.sample, guide), again.denoise_ms)
         sizes = [size for sampled in results for size in sampled.batch_sizes]
         queue_ms = sum(sampled.queue_ms for sampled in results)
         infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
-        return _reply(result, seed, infer_ms, queue_ms, sizes)
+        return _guided(_reply(result, seed, infer_ms, queue_ms, sizes), request)
 
-    async def _infer_alone(self, session: Session, request: Request, seed: int, closed: asyncio.Future | None) -> dict:
+    def _finish(self, sample: Any, guide: Guide | None) -> Any:
+        """The chunk of a denoised sample: act_horizon actions, or a guide's length."""
+        return self.finish(sample) if guide is None else self.finish(sample, guide.length)
+
+    async def _infer_alone(
+        self, session: Session, request: Request, seed: int, closed: asyncio.Future | None, guide: Guide | None = None
+    ) -> dict:
         """One request of a policy without ``batching()``: the whole of ``FASARuntime.act`` on the worker's thread
-        (encode, decide, ``generate``, the retry at max_steps), one request at a time."""
+        (encode, decide, ``generate``, the retry at max_steps), one request at a time. A guided request of a
+        batching policy that cannot inpaint in the batch runs so too, on the batcher's thread (a job that does
+        its work in ``prepare``)."""
         import torch
 
         received = time.perf_counter()
@@ -273,9 +347,16 @@ class PolicyService:
         def act() -> tuple[float, ActionResult]:
             started = time.perf_counter()
             runtime, observation, force = self._begin(session, request)
-            return started, runtime.act(observation, force, generator=torch.Generator().manual_seed(seed))
+            generator = torch.Generator().manual_seed(seed)
+            if guide is None:
+                return started, runtime.act(observation, force, generator=generator)
+            return started, runtime.act(observation, force, generator=generator, guide=guide)
 
-        started, result = await self._await(self.worker.submit(act), closed)
+        if self.batch is None:
+            started, result = await self._await(self.worker.submit(act), closed)
+        else:
+            done = await self._await(self.worker.submit(lambda: (None, act())), closed)
+            started, result = done.context
         queue_ms = (started - received) * 1e3
         infer_ms = (time.perf_counter() - received) * 1e3 - queue_ms
         return _reply(result, seed, infer_ms, queue_ms, [1] * int(result.calls))
@@ -315,6 +396,15 @@ class _SerialJob:
         self.future.cancel()
 
 
+def _guided(reply: dict, request: Request) -> dict:
+    """``reply`` with what a guided request asked (``fasa.guide``: its delay, the prefix's length, the chunk's); a
+    request without ``delay`` is left as it was, bit for bit."""
+    if request.delay is not None:
+        prefix = 0 if request.prefix is None else len(request.prefix)
+        reply["fasa"]["guide"] = {"delay": request.delay, "prefix": prefix, "length": len(reply["actions"])}
+    return reply
+
+
 def _reply(result: ActionResult, seed: int, infer_ms: float, queue_ms: float, sizes: list[int]) -> dict:
     """The reply map of one request's :class:`~fasa.request.ActionResult` (the batched and the unbatched path
     alike): ``sizes`` holds the batch size of each of its denoiser calls, the retry's included."""
@@ -349,4 +439,4 @@ def _reply(result: ActionResult, seed: int, infer_ms: float, queue_ms: float, si
     }
 
 
-__all__ = ["PolicyService", "SerialWorker", "Session", "request_spec"]
+__all__ = ["PolicyService", "SerialWorker", "Session", "guide_spec", "request_guide", "request_spec"]

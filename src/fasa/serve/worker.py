@@ -27,8 +27,10 @@ class LaneBatch(Protocol):
     def room(self) -> int | None:
         """How many more lanes may join now (None: no limit)."""
 
-    def add(self, condition: Any, num_steps: int, generator: torch.Generator | None = None, tag: Any = None) -> Lane:
-        """Start a sample that joins at the next iteration."""
+    def add(
+        self, condition: Any, num_steps: int, generator: torch.Generator | None = None, tag: Any = None, **known: Any
+    ) -> Lane:
+        """Start a sample that joins at the next iteration (``known``: its ``prefix`` and ``mask`` to inpaint)."""
 
     def drop_cancelled(self) -> list[Lane]:
         """Remove the lanes marked cancelled; returns them."""
@@ -44,13 +46,18 @@ class SampleRequest:
     condition: Any
     num_steps: int
     generator: torch.Generator | None = None
+    prefix: torch.Tensor | None = None
+    """The known part to inpaint, in the sample's units (None: none; see ContinuousBatch.add)."""
+    mask: torch.Tensor | None = None
+    """Its weights per index."""
 
 
 @dataclass
 class SampleResult:
     """A finished job: the denoised sample and what it went through."""
 
-    sample: torch.Tensor
+    sample: torch.Tensor | None
+    """None: the job's ``prepare`` did the whole work itself (it returned no SampleRequest)."""
     context: Any
     """Whatever ``prepare`` returned beside the SampleRequest."""
     queue_ms: float
@@ -89,7 +96,9 @@ class BatchWorker:
     A job's ``prepare`` (the policy's encoder and the FASA controller, in the server) runs on
     the worker thread when the job is admitted, so that all torch work stays on one thread. Jobs
     are admitted in arrival order while the batch has room, before every iteration: a job that
-    arrives while others are being denoised joins at the next denoiser call.
+    arrives while others are being denoised joins at the next denoiser call. A ``prepare`` that
+    returns ``(None, context)`` did all its work itself (a request the batch cannot denoise, run
+    whole between two iterations): its job is done with no sample.
     """
 
     def __init__(self, batch: LaneBatch, name: str = "fasa-batcher") -> None:
@@ -129,7 +138,13 @@ class BatchWorker:
         try:
             request, context = job.prepare()
             prepared = time.perf_counter()
-            job.lane = self.batch.add(request.condition, request.num_steps, request.generator, tag=job)
+            if request is None:  # done in prepare: no lane
+                queue_ms, prepare_ms = (started - job.submitted) * 1e3, (prepared - started) * 1e3
+                job.future.set_result(SampleResult(None, context, queue_ms, prepare_ms, 0.0, []))
+                return
+            guided = request.prefix is not None or request.mask is not None
+            known = {"prefix": request.prefix, "mask": request.mask} if guided else {}
+            job.lane = self.batch.add(request.condition, request.num_steps, request.generator, tag=job, **known)
         except BaseException as error:  # a bad request fails alone; the batch goes on
             job.future.set_exception(error)
             return
