@@ -48,6 +48,8 @@ def _plan(env_id: str, num_demos: int, start_seed: int, work: Path, max_attempts
     from mani_skill.utils.wrappers.record import RecordEpisode
     from tqdm import tqdm
 
+    from fasa.progress import progress
+
     solve = _solver(env_id)
     env = gym.make(env_id, obs_mode="none", control_mode="pd_joint_pos", render_backend="none", sim_backend="physx_cpu")
     env = RecordEpisode(
@@ -61,7 +63,7 @@ def _plan(env_id: str, num_demos: int, start_seed: int, work: Path, max_attempts
         save_on_reset=False,
     )
     kept, failed, seed = [], 0, start_seed
-    with tqdm(total=num_demos, desc=f"motion planning {env_id}", unit="demo") as bar:
+    with progress(total=num_demos, desc=f"motion planning {env_id}", unit="demo") as bar:
         while len(kept) < num_demos:
             if seed - start_seed >= max_attempts:
                 env.close()

@@ -54,9 +54,9 @@ def generate_scripted_demos(
 ) -> Path:
     """Make (or reuse) ``num_demos`` successful scripted-expert demonstrations of Meta-World ``task``."""
     import h5py
-    from tqdm import tqdm
 
     from fasa.envs.metaworld import expert_policy, make_adapter
+    from fasa.progress import progress
 
     if num_demos < 1:
         raise UsageError(f"num_demos must be >= 1, got {num_demos=}")
@@ -71,7 +71,7 @@ def generate_scripted_demos(
     episodes, failed, seed = [], [], start_seed
     with (
         h5py.File(work / f"{FILE_STEM}.h5", "w") as file,
-        tqdm(total=num_demos, desc=f"scripted expert {task}", unit="demo") as bar,
+        progress(total=num_demos, desc=f"scripted expert {task}", unit="demo") as bar,
     ):
         while len(episodes) < num_demos:
             if seed - start_seed >= max_attempts:

@@ -117,19 +117,19 @@ def measure(policy, episodes: list[RecordedEpisode], configs: dict, progress: bo
     ``configs``: candidate name -> its FASAConfig (a static-N one runs N steps on every request).
     """
     import torch
-    from tqdm import tqdm
 
     from fasa.controller import FASAController
     from fasa.eval.rollout import request_seed
     from fasa.feedback import Feedback
     from fasa.probe import probed_sampling
+    from fasa.progress import progress as progress_bar
 
     obs_horizon, act_horizon = policy_option(policy, "obs_horizon"), executed_actions(policy, episodes)
     k = policy.base_steps
     requests = sum(len(range(0, len(e.observations) - 1, act_horizon)) for e in episodes)
     adaptive = {name for name in configs if is_adaptive(name)}
     result = Measurement(episode=[], noise_spread=[], traces={name: Trace() for name in configs})
-    bar = tqdm(total=requests, desc="calibrate", unit="req", disable=not progress)
+    bar = progress_bar(total=requests, desc="calibrate", unit="req", disable=not progress)
     for number, episode in enumerate(episodes):
         controllers = {name: FASAController(configs[name]) for name in adaptive}  # a new one is a reset
         stacks = request_observations(episode.observations, obs_horizon, act_horizon)

@@ -278,7 +278,8 @@ def optimize(
     exists; returns the EMA and the seconds trained in all sessions of the run. ``stop_after``:
     leave the loop after that many steps, its state saved, as a kill right after a checkpoint would."""
     from diffusers.optimization import get_cosine_schedule_with_warmup
-    from tqdm import tqdm
+
+    from fasa.progress import progress
 
     run = state_path.parent
     trainable = [parameter for parameter in model.parameters() if parameter.requires_grad]
@@ -299,7 +300,7 @@ def optimize(
     model.train()
     with (
         (run / "train_log.jsonl").open("a") as log,
-        tqdm(total=args.iterations, initial=step, desc=f"train {args.task}", unit="it") as bar,
+        progress(total=args.iterations, initial=step, desc=f"train {args.task}", unit="it") as bar,
     ):
         while step < last:
             batch = batches.sample(args.batch_size)
