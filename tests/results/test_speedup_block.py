@@ -1,9 +1,8 @@
-"""The README's headline block is the table scripts/speedup.py makes of the committed results/speedup/speedup.json,
+"""The README's headline block is the table lab/speedup.py makes of the committed results/speedup/speedup.json,
 and every row is a confirmed schedule measured against its own reference budget."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -14,15 +13,9 @@ RESULT = ROOT / "results/speedup/speedup.json"
 pytestmark = pytest.mark.skipif(not RESULT.is_file(), reason="no committed speedup measurement")
 
 
-def speedup_module():
-    spec = importlib.util.spec_from_file_location("speedup", ROOT / "scripts/speedup.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_readme_block_is_the_table_of_the_committed_measurement():
-    speedup = speedup_module()
+    import lab.speedup as speedup
+
     begin, end = f"<!-- fasa report {speedup.BLOCK}: begin -->", f"<!-- fasa report {speedup.BLOCK}: end -->"
     readme = (ROOT / "README.md").read_text()
     assert readme.split(begin)[1].split(end)[0].strip() == speedup.table(json.loads(RESULT.read_text())).strip()

@@ -10,8 +10,8 @@ Per policy with a committed, confirmed `fasa tune` schedule (results/tune/*/sche
   machine's drift hits both alike); the compound speedup is their ratio, shown beside its two factors, the step
   ratio K / N and the engine's per-request ratio to traced at N.
 
-    python scripts/speedup.py --readme README.md      # measures, writes the JSON and the README block
-    python scripts/speedup.py --table                 # the block from the committed JSON, measuring nothing
+    python -m lab.speedup --readme README.md      # measures, writes the JSON and the README block
+    python -m lab.speedup --table                 # the block from the committed JSON, measuring nothing
 """
 
 from __future__ import annotations
@@ -110,17 +110,12 @@ def measure(rounds: int) -> dict:
             print(why)
             continue
         print(f"{path}: {rows[-1]['compound']:.2f}x")
-    return {"rows": rows, "provenance": provenance(), "command": "python scripts/speedup.py --readme README.md"}
-
-
-def _label(row: dict) -> str:
-    from lab.tuned import policy_kind
-
-    where = row["task"] if Path(row["policy"]).name != "MT10" else f"{row['task']} (MT10)"
-    return f"{where} {policy_kind(row['policy'])}"
+    return {"rows": rows, "provenance": provenance(), "command": "python -m lab.speedup --readme README.md"}
 
 
 def table(result: dict) -> str:
+    from lab.tuned import _label
+
     lines = [
         "| policy | today: reference on traced torch | fasa: confirmed schedule, engine | step ratio | engine ratio "
         "| **compound speedup** | success, fasa (today) on fresh seeds | paired difference [95 % CI] |",
@@ -142,7 +137,7 @@ def table(result: dict) -> str:
         f"Per-request latency, medians of {result['rows'][0]['rounds'] if result['rows'] else 0} interleaved rounds "
         f"in one process, one thread, on {result['provenance'].get('cpu', '?')} ({at4} of {len(result['rows'])} at "
         f"4x or more, {at8} at 8x or more); success from each schedule's confirmation. From "
-        "`results/speedup/speedup.json` (`python scripts/speedup.py --readme README.md`).",
+        "`results/speedup/speedup.json` (`python -m lab.speedup --readme README.md`).",
     ]
     return "\n".join(lines)
 
