@@ -265,7 +265,8 @@ class AsyncExecutor:
         latency = math.nan
         for _ in range(requests):
             job = self._submit(lambda: runtime.act(observation, force=force, guide=guide))
-            job.done.wait()
+            if not job.done.wait(self.join_timeout):
+                raise RuntimeError(f"a warm-up request did not finish within {self.join_timeout:g} s")
             if job.error is not None:
                 raise job.error
             latency = (job.finished - job.submitted) * 1e3
@@ -292,8 +293,8 @@ class AsyncExecutor:
     def reset(self, generator: Callable[[int], Any] | None = None) -> None:
         """Start an episode: waits for a request still in flight (its chunk is dropped, at most one latency), then
         resets the runtime; ``generator``: this episode's (None: the one the executor has)."""
-        if self._flight is not None:
-            self._flight[0].done.wait()
+        if self._flight is not None and not self._flight[0].done.wait(self.join_timeout):
+            raise RuntimeError(f"the request in flight did not finish within {self.join_timeout:g} s of reset")
         if generator is not None:
             self.generator = generator
         self.runtime.reset()

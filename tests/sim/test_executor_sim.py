@@ -1,6 +1,7 @@
 """The real-time executor (fasa.executor) at wall-clock rate: the shipped PickCube U-Net (DDIM K = 16, act_horizon
-8) drives the real ManiSkill3 PickCube-v1 env paced by a 20 Hz clock, the policy computing its chunks on the
-executor's thread meanwhile. No tick may find the queue empty, and the queue stays within one window."""
+8, on ONNX Runtime) drives the real ManiSkill3 PickCube-v1 env paced by a 20 Hz clock, the policy computing its
+chunks on the executor's thread meanwhile. No tick may find the queue empty, and the queue stays within one
+window."""
 
 from collections import deque
 from pathlib import Path
@@ -49,7 +50,9 @@ def test_the_executor_drives_pickcube_at_20_hz_without_a_stall(maniskill):
 
     policy = DiffusionPolicy.load(POLICY)
     policy.use_sampler("ddim", 16)
-    policy.trace_for_inference()
+    # ONNX Runtime (the base install's fastest engine here): the clock is the test's, and a loaded machine's traced
+    # torch can take the whole queue
+    policy.use_engine("onnxruntime")
     runtime = FASARuntime(policy, mode_config("baseline", 16, policy.fasa_stats))
     env = make_adapter("PickCube-v1")  # its horizon of 100 steps: 5 s at 20 Hz
     try:
