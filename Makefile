@@ -128,4 +128,4 @@ $(LIBERO_STAMP): pyproject.toml
 
 # MUJOCO_GL=egl: headless rendering (Mesa's software EGL without a GPU) for the camera tests.
 test-libero: $(LIBERO_STAMP)
-	MUJOCO_GL=egl $(LIBERO_BIN)/python -m pytest -q -m libero tests/libero
+	MUJOCO_GL=egl $(LIBERO_BIN)/python -m pytest -q tests/libero
