@@ -48,6 +48,7 @@ regen: $(STAMP)
 	$(BIN)/python -m lab.speedup --table --readme README.md
 	$(BIN)/python -m lab.tune_checks --readme results/tune/README.md
 	$(BIN)/python -m lab.async_report --doc docs/async.md
+	$(BIN)/python -m lab.confirmation_power --table --doc docs/tuning.md
 	$(BIN)/python -m fasa.reporting.camera --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dd[ip]m-*/ results/knee/*/ --out results/report --doc docs/reproduction.md
 	$(BIN)/fasa report results/eval/*-dit-dpm-*/ results/eval/*-flow-euler-*/ --out results/classes/report \
