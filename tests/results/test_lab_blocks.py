@@ -21,8 +21,8 @@ def test_the_confirmation_power_block_is_its_committed_simulation():
     result = json.loads((ROOT / power.OUT).read_text())
     assert block_text(ROOT / "docs/tuning.md", power.BLOCK) == power.table(result).strip()
     # the test it simulates is the confirmation's own: a true loss well past the margin is rarely confirmed
-    far = [r["confirm_rate"] for r in result["rows"] if r["loss_points"] == 8 and r["confirm_rate"] == r["confirm_rate"]]
-    assert far and max(far) <= 0.05
+    far = [r["confirm_rate"] for r in result["rows"] if r["loss_points"] == 8]
+    assert max(rate for rate in far if rate == rate) <= 0.05  # NaN: a loss the discordant share cannot hold
 
 
 @pytest.mark.skipif(not (ROOT / "results/async/report.json").is_file(), reason="no committed async report")
