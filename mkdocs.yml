@@ -24,6 +24,7 @@ nav:
       - The first-recipe policies (retired): history.md
       - Policy classes: classes.md
       - Meta-World: metaworld.md
+      - LIBERO: libero.md
       - Training recipe factors: recipe.md
       - Shipped policies: policies.md
   - Architecture: architecture.md

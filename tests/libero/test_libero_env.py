@@ -109,3 +109,25 @@ def test_fasa_eval_runs_a_libero_task(tmp_path, monkeypatch):
     assert (line["seed"], line["env_steps"], line["success"]) == (1000, 16, False)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["task"] == "libero_spatial-0"
+
+
+@pytest.mark.parametrize("task", ["libero_spatial/0", "libero_object/0", "libero_goal/8", "libero_10/0"])
+def test_the_scripted_expert_solves_one_task_per_suite(task):
+    from fasa.data.experts.libero import expert_episode, supports
+
+    with make_adapter(task) as env:
+        assert supports(env.goal_state)
+        frames, actions, success = expert_episode(env, 1000)
+        assert success and len(actions) < env.max_episode_steps
+        assert frames.shape == (len(actions) + 1, env.obs_dim) and actions.shape[1] == 7
+        assert np.abs(actions).max() <= 1.0
+
+
+def test_the_expert_names_a_goal_it_has_no_primitive_for():
+    from fasa.data.experts.libero import PickPlaceExpert
+    from fasa.errors import UsageError
+
+    with make_adapter("libero_goal/0") as env:  # open the middle drawer
+        env.reset(1000)
+        with pytest.raises(UsageError, match="no scripted primitive"):
+            PickPlaceExpert(env)
