@@ -103,8 +103,12 @@ def test_eval_harness_runs_resumes_and_summarizes(tiny_policy, tmp_path):
     kept = (out / EPISODES_FILE).read_text().splitlines()[:3]
     (out / EPISODES_FILE).write_text("\n".join(kept) + '\n{"mode": "fa')
     (out / SUMMARY_FILE).unlink()
-    # The run was measured with the traced U-Net: resuming it eagerly would mix latencies.
-    assert json.loads((out / "run.json").read_text())["engine"] == summary["engine"] == "traced"
+    # The run was measured on the engine auto picked here (the default), by name: resuming it eagerly would mix
+    # latencies.
+    from fasa.eval.default_engine import measured_fastest
+
+    fastest = measured_fastest(tiny_policy, "ddim", 3)
+    assert json.loads((out / "run.json").read_text())["engine"] == summary["engine"] == fastest != "auto"
     with pytest.raises(UsageError, match="mix latencies"):
         evaluate(dataclasses.replace(args, trace=False))
     again = evaluate(args)
@@ -335,7 +339,10 @@ def test_a_new_class_trains_and_runs_fasa_from_the_command_line(demos, tmp_path,
         + ["--episodes", "1", "--out", str(out)]
     )
     summary = json.loads((out / SUMMARY_FILE).read_text())
-    assert (summary["sampler"], summary["base_steps"], summary["engine"]) == (sampler, steps, "traced")
+    from fasa.eval.default_engine import measured_fastest
+
+    fastest = measured_fastest(run / "policy", sampler, steps)  # the default engine: the fastest here, by name
+    assert (summary["sampler"], summary["base_steps"], summary["engine"]) == (sampler, steps, fastest)
     assert summary["modes"]["baseline"]["mean_steps"] == steps and summary["modes"]["fasa"]["requests"] > 0
 
     # shipped with a baseline measured at the class's own sampler and K, under its own name

@@ -40,8 +40,11 @@ REQUEST_KEYS = (
     "max_episode_steps",
     "policy_format",
     "device",
+    "delay",
+    "execution",
 )
-"""The run.json fields a resumed run must repeat exactly (``device`` is absent for a CPU run)."""
+"""The run.json fields a resumed run must repeat exactly (``device`` is absent for a CPU run; ``delay`` and
+``execution`` for a run at today's timing, D = 0)."""
 
 
 @dataclass

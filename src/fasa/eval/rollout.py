@@ -165,7 +165,10 @@ class _Plan:
             return cls(delay, execution, None, None, False)
         policy = runtime.policy
         name = type(policy).__name__
-        guided = accepts_guide(runtime.act) and accepts_guide(getattr(policy, "generate", None))
+        # a policy here inpaints through its generate; a server's (RemoteRuntime) says so by its guide_horizon
+        window = getattr(policy, "guide_horizon", None)
+        inpaints = accepts_guide(getattr(policy, "generate", None)) or window is not None
+        guided = accepts_guide(runtime.act) and inpaints
         if execution == "rtc" and not guided:
             raise UsageError(
                 f"--execution rtc: {name} cannot inpaint (its generate, or the runtime's act, takes no guide); "

@@ -23,6 +23,8 @@ finished search :mod:`fasa.eval.tune_results`, its plot :mod:`fasa.eval.tune_plo
 
 from __future__ import annotations
 
+import json
+
 from fasa.errors import UsageError
 from fasa.eval.tune_args import TuneArgs
 from fasa.eval.tune_plot import plot
@@ -112,9 +114,10 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
         if "confirmation" in written or args.confirm_pairs == 0:
             print(f"{folder.path} is already finished; its schedule is {folder.path / SCHEDULE_FILE}")
             return written
-        _reopen_to_confirm(
-            folder, args.confirm_pairs
-        )  # a search finished before tunes ended with a confirmation: confirm it now
+        # a search that finished before tunes ended with a confirmation: confirm it now
+        earlier = _reopen_to_confirm(folder, args.confirm_pairs, ev)
+    else:
+        earlier = {}
     stats = meta.get("fasa_stats")
     configs = {mode: mode_config(mode, args.base_steps, stats) for mode in ev.modes}
     lines = folder.lines
@@ -166,8 +169,9 @@ def _tune_in(folder, args: TuneArgs, ev, meta: dict) -> dict:
         finally:
             bar.close()
     schedule, summary = results(folder, args, search, lines, configs, confirmation)
-    summary["wall_time_s"] = round(time.time() - started, 1)
-    summary["episodes_run_in_wall_time"] = len(lines) - ran_before  # a resumed run's wall time covers these only
+    # a resumed run's wall time covers the episodes it ran; a reopened one adds its confirmation's to the search's
+    summary["wall_time_s"] = round(earlier.get("wall_time_s", 0.0) + time.time() - started, 1)
+    summary["episodes_run_in_wall_time"] = earlier.get("episodes_run_in_wall_time", 0) + len(lines) - ran_before
     summary["workers"] = args.workers
     summary["backend"] = args.backend
     _write(folder, schedule, summary)
@@ -186,15 +190,35 @@ def _confirmation(args: TuneArgs, search):
     return Confirmation(order, first_episode=args.max_pairs, pairs=args.confirm_pairs, margin=args.margin / 100)
 
 
-def _reopen_to_confirm(folder, confirm_pairs: int) -> None:
-    """Take the writer lock of a finished folder whose schedule has no confirmation and record the confirmation's
-    size in its run.json; the search replays from its episodes, so its part of the schedule is rebuilt as it was."""
-    from fasa.eval.results import RUN_FILE, _take_writer_lock
-    from fasa.io import write_json_atomic
+def _reopen_to_confirm(folder, confirm_pairs: int, ev) -> dict:
+    """Take the writer lock of a finished folder whose schedule has no confirmation, check that what would run now
+    is what the search measured (the weights, the rollout, an engine asked for), and record the confirmation's size
+    in its run.json; the search replays from its episodes, so its part of the schedule is rebuilt as it was.
+    Returns the search's own wall time (the summary's), which the confirmation's adds to."""
+    from fasa.eval.default_engine import run_engine
+    from fasa.eval.results import RUN_FILE, SUMMARY_FILE, _take_writer_lock
+    from fasa.eval.rollout import ROLLOUT_VERSION
+    from fasa.io import weights_digest, write_json_atomic
+    from fasa.results_io import recorded_engine
 
+    recorded, now = folder.run.get("weights"), weights_digest(ev.policy_dir)
+    if recorded is not None and recorded != now:
+        raise UsageError(
+            f"{folder.path} was searched with the weights {recorded}; {ev.policy_dir} holds {now} now "
+            "(a confirmation must run the weights the search chose for: tune them anew in another --out)"
+        )
+    if folder.run.get("rollout", 1) != ROLLOUT_VERSION:
+        raise UsageError(f"{folder.path} was searched with rollout {folder.run.get('rollout', 1)}; tune anew")
+    asked, ran_on = run_engine(ev), recorded_engine(folder.run, "eager")
+    if asked is not None and asked != ran_on:
+        raise UsageError(
+            f"{folder.path} was searched on the engine {ran_on}; leave --engine out to confirm it on the same one"
+        )
     folder.lock = _take_writer_lock(folder.path)
     folder.run = {**folder.run, CONFIRM_KEY: confirm_pairs}
     write_json_atomic(folder.path / RUN_FILE, folder.run)
+    summary = json.loads((folder.path / SUMMARY_FILE).read_text())
+    return {key: summary[key] for key in ("wall_time_s", "episodes_run_in_wall_time") if key in summary}
 
 
 def _write(folder, schedule: dict, summary: dict) -> None:
