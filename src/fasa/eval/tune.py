@@ -185,7 +185,11 @@ def _confirmation(args: TuneArgs, search):
 
     if args.confirm_pairs == 0:
         return None
-    kept = {n: c.calls for n, c in search.candidates.items() if c.status == "kept" and c.calls is not None}
+    kept = {  # as the search's answer: a kept candidate with fewer mean calls than K (an adaptive one may use more)
+        n: c.calls
+        for n, c in search.candidates.items()
+        if c.status == "kept" and c.calls is not None and c.calls < args.base_steps
+    }
     order = fallback_order(search.answer(), kept)
     return Confirmation(order, first_episode=args.max_pairs, pairs=args.confirm_pairs, margin=args.margin / 100)
 
