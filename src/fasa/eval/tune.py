@@ -222,7 +222,9 @@ def _reopen_to_confirm(folder, confirm_pairs: int, ev) -> dict:
     folder.run = {**folder.run, CONFIRM_KEY: confirm_pairs}
     write_json_atomic(folder.path / RUN_FILE, folder.run)
     summary = json.loads((folder.path / SUMMARY_FILE).read_text())
-    return {key: summary[key] for key in ("wall_time_s", "episodes_run_in_wall_time") if key in summary}
+    keys = ("wall_time_s", "episodes_run_in_wall_time")
+    # a summary from before it counted its episodes: its wall time covers episodes nobody knows, so none is added
+    return {key: summary[key] for key in keys} if all(key in summary for key in keys) else {}
 
 
 def _write(folder, schedule: dict, summary: dict) -> None:
