@@ -135,7 +135,8 @@ def table(result: dict) -> str:
     lines += [
         "",
         f"Per-request latency, medians of {result['rows'][0]['rounds'] if result['rows'] else 0} interleaved rounds "
-        f"in one process, one thread, on {result['provenance'].get('cpu', '?')} ({at4} of {len(result['rows'])} at "
+        f"in one process, one thread, on {result['provenance'].get('cpu', '?')} shared with other runs (read the "
+        f"ratios; the milliseconds are a loaded machine's) ({at4} of {len(result['rows'])} at "
         f"4x or more, {at8} at 8x or more); success from each schedule's confirmation. From "
         "`results/speedup/speedup.json` (`python -m lab.speedup --readme README.md`).",
     ]
