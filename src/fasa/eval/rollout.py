@@ -165,9 +165,10 @@ class _Plan:
             return cls(delay, execution, None, None, False)
         policy = runtime.policy
         name = type(policy).__name__
-        # a policy here inpaints through its generate; a server's (RemoteRuntime) says so by its guide_horizon
+        # a policy here inpaints through its generate; a server's (RemoteRuntime: no generate) by its guide_horizon
+        generate = getattr(policy, "generate", None)
         window = getattr(policy, "guide_horizon", None)
-        inpaints = accepts_guide(getattr(policy, "generate", None)) or window is not None
+        inpaints = accepts_guide(generate) if generate is not None else window is not None
         guided = accepts_guide(runtime.act) and inpaints
         if execution == "rtc" and not guided:
             raise UsageError(
