@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from fasa.envs.base import EnvAdapter, Frame, Step
+from fasa.envs.contact import finger_forces
 from fasa.envs.registry import LIBERO_HORIZONS, LIBERO_INSTALL, libero_parts, libero_task
 from fasa.errors import UsageError
 
@@ -319,22 +320,7 @@ class LiberoAdapter(EnvAdapter):
         import mujoco
 
         model, data = self.env.sim.model._model, self.env.sim.data._data
-        forces = np.zeros((2, 3))
-        wrench = np.zeros(6)
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            if contact.efc_address < 0:  # excluded or inactive: no constraint force
-                continue
-            for finger, geoms in enumerate(self._finger_geoms):
-                on_first, on_second = contact.geom1 in geoms, contact.geom2 in geoms
-                if on_first == on_second:  # not this finger, or the finger against itself
-                    continue
-                mujoco.mj_contactForce(model, data, i, wrench)
-                # the frame's rows are the contact's axes (normal first, geom1 -> geom2): the force acts on geom2
-                # along +normal and on geom1 opposite
-                world = contact.frame.reshape(3, 3).T @ wrench[:3]
-                forces[finger] += world if on_second else -world
-        return forces.reshape(-1)
+        return finger_forces(mujoco, model, data, self._finger_geoms)
 
     def wrist_force(self) -> np.ndarray:
         """robosuite's wrist force sensor (``gripper0_force_ee``, its site's frame, newtons): not F_t, see above."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from fasa.envs.base import EnvAdapter, Step
+from fasa.envs.contact import finger_forces
 from fasa.envs.registry import METAWORLD_HORIZON, canonical_task, family_of
 from fasa.errors import UsageError
 
@@ -149,22 +150,7 @@ class MetaWorldAdapter(EnvAdapter):
 
     def force(self) -> np.ndarray:
         mujoco, model, data = self._mujoco, self.env.model, self.env.data
-        forces = np.zeros((2, 3))
-        wrench = np.zeros(6)
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            if contact.efc_address < 0:  # excluded or inactive: no constraint force
-                continue
-            for finger, geoms in enumerate(self._pad_geoms):
-                on_first, on_second = contact.geom1 in geoms, contact.geom2 in geoms
-                if on_first == on_second:  # not this pad, or a pad against itself
-                    continue
-                mujoco.mj_contactForce(model, data, i, wrench)
-                # the contact frame's rows are its axes (normal first, from geom1 to geom2); the
-                # force acts on geom2 along +normal and on geom1 opposite
-                world = contact.frame.reshape(3, 3).T @ wrench[:3]
-                forces[finger] += world if on_second else -world
-        return forces.reshape(-1)
+        return finger_forces(mujoco, model, data, self._pad_geoms)
 
     def qpos_qvel(self) -> tuple[np.ndarray, np.ndarray]:
         data = self.env.data
