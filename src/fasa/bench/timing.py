@@ -151,10 +151,9 @@ def _ratios(medians: dict[str, float]) -> dict[str, dict]:
 
 def _engines_for(policy, engines: tuple[str, ...], threads: int, device: str = "cpu") -> dict:
     """``policy``'s denoiser under each engine at ``threads`` threads; an engine that falls back is left out."""
-    from fasa.sampling.engines import DenoiserSignature, build_engine
+    from fasa.sampling.engines import build_engine
 
-    c = policy.config
-    signature = DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, policy.objective.timestep_dtype)
+    signature = policy.denoiser_signature
     built, skipped = {}, {}
     for name in dict.fromkeys((REFERENCE_ENGINE, *engines)):
         engine = build_engine(name, policy.denoiser, signature, device=device, threads=threads)

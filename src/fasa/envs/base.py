@@ -31,6 +31,17 @@ Frame = np.ndarray | tuple[np.ndarray, np.ndarray]
 """One step's observation as the policy keeps it: a state vector, or (state, uint8 image)."""
 
 
+def task_onehot(task: str, tasks: tuple[str, ...]) -> np.ndarray:
+    """The one-hot of ``task`` among ``tasks`` (float32): a multi-task policy's condition, which ends its state."""
+    from fasa.errors import UsageError
+
+    if task not in tasks:
+        raise UsageError(f"{task!r} is not one of the policy's tasks {list(tasks)}")
+    onehot = np.zeros(len(tasks), dtype=np.float32)
+    onehot[list(tasks).index(task)] = 1.0
+    return onehot
+
+
 class Step(NamedTuple):
     frame: Frame
     success: bool

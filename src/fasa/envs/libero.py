@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fasa.envs.base import EnvAdapter, Frame, Step
+from fasa.envs.base import EnvAdapter, Frame, Step, task_onehot
 from fasa.envs.contact import finger_forces
 from fasa.envs.registry import LIBERO_HORIZONS, LIBERO_INSTALL, libero_parts, libero_task
 from fasa.errors import UsageError
@@ -131,15 +131,6 @@ def task_info(task: str) -> tuple[str, str, np.ndarray]:
     spec = bench.get_task(index)
     bddl = Path(get_libero_path("bddl_files")) / spec.problem_folder / spec.bddl_file
     return str(bddl), str(spec.language), np.asarray(bench.get_task_init_states(index))
-
-
-def task_onehot(task: str, tasks: tuple[str, ...]) -> np.ndarray:
-    """The one-hot of ``task`` among ``tasks`` (float32)."""
-    if task not in tasks:
-        raise UsageError(f"{task!r} is not one of the policy's tasks {list(tasks)}")
-    onehot = np.zeros(len(tasks), dtype=np.float32)
-    onehot[list(tasks).index(task)] = 1.0
-    return onehot
 
 
 class LiberoAdapter(EnvAdapter):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from fasa.envs.base import EnvAdapter, Step
+from fasa.envs.base import task_onehot as one_hot
 from fasa.envs.contact import finger_forces
 from fasa.envs.registry import METAWORLD_HORIZON, canonical_task, family_of
 from fasa.errors import UsageError
@@ -55,13 +56,9 @@ def expert_policy(task: str):
 
 
 def task_onehot(task: str, tasks: tuple[str, ...]) -> np.ndarray:
-    """The one-hot of ``task`` among ``tasks`` (float32)."""
-    task = canonical_task(task)
-    if task not in tasks:
-        raise UsageError(f"{task!r} is not one of the policy's tasks {list(tasks)}")
-    onehot = np.zeros(len(tasks), dtype=np.float32)
-    onehot[list(tasks).index(task)] = 1.0
-    return onehot
+    """The one-hot of ``task`` (metaworld/NAME or NAME) among ``tasks`` (float32): the shared rule on its canonical
+    name."""
+    return one_hot(canonical_task(task), tasks)
 
 
 class MetaWorldAdapter(EnvAdapter):

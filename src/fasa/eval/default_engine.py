@@ -46,7 +46,6 @@ def _measured(policy_dir: Any, sampler: str, base_steps: int, device: str, threa
     import torch
 
     from fasa.policies.formats import policy_format
-    from fasa.sampling.engines import DenoiserSignature
     from fasa.sampling.engines.build import fastest_engine
 
     previous = torch.get_num_threads()
@@ -54,9 +53,7 @@ def _measured(policy_dir: Any, sampler: str, base_steps: int, device: str, threa
     try:
         policy = policy_format("fasa").load(str(policy_dir), sampler, base_steps)
         policy.use_engine("auto", device, threads=threads)
-        c = policy.config
-        signature = DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, policy.objective.timestep_dtype)
-        name = fastest_engine(policy._traced, signature, batch=1, device=device)
+        name = fastest_engine(policy._traced, policy.denoiser_signature, batch=1, device=device)
         return name, dict(getattr(policy._traced, "timings", {}).get(1, {}))
     finally:
         torch.set_num_threads(previous)

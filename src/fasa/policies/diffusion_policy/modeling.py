@@ -165,11 +165,16 @@ class DiffusionPolicy(nn.Module):
         """Sample through engine ``name`` (see :mod:`fasa.sampling.engines`) on ``device``: a copy of the
         denoiser made now, so call again after changing the weights. ``eager`` samples the module itself."""
         self.to(check_device(device)).eval()
-        c = self.config
-        signature = DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, self.objective.timestep_dtype)
-        engine = build_engine(name, self.denoiser, signature, device=device, threads=threads)
+        engine = build_engine(name, self.denoiser, self.denoiser_signature, device=device, threads=threads)
         self._engine = None if engine.name == "eager" and not engine.fallback else engine
         return self
+
+    @property
+    def denoiser_signature(self) -> DenoiserSignature:
+        """What the denoiser takes (the sample's shape, the condition's width, the timestep's dtype): what an engine
+        is built and measured on."""
+        c = self.config
+        return DenoiserSignature((c.pred_horizon, c.act_dim), c.global_cond_dim, self.objective.timestep_dtype)
 
     @property
     def engine(self) -> str:
