@@ -30,23 +30,29 @@ from fasa.errors import UsageError
 FILE_STEM = "scripted.state"
 
 
-def expert_episode(env, expert, seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    """The expert's episode on ``seed``: observations (L+1, D), actions (L, A), and whether it succeeded."""
-    frames, actions = [env.reset(seed)], []
-    success = False
+def record_episode(env, first, act) -> tuple[np.ndarray, np.ndarray, bool]:
+    """An expert's episode from the frame ``first``: ``act()`` gives each next action (float32) until the env
+    succeeds (the episode stops there) or ends; observations (L+1, D), actions (L, A), and whether it succeeded."""
+    frames, actions = [first], []
     while True:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the experts warn when their gains exceed [-1, 1]
-            action = np.clip(np.asarray(expert.get_action(env.raw_observation), dtype=np.float32), -1.0, 1.0)
+        action = act()
         step = env.step(action)
         frames.append(step.frame)
         actions.append(action)
-        if step.success:
-            success = True
-            break
-        if step.done:
-            break
-    return np.stack(frames).astype(np.float32), np.stack(actions).astype(np.float32), success
+        if step.success or step.done:
+            return np.stack(frames).astype(np.float32), np.stack(actions).astype(np.float32), bool(step.success)
+
+
+def expert_episode(env, expert, seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The expert's episode on ``seed``: observations (L+1, D), actions (L, A), and whether it succeeded."""
+    first = env.reset(seed)
+
+    def act() -> np.ndarray:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the experts warn when their gains exceed [-1, 1]
+            return np.clip(np.asarray(expert.get_action(env.raw_observation), dtype=np.float32), -1.0, 1.0)
+
+    return record_episode(env, first, act)
 
 
 def generate_scripted_demos(

@@ -156,20 +156,11 @@ class PickPlaceExpert:
 
 def expert_episode(adapter, seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
     """The expert's episode on ``seed``: frames (L+1, D), actions (L, 7), and whether it succeeded (it stops there)."""
-    frames = [adapter.reset(seed)]
+    from fasa.data.scripted import record_episode
+
+    first = adapter.reset(seed)
     expert = PickPlaceExpert(adapter)
-    actions, success = [], False
-    while True:
-        action = expert.act().astype(np.float32)
-        step = adapter.step(action)
-        frames.append(step.frame)
-        actions.append(action)
-        if step.success:
-            success = True
-            break
-        if step.done:
-            break
-    return np.stack(frames).astype(np.float32), np.stack(actions), success
+    return record_episode(adapter, first, lambda: expert.act().astype(np.float32))
 
 
 def expert_success(task: str, seeds: range | list[int]) -> list[bool]:
